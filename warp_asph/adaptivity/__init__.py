@@ -1,0 +1,1 @@
+"""Spatial adaptivity: particle splitting, merging and redistribution."""

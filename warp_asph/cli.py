@@ -1,0 +1,92 @@
+"""Command line: ``warp-asph run SCENE.toml [--out DIR] [--device cpu|cuda:0] [--end-time SECONDS]``.
+
+Bad input exits with code 2 and one line naming the key and the problem; no
+traceback, and no output folder is created before the scene has been validated.
+A simulation that fails (NaN, escaped particles) exits with code 3 and keeps
+every frame already written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2
+        print(f"error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _bad(key: str, problem: str) -> None:
+    print(f"error: {key}: {problem}", file=sys.stderr)
+    sys.exit(2)
+
+
+def _parse(argv):
+    ap = _Parser(prog="warp-asph", description="Adaptive incompressible SPH liquids on NVIDIA Warp")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    run = sub.add_parser("run", help="simulate a scene file")
+    run.add_argument("scene", help="scene file (TOML)")
+    run.add_argument("--out", help="output folder (default: a folder named after the scene beside it)")
+    run.add_argument("--device", default=None, help="cpu or cuda:N (default: Warp's preferred device)")
+    run.add_argument("--end-time", type=str, default=None, help="simulated seconds (default: the scene's end_time)")
+    run.add_argument("--quiet", action="store_true", help="no per-frame log")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = _parse(sys.argv[1:] if argv is None else argv)
+    if args.command == "run":
+        return _run(args)
+    return 2
+
+
+def _run(args) -> int:
+    from .scene import SceneError, load_scene
+
+    end_time = None
+    if args.end_time is not None:
+        try:
+            end_time = float(args.end_time)
+        except ValueError:
+            _bad("--end-time", f"must be a number of seconds, got {args.end_time!r}")
+        if not math.isfinite(end_time) or end_time <= 0:
+            _bad("--end-time", f"must be a positive number of seconds, got {args.end_time!r}")
+    try:
+        scene = load_scene(args.scene)
+    except SceneError as e:
+        _bad(e.key, e.problem)
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    device = args.device
+    if device is not None:
+        names = [str(d) for d in wp.get_devices()] + ["cuda"] * wp.is_cuda_available()
+        if device not in names:
+            _bad("--device", f"{device!r} is not available here (available: {', '.join(str(d) for d in wp.get_devices())})")
+    out = Path(args.out) if args.out else Path(args.scene).with_suffix("")
+    if out.exists() and not out.is_dir():
+        _bad("--out", f"{out} exists and is not a folder")
+    from .runner import SimulationFailure, run_scene
+
+    try:
+        summary = run_scene(scene, out, device=device, end_time=end_time, log=None if args.quiet else print)
+    except SimulationFailure as e:
+        print(f"error: simulation failed: {e}; frames written so far are kept in {out}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print(f"interrupted; frames written so far are kept in {out}", file=sys.stderr)
+        return 130
+    print(
+        f"done: {summary['frames']} frames, {summary['particles']} particles, {summary['steps']} steps, "
+        f"{summary['ms_per_step']:.1f} ms/step, avg density error {summary['avg_density_error']:.2e} -> {out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

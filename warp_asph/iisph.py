@@ -1,0 +1,330 @@
+"""Implicit incompressible SPH (Ihmsen et al. 2014) for particles of individually
+varying mass m_i and support radius h_i, in the grad-h form of SPEC (6)-(8).
+
+With P_i = p_i / (rho_i^2 Omega_i) and pair support h_ij = (h_i + h_j) / 2:
+
+    a_i^p        = -sum_j m_j (P_i + P_j) grad W_ij - 2 P_i gw_i                 (8) + wall
+    drho_i/dt    = (1/Omega_i) [ sum_j m_j v_ij . grad W_ij + v_i . gw_i ]       (6) + wall
+    (A p)_i      = dt^2 / Omega_i [ sum_j m_j (a_i^p - a_j^p) . grad W_ij + a_i^p . gw_i ]
+    rho_adv_i    = rho_i + dt drho_i/dt (v_adv)
+    A p          = rho_0 - rho_adv     (solved by relaxed Jacobi, p >= 0)
+
+where gw_i = rho_0 grad lambda_i is the walls' counterpart of sum_j m_j grad W_ij
+(boundary.py) and the wall pressure is the particle's own, mirrored.  The
+diagonal follows from the same expressions (derivation in ``iisph_setup``).
+Pair forces m_i m_j (P_i + P_j) grad W_ij are antisymmetric because grad W_ij
+uses the symmetric h_ij: fluid-fluid pressure forces sum to zero exactly.
+
+Viscosity is XSPH (Schechter & Bridson 2012 form, symmetric in i and j so that
+momentum is conserved): v_i += eps sum_j 2 m_j / (rho_i + rho_j) (v_j - v_i) W_ij,
+eps = [fluid] viscosity (dimensionless).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .boundary import BoundaryTables, wall_density, wall_density_dh
+from .kernels import kernel_dw_dh, kernel_grad_w, kernel_w, pair_support
+
+CLASS_L = 3  # class l of SPEC (3): "too heavy, redistributes" (Omega uses the self term only)
+
+
+@wp.struct
+class FluidParams:
+    dim: int
+    rest_density: float
+    gravity: wp.vec3
+    xsph: float
+    #: largest support radius of any particle: the hash grid cell size
+    h_max: float
+    domain_lo: wp.vec3
+    domain_hi: wp.vec3
+    #: 1 = Omega of SPEC (7), 0 = Omega = 1 (the constant-h form)
+    grad_h: int
+    omega_min: float
+    omega_max: float
+
+
+@wp.kernel
+def density_kernel(
+    grid: wp.uint64,
+    x: wp.array(dtype=wp.vec3),
+    m: wp.array(dtype=float),
+    h: wp.array(dtype=float),
+    cls: wp.array(dtype=wp.int32),
+    fp: FluidParams,
+    obstacles_lo: wp.array(dtype=wp.vec3),
+    obstacles_hi: wp.array(dtype=wp.vec3),
+    tab: BoundaryTables,
+    rho: wp.array(dtype=float),
+    omega: wp.array(dtype=float),
+    gw: wp.array(dtype=wp.vec3),
+    lam: wp.array(dtype=float),
+):
+    """rho_i = sum_j m_j W(r_ij, h_ij) + rho_0 lambda_i; Omega_i of SPEC (7); gw_i = rho_0 grad lambda_i."""
+    i = wp.tid()
+    xi = x[i]
+    hi = h[i]
+    dim = fp.dim
+    rho_i = float(0.0)
+    # d rho_i / d h_i: h_ij = (h_i + h_j)/2, so d h_ij / d h_i = 1/2 for j != i and 1 for the self term
+    drho_dh = float(0.0)
+    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        xij = xi - x[j]
+        r = wp.length(xij)
+        hij = pair_support(hi, h[j])
+        if r < hij:
+            rho_i += m[j] * kernel_w(r, hij, dim)
+            if j == i:
+                drho_dh += m[j] * kernel_dw_dh(r, hij, dim)
+            else:
+                drho_dh += 0.5 * m[j] * kernel_dw_dh(r, hij, dim)
+    lamv = wall_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+    rho0 = fp.rest_density
+    rho_i += rho0 * lamv[0]
+    gw[i] = rho0 * wp.vec3(lamv[1], lamv[2], lamv[3])
+    lam[i] = lamv[0]
+    om = float(1.0)
+    if fp.grad_h == 1:
+        if cls[i] == CLASS_L:
+            # SPEC (7), C_i(t-1) = l: the self term only
+            drho_dh = m[i] * kernel_dw_dh(0.0, hi, dim)
+        else:
+            drho_dh += rho0 * wall_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+        om = 1.0 + hi / (float(dim) * rho_i) * drho_dh
+        om = wp.clamp(om, fp.omega_min, fp.omega_max)
+    rho[i] = rho_i
+    omega[i] = om
+
+
+@wp.kernel
+def advect_kernel(
+    grid: wp.uint64,
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    m: wp.array(dtype=float),
+    h: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
+    lam: wp.array(dtype=float),
+    fp: FluidParams,
+    dt: wp.array(dtype=float),
+    v_adv: wp.array(dtype=wp.vec3),
+):
+    """v_adv = v + dt (g + a_wall) + XSPH viscosity (symmetric, momentum conserving).
+
+    a_wall = -lambda_i g is the wall's share of the pressure
+    gradient: with the pressure behind the wall extrapolated hydrostatically,
+    p_w(y) = p_i + rho_0 g . (y - x_i) (Adami et al. 2012 for a static wall), the
+    wall term of SPEC (8) gains -(rho_0^2 / rho_i^2) integral_wall (y - x_i) g . grad W dy,
+    whose tangential part is exactly -(rho_0 / rho_i)^2 lambda_i g; rho_i ~ rho_0 is used
+    (at the free surface the deficient rho_i would over-support).  Without it a particle
+    beside a vertical wall feels only (1 - lambda) of the hydrostatic support
+    and slides down the wall: a hydrostatic tank starts to circulate.
+    """
+    i = wp.tid()
+    xi = x[i]
+    hi = h[i]
+    vi = v[i]
+    dv = wp.vec3(0.0)
+    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j != i:
+            xij = xi - x[j]
+            r = wp.length(xij)
+            hij = pair_support(hi, h[j])
+            if r < hij:
+                dv += (2.0 * m[j] / (rho[i] + rho[j]) * kernel_w(r, hij, fp.dim)) * (v[j] - vi)
+    a_wall = -lam[i] * fp.gravity
+    v_adv[i] = vi + dt[0] * (fp.gravity + a_wall) + fp.xsph * dv
+
+
+@wp.kernel
+def iisph_setup(
+    grid: wp.uint64,
+    x: wp.array(dtype=wp.vec3),
+    v_adv: wp.array(dtype=wp.vec3),
+    m: wp.array(dtype=float),
+    h: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
+    omega: wp.array(dtype=float),
+    gw: wp.array(dtype=wp.vec3),
+    fp: FluidParams,
+    dt: wp.array(dtype=float),
+    rho_adv: wp.array(dtype=float),
+    a_ii: wp.array(dtype=float),
+    p: wp.array(dtype=float),
+):
+    """Source term rho_adv, diagonal a_ii, warm start p = p_prev / 2.
+
+    (A p)_i depends on p_i through a_i^p (coefficient D_i = -(sum_j m_j grad W_ij + 2 gw_i) / (rho_i^2 Omega_i))
+    and through every a_j^p (coefficient +m_i grad W_ij / (rho_i^2 Omega_i)), so
+    a_ii = dt^2/Omega_i [ D_i . (sum_j m_j grad W_ij + gw_i) - m_i/(rho_i^2 Omega_i) sum_j m_j |grad W_ij|^2 ].
+    """
+    i = wp.tid()
+    xi = x[i]
+    hi = h[i]
+    vi = v_adv[i]
+    dim = fp.dim
+    sum_grad = wp.vec3(0.0)
+    sum_grad2 = float(0.0)
+    div = float(0.0)
+    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j != i:
+            xij = xi - x[j]
+            r = wp.length(xij)
+            hij = pair_support(hi, h[j])
+            if r < hij:
+                g = kernel_grad_w(xij, r, hij, dim)
+                sum_grad += m[j] * g
+                sum_grad2 += m[j] * wp.dot(g, g)
+                div += m[j] * wp.dot(vi - v_adv[j], g)
+    gwi = gw[i]
+    div += wp.dot(vi, gwi)
+    om = omega[i]
+    rho_i = rho[i]
+    dti = dt[0]
+    rho_adv[i] = rho_i + dti * div / om
+    c = 1.0 / (rho_i * rho_i * om)
+    d_i = -c * (sum_grad + 2.0 * gwi)
+    a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + gwi) - c * m[i] * sum_grad2)
+    p[i] = 0.5 * p[i]
+
+
+@wp.kernel
+def pressure_accel(
+    grid: wp.uint64,
+    x: wp.array(dtype=wp.vec3),
+    m: wp.array(dtype=float),
+    h: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
+    omega: wp.array(dtype=float),
+    p: wp.array(dtype=float),
+    gw: wp.array(dtype=wp.vec3),
+    fp: FluidParams,
+    a_p: wp.array(dtype=wp.vec3),
+):
+    """SPEC (8) with the walls' mirrored pressure."""
+    i = wp.tid()
+    xi = x[i]
+    hi = h[i]
+    Pi = p[i] / (rho[i] * rho[i] * omega[i])
+    acc = -2.0 * Pi * gw[i]
+    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j != i:
+            xij = xi - x[j]
+            r = wp.length(xij)
+            hij = pair_support(hi, h[j])
+            if r < hij:
+                Pj = p[j] / (rho[j] * rho[j] * omega[j])
+                acc -= m[j] * (Pi + Pj) * kernel_grad_w(xij, r, hij, fp.dim)
+    a_p[i] = acc
+
+
+@wp.kernel
+def pressure_update(
+    grid: wp.uint64,
+    x: wp.array(dtype=wp.vec3),
+    m: wp.array(dtype=float),
+    h: wp.array(dtype=float),
+    omega: wp.array(dtype=float),
+    gw: wp.array(dtype=wp.vec3),
+    a_p: wp.array(dtype=wp.vec3),
+    rho_adv: wp.array(dtype=float),
+    a_ii: wp.array(dtype=float),
+    fp: FluidParams,
+    dt: wp.array(dtype=float),
+    relaxation: float,
+    p: wp.array(dtype=float),
+    err_sum: wp.array(dtype=wp.float64),
+    err_max: wp.array(dtype=float),
+):
+    """One relaxed Jacobi sweep: p_i <- max(0, p_i + omega (rho_0 - rho_adv_i - (A p)_i) / a_ii).
+
+    The density error of the current iterate, (rho_adv + A p - rho_0) / rho_0, is
+    accumulated before the update: counted where the particle is compressed or
+    carries pressure (a free-surface particle below rest density with p = 0 is not an error).
+    """
+    i = wp.tid()
+    xi = x[i]
+    hi = h[i]
+    ai = a_p[i]
+    acc = float(0.0)
+    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j != i:
+            xij = xi - x[j]
+            r = wp.length(xij)
+            hij = pair_support(hi, h[j])
+            if r < hij:
+                acc += m[j] * wp.dot(ai - a_p[j], kernel_grad_w(xij, r, hij, fp.dim))
+    acc += wp.dot(ai, gw[i])
+    dti = dt[0]
+    ap = dti * dti * acc / omega[i]
+    rho0 = fp.rest_density
+    rho_pred = rho_adv[i] + ap
+    pi = p[i]
+    err = (rho_pred - rho0) / rho0
+    if pi <= 0.0:
+        err = wp.max(err, 0.0)
+    else:
+        err = wp.abs(err)
+    wp.atomic_add(err_sum, 0, wp.float64(err))
+    wp.atomic_max(err_max, 0, err)
+    diag = a_ii[i]
+    if wp.abs(diag) > 1.0e-20:
+        pi = wp.max(pi + relaxation * (rho0 - rho_pred) / diag, 0.0)
+    else:
+        pi = 0.0
+    p[i] = pi
+
+
+@wp.kernel
+def integrate_kernel(
+    v_adv: wp.array(dtype=wp.vec3),
+    a_p: wp.array(dtype=wp.vec3),
+    dt: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    x_old: wp.array(dtype=wp.vec3),
+):
+    """Symplectic Euler: v = v_adv + dt a^p, x += dt v."""
+    i = wp.tid()
+    vi = v_adv[i] + dt[0] * a_p[i]
+    x_old[i] = x[i]
+    x[i] = x[i] + dt[0] * vi
+    v[i] = vi
+
+
+@wp.kernel
+def cfl_kernel(
+    v: wp.array(dtype=wp.vec3),
+    h: wp.array(dtype=float),
+    cfl: float,
+    v_floor: float,
+    dt_out: wp.array(dtype=float),
+):
+    """dt = cfl * min_i h_i / max(|v_i|, v_floor) (SPEC 5); fine particles set the step."""
+    i = wp.tid()
+    s = wp.max(wp.length(v[i]), v_floor)
+    wp.atomic_min(dt_out, 0, cfl * h[i] / s)
+
+
+@wp.kernel
+def clamp_dt_kernel(dt_min: float, dt_max: float, dt: wp.array(dtype=float)):
+    dt[0] = wp.clamp(dt[0], dt_min, dt_max)
+
+
+@wp.kernel
+def wall_margin_kernel(m: wp.array(dtype=float), rest_density: float, dim: int, fraction: float, margin: wp.array(dtype=float)):
+    """Wall clearance: a fraction of the particle's own spacing (m / rho_0)^(1/d)."""
+    i = wp.tid()
+    margin[i] = fraction * wp.pow(m[i] / rest_density, 1.0 / float(dim))

@@ -1,0 +1,151 @@
+"""Particle storage: struct-of-arrays ``wp.array``s with a capacity and a device-side count.
+
+Every per-particle field is declared once in ``FIELDS``; ``permute`` and
+``compact`` act on all persistent fields together, so a reordering can never
+silently miss one (a hand-kept list of fields to reorder is how that happens).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    dtype: object
+    doc: str
+    #: persistent fields are the state (reordered, checkpointed); the others are per-step scratch
+    persistent: bool = True
+
+
+#: the registry of per-particle fields (SI units)
+FIELDS: tuple[Field, ...] = (
+    Field("x", wp.vec3, "position [m] (z = 0 in 2-D)"),
+    Field("v", wp.vec3, "velocity [m/s]"),
+    Field("m", float, "mass [kg] (per unit length in 2-D: kg/m)"),
+    Field("h", float, "support radius [m], SPEC (1)"),
+    Field("rho", float, "density [kg/m^d]"),
+    Field("p", float, "pressure [Pa], kept for the IISPH warm start"),
+    Field("omega", float, "grad-h factor Omega, SPEC (7)"),
+    Field("id", wp.int32, "persistent unique id"),
+    Field("beta", float, "blending weight of SPEC (4, 5); 0 = not blending"),
+    Field("cls", wp.int32, "mass class of the previous step (SPEC 3): 0 S, 1 s, 2 o, 3 l, 4 L"),
+    Field("phi", float, "distance to the free surface [m] (SPEC 2)"),
+    # scratch
+    Field("x_old", wp.vec3, "position at the start of the step", persistent=False),
+    Field("v_adv", wp.vec3, "advected velocity v + dt a_nonpressure", persistent=False),
+    Field("a_p", wp.vec3, "pressure acceleration", persistent=False),
+    Field("gw", wp.vec3, "rho_0 grad lambda: the walls' sum_j m_j grad W_ij (boundary.py)", persistent=False),
+    Field("lam", float, "lambda_i: the walls' share of the kernel (boundary.py)", persistent=False),
+    Field("rho_adv", float, "density predicted from v_adv (IISPH source term)", persistent=False),
+    Field("a_ii", float, "IISPH diagonal", persistent=False),
+    Field("margin", float, "wall clearance [m]", persistent=False),
+)
+
+
+def _np_dtype(dtype):
+    if dtype is wp.vec3:
+        return np.float32, (3,)
+    if dtype is wp.int32:
+        return np.int32, ()
+    return np.float32, ()
+
+
+class ParticleArrays:
+    """All per-particle arrays of one simulation, ``capacity`` long, ``n`` in use.
+
+    ``count`` is the device-side count (a 1-element int32 array) that kernels
+    which create or delete particles update; ``n`` is its host mirror, refreshed
+    by ``sync_count`` where a host synchronisation is allowed (frames, growth).
+    """
+
+    def __init__(self, capacity: int, device):
+        self.device = device
+        self.capacity = int(capacity)
+        self.n = 0
+        self.count = wp.zeros(1, dtype=wp.int32, device=device)
+        self.next_id = wp.zeros(1, dtype=wp.int32, device=device)
+        for f in FIELDS:
+            setattr(self, f.name, wp.zeros(self.capacity, dtype=f.dtype, device=device))
+
+    # ------------------------------------------------------------------
+    def set_from_numpy(self, data: dict[str, np.ndarray]) -> None:
+        """Fill the first n particles from host arrays (setup only)."""
+        n = len(data["x"])
+        if n > self.capacity:
+            self.grow(n)
+        for f in FIELDS:
+            if f.name in data:
+                dt, shape = _np_dtype(f.dtype)
+                host = np.zeros((self.capacity, *shape), dtype=dt)
+                host[:n] = np.asarray(data[f.name], dtype=dt).reshape((n, *shape))
+                getattr(self, f.name).assign(host)
+        self.n = n
+        self.count.assign(np.array([n], dtype=np.int32))
+        self.next_id.assign(np.array([int(np.max(data["id"])) + 1 if n else 0], dtype=np.int32))
+
+    def numpy(self, name: str) -> np.ndarray:
+        return getattr(self, name).numpy()[: self.n]
+
+    def sync_count(self) -> int:
+        self.n = int(self.count.numpy()[0])
+        return self.n
+
+    # ------------------------------------------------------------------
+    def grow(self, new_capacity: int) -> None:
+        """Reallocate every field with a larger capacity, keeping the contents."""
+        new_capacity = int(new_capacity)
+        if new_capacity <= self.capacity:
+            return
+        for f in FIELDS:
+            old = getattr(self, f.name)
+            new = wp.zeros(new_capacity, dtype=f.dtype, device=self.device)
+            wp.copy(new, old, count=self.capacity)
+            setattr(self, f.name, new)
+        self.capacity = new_capacity
+
+    def permute(self, perm: wp.array) -> None:
+        """x_new[k] = x_old[perm[k]] for every persistent field (k < n)."""
+        n = self.n
+        for f in FIELDS:
+            if not f.persistent:
+                continue
+            src = getattr(self, f.name)
+            dst = wp.empty_like(src)
+            wp.launch(_gather_kernel(f.dtype), dim=n, inputs=[src, perm], outputs=[dst], device=self.device)
+            if n < self.capacity:
+                wp.copy(dst, src, dest_offset=n, src_offset=n, count=self.capacity - n)
+            setattr(self, f.name, dst)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {f.name: self.numpy(f.name) for f in FIELDS if f.persistent}
+
+
+@wp.kernel
+def _gather_vec3(src: wp.array(dtype=wp.vec3), perm: wp.array(dtype=wp.int32), dst: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    dst[i] = src[perm[i]]
+
+
+@wp.kernel
+def _gather_float(src: wp.array(dtype=float), perm: wp.array(dtype=wp.int32), dst: wp.array(dtype=float)):
+    i = wp.tid()
+    dst[i] = src[perm[i]]
+
+
+@wp.kernel
+def _gather_int(src: wp.array(dtype=wp.int32), perm: wp.array(dtype=wp.int32), dst: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    dst[i] = src[perm[i]]
+
+
+def _gather_kernel(dtype):
+    if dtype is wp.vec3:
+        return _gather_vec3
+    if dtype is wp.int32:
+        return _gather_int
+    return _gather_float

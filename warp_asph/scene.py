@@ -1,0 +1,396 @@
+"""Scene files: TOML into a validated, typed ``Scene``.
+
+Every problem is a ``SceneError`` naming the key (``fluid.block[0].min``) and
+the problem in one line; the command line turns it into exit code 2.  Unknown
+keys are errors (a typo must not silently fall back to a default).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+class SceneError(ValueError):
+    """Bad scene input: ``key`` and ``problem``, printed as one line."""
+
+    def __init__(self, key: str, problem: str):
+        super().__init__(f"{key}: {problem}")
+        self.key = key
+        self.problem = problem
+
+
+@dataclass
+class Box:
+    min: tuple[float, ...]
+    """lower corner [m]"""
+    max: tuple[float, ...]
+    """upper corner [m]"""
+    velocity: tuple[float, ...] | None = None
+    """initial velocity [m/s] (fluid shapes only)"""
+
+
+@dataclass
+class Sphere:
+    center: tuple[float, ...]
+    """centre [m]"""
+    radius: float
+    """radius [m]"""
+    velocity: tuple[float, ...] | None = None
+    """initial velocity [m/s]"""
+
+
+@dataclass
+class SimulationConfig:
+    dimension: int
+    """2 or 3"""
+    domain_min: tuple[float, ...]
+    """lower corner of the closed box of walls [m]"""
+    domain_max: tuple[float, ...]
+    """upper corner of the closed box of walls [m]"""
+    gravity: tuple[float, ...]
+    """gravitational acceleration [m/s^2]"""
+    end_time: float = 1.0
+    """simulated duration [s]"""
+    fps: float = 50.0
+    """output frames per second [1/s]"""
+    max_particles: int = 50_000_000
+    """refuse scenes that would seed more particles than this"""
+
+
+@dataclass
+class FluidConfig:
+    spacing: float
+    """particle spacing [m]; with adaptivity, of the finest particles"""
+    rest_density: float = 1000.0
+    """rho_0 [kg/m^3]"""
+    viscosity: float = 0.01
+    """XSPH viscosity coefficient (dimensionless, 0 = inviscid); see iisph.py"""
+    blocks: list[Box] = field(default_factory=list)
+    spheres: list[Sphere] = field(default_factory=list)
+
+
+@dataclass
+class SolverConfig:
+    tolerance: float = 0.001
+    """IISPH stop criterion: average density error, as a fraction of rho_0"""
+    max_iterations: int = 100
+    """upper bound on pressure iterations per step"""
+    min_iterations: int = 2
+    """lower bound on pressure iterations per step"""
+    relaxation: float = 0.5
+    """Jacobi relaxation omega"""
+    cfl: float = 0.4
+    """CFL factor lambda: dt = lambda min_i h_i / |v_i|"""
+    dt_min: float = 1.0e-6
+    """smallest time step [s]"""
+    dt_max: float = 0.005
+    """largest time step [s]"""
+    velocity_floor: float = 0.1
+    """speed [m/s] below which the CFL condition no longer grows dt"""
+    grad_h: bool = True
+    """use Omega of SPEC (7); false sets Omega = 1"""
+
+
+@dataclass
+class AdaptivityConfig:
+    enabled: bool = False
+    """continuous adaptivity on/off"""
+    ratio: float = 100.0
+    """m_base / m_fine (1/alpha of SPEC 2)"""
+    phi_max: float | None = None
+    """depth [m] from which particles have the base mass; default: a multiple of the base spacing"""
+
+
+@dataclass
+class OutputConfig:
+    usd: str = "fluid.usdc"
+    """USD file name inside the output folder ("" = no USD)"""
+    schema: str = "both"
+    """"instancer" | "points" | "both\""""
+    preview: bool = True
+    """write preview.png of the last frame"""
+
+
+@dataclass
+class Scene:
+    simulation: SimulationConfig
+    fluid: FluidConfig
+    solver: SolverConfig
+    adaptivity: AdaptivityConfig
+    output: OutputConfig
+    obstacles: list[Box]
+    path: Path | None = None
+
+    @property
+    def dimension(self) -> int:
+        return self.simulation.dimension
+
+    @property
+    def name(self) -> str:
+        return self.path.stem if self.path else "scene"
+
+
+# ---------------------------------------------------------------------------
+# parsing helpers
+# ---------------------------------------------------------------------------
+
+
+def _number(tab: dict, key: str, where: str, default=None, *, positive=False, nonneg=False, integer=False):
+    full = f"{where}.{key}"
+    if key not in tab:
+        if default is None:
+            raise SceneError(full, "missing (required)")
+        return default
+    v = tab[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise SceneError(full, f"must be a number, got {type(v).__name__} {v!r}")
+    if integer and not (isinstance(v, int) or float(v).is_integer()):
+        raise SceneError(full, f"must be an integer, got {v!r}")
+    if not math.isfinite(v):
+        raise SceneError(full, f"must be finite, got {v!r}")
+    if positive and v <= 0:
+        raise SceneError(full, f"must be > 0, got {v!r}")
+    if nonneg and v < 0:
+        raise SceneError(full, f"must be >= 0, got {v!r}")
+    return int(v) if integer else float(v)
+
+
+def _vector(tab: dict, key: str, where: str, dim: int, default=None) -> tuple[float, ...]:
+    full = f"{where}.{key}"
+    if key not in tab:
+        if default is None:
+            raise SceneError(full, "missing (required)")
+        return tuple(default)
+    v = tab[key]
+    if not isinstance(v, list):
+        raise SceneError(full, f"must be a list of {dim} numbers, got {v!r}")
+    if len(v) != dim:
+        raise SceneError(full, f"must have {dim} entries (dimension = {dim}), got {len(v)}")
+    out = []
+    for k, c in enumerate(v):
+        if isinstance(c, bool) or not isinstance(c, (int, float)):
+            raise SceneError(f"{full}[{k}]", f"must be a number, got {c!r}")
+        if not math.isfinite(c):
+            raise SceneError(f"{full}[{k}]", f"must be finite, got {c!r}")
+        out.append(float(c))
+    return tuple(out)
+
+
+def _bool(tab: dict, key: str, where: str, default: bool) -> bool:
+    if key not in tab:
+        return default
+    v = tab[key]
+    if not isinstance(v, bool):
+        raise SceneError(f"{where}.{key}", f"must be true or false, got {v!r}")
+    return v
+
+
+def _string(tab: dict, key: str, where: str, default: str, choices=None) -> str:
+    if key not in tab:
+        return default
+    v = tab[key]
+    if not isinstance(v, str):
+        raise SceneError(f"{where}.{key}", f"must be a string, got {v!r}")
+    if choices and v not in choices:
+        raise SceneError(f"{where}.{key}", f"must be one of {', '.join(map(repr, choices))}, got {v!r}")
+    return v
+
+
+def _table(doc: dict, key: str, required=False) -> dict:
+    if key not in doc:
+        if required:
+            raise SceneError(key, "missing table (required)")
+        return {}
+    v = doc[key]
+    if not isinstance(v, dict):
+        raise SceneError(key, "must be a table")
+    return v
+
+
+def _no_unknown(tab: dict, where: str, allowed: set[str]) -> None:
+    for k in tab:
+        if k not in allowed:
+            raise SceneError(f"{where}.{k}" if where else k, f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def _box(tab, where: str, dim: int, fluid: bool) -> Box:
+    if not isinstance(tab, dict):
+        raise SceneError(where, "must be a table")
+    _no_unknown(tab, where, {"min", "max", "velocity"} if fluid else {"min", "max"})
+    lo = _vector(tab, "min", where, dim)
+    hi = _vector(tab, "max", where, dim)
+    for k in range(dim):
+        if hi[k] <= lo[k]:
+            raise SceneError(f"{where}.max", f"must exceed min in every axis (axis {k}: max {hi[k]} <= min {lo[k]}): inverted or empty box")
+    vel = _vector(tab, "velocity", where, dim, default=[0.0] * dim) if fluid else None
+    return Box(lo, hi, vel)
+
+
+def _overlap(a_lo, a_hi, b_lo, b_hi) -> bool:
+    return all(a_lo[k] < b_hi[k] and b_lo[k] < a_hi[k] for k in range(len(a_lo)))
+
+
+def _inside(lo, hi, d_lo, d_hi) -> bool:
+    return all(lo[k] >= d_lo[k] and hi[k] <= d_hi[k] for k in range(len(lo)))
+
+
+# ---------------------------------------------------------------------------
+
+
+def parse_scene(doc: dict, path: Path | None = None) -> Scene:
+    """Validate a parsed TOML document into a Scene (raises SceneError)."""
+    _no_unknown(doc, "", {"simulation", "fluid", "obstacle", "solver", "adaptivity", "output"})
+    s = _table(doc, "simulation", required=True)
+    _no_unknown(s, "simulation", {"dimension", "domain_min", "domain_max", "gravity", "end_time", "fps", "max_particles"})
+    if "dimension" not in s:
+        raise SceneError("simulation.dimension", "missing (required)")
+    dim = s["dimension"]
+    if isinstance(dim, bool) or dim not in (2, 3):
+        raise SceneError("simulation.dimension", f"must be 2 or 3, got {dim!r}")
+    dlo = _vector(s, "domain_min", "simulation", dim)
+    dhi = _vector(s, "domain_max", "simulation", dim)
+    for k in range(dim):
+        if dhi[k] <= dlo[k]:
+            raise SceneError("simulation.domain_max", f"must exceed domain_min in every axis (axis {k}): inverted or empty domain")
+    grav_default = [0.0, -9.81] if dim == 2 else [0.0, -9.81, 0.0]
+    sim = SimulationConfig(
+        dimension=dim,
+        domain_min=dlo,
+        domain_max=dhi,
+        gravity=_vector(s, "gravity", "simulation", dim, default=grav_default),
+        end_time=_number(s, "end_time", "simulation", 1.0, positive=True),
+        fps=_number(s, "fps", "simulation", 50.0, positive=True),
+        max_particles=_number(s, "max_particles", "simulation", 50_000_000, positive=True, integer=True),
+    )
+
+    f = _table(doc, "fluid", required=True)
+    _no_unknown(f, "fluid", {"spacing", "rest_density", "viscosity", "block", "sphere"})
+    fluid = FluidConfig(
+        spacing=_number(f, "spacing", "fluid", positive=True),
+        rest_density=_number(f, "rest_density", "fluid", 1000.0, positive=True),
+        viscosity=_number(f, "viscosity", "fluid", 0.01, nonneg=True),
+    )
+    for key in ("block", "sphere"):
+        if key in f and not isinstance(f[key], list):
+            raise SceneError(f"fluid.{key}", "must be an array of tables ([[fluid." + key + "]])")
+    for n, b in enumerate(f.get("block", [])):
+        fluid.blocks.append(_box(b, f"fluid.block[{n}]", dim, fluid=True))
+    for n, sp in enumerate(f.get("sphere", [])):
+        where = f"fluid.sphere[{n}]"
+        if not isinstance(sp, dict):
+            raise SceneError(where, "must be a table")
+        _no_unknown(sp, where, {"center", "radius", "velocity"})
+        fluid.spheres.append(
+            Sphere(
+                _vector(sp, "center", where, dim),
+                _number(sp, "radius", where, positive=True),
+                _vector(sp, "velocity", where, dim, default=[0.0] * dim),
+            )
+        )
+    if not fluid.blocks and not fluid.spheres:
+        raise SceneError("fluid", "no fluid: add at least one [[fluid.block]] or [[fluid.sphere]]")
+
+    obstacles = []
+    obs = doc.get("obstacle", [])
+    if not isinstance(obs, list):
+        raise SceneError("obstacle", "must be an array of tables ([[obstacle]])")
+    for n, o in enumerate(obs):
+        b = _box(o, f"obstacle[{n}]", dim, fluid=False)
+        if not _overlap(b.min, b.max, dlo, dhi):
+            raise SceneError(f"obstacle[{n}]", "lies entirely outside the domain")
+        obstacles.append(b)
+
+    # fluid placement
+    shapes = [(f"fluid.block[{n}]", b.min, b.max) for n, b in enumerate(fluid.blocks)]
+    shapes += [
+        (f"fluid.sphere[{n}]", tuple(c - sp.radius for c in sp.center), tuple(c + sp.radius for c in sp.center))
+        for n, sp in enumerate(fluid.spheres)
+    ]
+    tol = 1e-9 * max(dhi[k] - dlo[k] for k in range(dim))
+    for name, lo, hi in shapes:
+        if not _inside(tuple(c + tol for c in lo), tuple(c - tol for c in hi), dlo, dhi):
+            raise SceneError(name, f"fluid outside the domain [{list(dlo)}, {list(dhi)}]")
+        for n, o in enumerate(obstacles):
+            if _overlap(lo, hi, o.min, o.max):
+                if name.startswith("fluid.sphere"):
+                    # exact sphere-box test
+                    sp = fluid.spheres[int(name.split("[")[1][:-1])]
+                    d2 = sum(max(o.min[k] - sp.center[k], 0.0, sp.center[k] - o.max[k]) ** 2 for k in range(dim))
+                    if d2 >= sp.radius**2:
+                        continue
+                raise SceneError(name, f"fluid inside obstacle[{n}]")
+    dx = fluid.spacing
+    for name, lo, hi in shapes:
+        if min(hi[k] - lo[k] for k in range(dim)) < dx:
+            raise SceneError(name, f"smaller than one particle spacing ({dx})")
+    estimate = sum(math.prod((hi[k] - lo[k]) / dx for k in range(dim)) for _, lo, hi in shapes)
+    if estimate > sim.max_particles:
+        raise SceneError(
+            "fluid.spacing",
+            f"{dx} would seed about {estimate:.3g} particles, more than simulation.max_particles = {sim.max_particles}",
+        )
+
+    sv = _table(doc, "solver")
+    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h"})
+    solver = SolverConfig(
+        tolerance=_number(sv, "tolerance", "solver", 0.001, positive=True),
+        max_iterations=_number(sv, "max_iterations", "solver", 100, positive=True, integer=True),
+        min_iterations=_number(sv, "min_iterations", "solver", 2, positive=True, integer=True),
+        relaxation=_number(sv, "relaxation", "solver", 0.5, positive=True),
+        cfl=_number(sv, "cfl", "solver", 0.4, positive=True),
+        dt_min=_number(sv, "dt_min", "solver", 1.0e-6, positive=True),
+        dt_max=_number(sv, "dt_max", "solver", 0.005, positive=True),
+        velocity_floor=_number(sv, "velocity_floor", "solver", 0.1, positive=True),
+        grad_h=_bool(sv, "grad_h", "solver", True),
+    )
+    if solver.min_iterations > solver.max_iterations:
+        raise SceneError("solver.min_iterations", f"must not exceed max_iterations ({solver.max_iterations})")
+    if solver.dt_min > solver.dt_max:
+        raise SceneError("solver.dt_min", f"must not exceed dt_max ({solver.dt_max})")
+    if solver.relaxation > 1.0:
+        raise SceneError("solver.relaxation", f"must be in (0, 1], got {solver.relaxation}")
+
+    ad = _table(doc, "adaptivity")
+    _no_unknown(ad, "adaptivity", {"enabled", "ratio", "phi_max"})
+    adapt = AdaptivityConfig(
+        enabled=_bool(ad, "enabled", "adaptivity", False),
+        ratio=_number(ad, "ratio", "adaptivity", 100.0, positive=True),
+        phi_max=_number(ad, "phi_max", "adaptivity", -1.0) if "phi_max" in ad else None,
+    )
+    if adapt.ratio < 1.0:
+        raise SceneError("adaptivity.ratio", f"must be >= 1 (m_base / m_fine), got {adapt.ratio}")
+    if adapt.phi_max is not None and adapt.phi_max <= 0:
+        raise SceneError("adaptivity.phi_max", f"must be > 0, got {adapt.phi_max}")
+
+    ou = _table(doc, "output")
+    _no_unknown(ou, "output", {"usd", "schema", "preview"})
+    output = OutputConfig(
+        usd=_string(ou, "usd", "output", "fluid.usdc"),
+        schema=_string(ou, "schema", "output", "both", choices=("instancer", "points", "both")),
+        preview=_bool(ou, "preview", "output", True),
+    )
+    if output.usd and not output.usd.endswith((".usd", ".usdc", ".usda")):
+        raise SceneError("output.usd", f"must end in .usd, .usdc or .usda, got {output.usd!r}")
+    if output.usd and ("/" in output.usd or "\\" in output.usd):
+        raise SceneError("output.usd", "must be a file name inside the output folder, not a path")
+    return Scene(sim, fluid, solver, adapt, output, obstacles, path)
+
+
+def load_scene(path) -> Scene:
+    """Read and validate a TOML scene file (raises SceneError)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError:
+        raise SceneError(str(path), "file not found") from None
+    except IsADirectoryError:
+        raise SceneError(str(path), "is a directory, not a scene file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(str(path), f"unreadable TOML: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SceneError(str(path), f"unreadable: {e}") from None
+    return parse_scene(doc, path)

@@ -1,0 +1,183 @@
+"""The public Python API: ``Simulation(scene, device)``.
+
+It seeds the fluid, builds the Model / ParticleArrays (the state) / Solver and
+advances time; it knows nothing of files (runner.py and usd.py do that).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time as _time
+
+import numpy as np
+import warp as wp
+
+from .kernels import ETA, w_np
+from .particles import ParticleArrays
+from .scene import Scene
+from .solver import Model, Solver, StepStats
+
+
+@functools.lru_cache(maxsize=None)
+def lattice_density_factor(dim: int, eta: float) -> float:
+    """S such that a particle on a regular lattice of spacing dx and mass rho_0 dx^d / S has density rho_0.
+
+    The lattice sum sum_j V W(r_j, h) of the cubic spline is not exactly 1; the
+    mass is corrected instead, and h follows from the corrected mass by SPEC (1)
+    (a fixed point, converged in a few iterations).
+    """
+    k = np.arange(-4, 5)
+    grids = np.meshgrid(*([k] * dim), indexing="ij")
+    r = np.sqrt(sum(g.astype(np.float64) ** 2 for g in grids)).ravel()
+    s = 1.0
+    for _ in range(20):
+        h = eta * (1.0 / s) ** (1.0 / dim)  # in units of dx, V = 1
+        s_new = float(np.sum(w_np(r, h, dim) / s))  # sum_j m_j W with m_j = 1/s (rho_0 = 1)
+        s = s * s_new
+    return s
+
+
+def seed_fluid(scene: Scene) -> dict[str, np.ndarray]:
+    """Regular lattice (anchored half a spacing inside the domain walls) over every fluid shape.
+
+    The lattice is global, so overlapping shapes do not double particles
+    (the first shape listed gives the initial velocity).
+    """
+    sim, fluid = scene.simulation, scene.fluid
+    dim, dx = sim.dimension, fluid.spacing
+    origin = np.array(sim.domain_min, dtype=np.float64) + 0.5 * dx
+    keys, vels = [], []
+    for b in fluid.blocks:
+        lo = np.ceil((np.array(b.min) - origin) / dx - 1e-9).astype(np.int64)
+        hi = np.floor((np.array(b.max) - origin) / dx + 1e-9).astype(np.int64)
+        axes = [np.arange(lo[k], hi[k] + 1) for k in range(dim)]
+        idx = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
+        keys.append(idx)
+        vels.append(np.broadcast_to(np.array(b.velocity, dtype=np.float64), idx.shape))
+    for sp in fluid.spheres:
+        c = np.array(sp.center)
+        lo = np.ceil((c - sp.radius - origin) / dx - 1e-9).astype(np.int64)
+        hi = np.floor((c + sp.radius - origin) / dx + 1e-9).astype(np.int64)
+        axes = [np.arange(lo[k], hi[k] + 1) for k in range(dim)]
+        idx = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
+        pos = origin + idx * dx
+        inside = np.sum((pos - c) ** 2, axis=1) <= sp.radius**2 * (1 + 1e-9)
+        idx = idx[inside]
+        keys.append(idx)
+        vels.append(np.broadcast_to(np.array(sp.velocity, dtype=np.float64), idx.shape))
+    idx = np.concatenate(keys)
+    vel = np.concatenate(vels)
+    _, first = np.unique(idx, axis=0, return_index=True)
+    first.sort()
+    idx, vel = idx[first], vel[first]
+    pos = origin + idx * dx
+    # keep only points strictly inside the domain (shapes touching a wall) and outside obstacles
+    keep = np.all((pos > np.array(sim.domain_min)) & (pos < np.array(sim.domain_max)), axis=1)
+    for o in scene.obstacles:
+        keep &= ~np.all((pos > np.array(o.min)) & (pos < np.array(o.max)), axis=1)
+    pos, vel = pos[keep], vel[keep]
+    n = len(pos)
+    s = lattice_density_factor(dim, ETA[dim])
+    mass = fluid.rest_density * dx**dim / s
+    h = ETA[dim] * (mass / fluid.rest_density) ** (1.0 / dim)
+    x3 = np.zeros((n, 3))
+    x3[:, :dim] = pos
+    v3 = np.zeros((n, 3))
+    v3[:, :dim] = vel
+    return {
+        "x": x3,
+        "v": v3,
+        "m": np.full(n, mass),
+        "h": np.full(n, h),
+        "rho": np.full(n, fluid.rest_density),
+        "p": np.zeros(n),
+        "omega": np.ones(n),
+        "id": np.arange(n),
+        "beta": np.zeros(n),
+        "cls": np.full(n, 2),
+        "phi": np.zeros(n),
+    }
+
+
+class Simulation:
+    """An incompressible SPH simulation of one scene on one Warp device.
+
+    >>> sim = Simulation(load_scene("examples/dam_break_2d.toml"), device="cpu")
+    >>> sim.advance(0.1); sim.particles()["position"].shape
+    """
+
+    def __init__(self, scene: Scene, device=None):
+        wp.init()
+        self.scene = scene
+        self.device = wp.get_device(device)
+        self.dim = scene.simulation.dimension
+        self.model = Model(scene, self.device)
+        data = seed_fluid(scene)
+        self.state = ParticleArrays(max(len(data["x"]), 1), self.device)
+        self.state.set_from_numpy(data)
+        self.model.set_h_max(float(np.max(data["h"])) if len(data["h"]) else 0.0)
+        self.solver = Solver(self.model)
+        self.time = 0.0
+        self.step_count = 0
+        self.history: list[StepStats] = []
+        # density and Omega of the initial state, so that particles() is meaningful before the first step
+        self.solver.neighbours(self.state)
+        self.solver.density(self.state)
+
+    # ------------------------------------------------------------------
+    @property
+    def particle_count(self) -> int:
+        return self.state.n
+
+    def step(self, dt_limit: float = float("inf")) -> StepStats:
+        stats = self.solver.step(self.state, dt_limit)
+        self.time += stats.dt
+        self.step_count += 1
+        self.history.append(stats)
+        return stats
+
+    def advance(self, seconds: float) -> list[StepStats]:
+        """Advance by ``seconds`` of simulated time, landing exactly on the end."""
+        t_end = self.time + float(seconds)
+        out = []
+        eps = 1e-9 * max(1.0, abs(t_end))
+        while self.time < t_end - eps:
+            st = self.step(dt_limit=t_end - self.time)
+            out.append(st)
+            if not math.isfinite(st.avg_density_error):
+                break
+        if abs(self.time - t_end) < eps:
+            self.time = t_end
+        return out
+
+    # ------------------------------------------------------------------
+    def particles(self) -> dict[str, np.ndarray]:
+        """Host copies: position (n, d), velocity (n, d), mass, radius, density, pressure, id."""
+        s, d = self.state, self.dim
+        m = s.numpy("m").astype(np.float64)
+        return {
+            "position": s.numpy("x")[:, :d].copy(),
+            "velocity": s.numpy("v")[:, :d].copy(),
+            "mass": m.astype(np.float32),
+            "radius": (0.5 * (m / self.scene.fluid.rest_density) ** (1.0 / d)).astype(np.float32),
+            "density": s.numpy("rho").copy(),
+            "pressure": s.numpy("p").copy(),
+            "id": s.numpy("id").copy(),
+        }
+
+    def set_velocity(self, velocity) -> None:
+        """Set every particle's velocity from an (n, d) or (n, 3) array [m/s]."""
+        v = np.asarray(velocity, dtype=np.float32)
+        n = self.state.n
+        if v.ndim != 2 or v.shape[0] != n or v.shape[1] not in (self.dim, 3):
+            raise ValueError(f"velocity must have shape ({n}, {self.dim}), got {v.shape}")
+        full = np.zeros((self.state.capacity, 3), dtype=np.float32)
+        full[:n, : v.shape[1]] = v
+        if self.dim == 2:
+            full[:, 2] = 0.0
+        self.state.v.assign(full)
+
+    def total_mass(self) -> float:
+        """Total mass, summed in float64."""
+        return float(np.sum(self.state.numpy("m").astype(np.float64)))

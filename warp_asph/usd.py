@@ -1,0 +1,392 @@
+"""Frame writers for particle output (USD), kept apart from the solver.
+
+The solver never imports this module; a driver hands it plain numpy data::
+
+    writer = UsdWriter("out/run.usdc", fps=60, dimension=2)
+    for frame in ...:
+        writer.write_frame(frame, t, particles)
+    writer.close()
+
+``particles`` is a dict of numpy arrays for the N particles of the frame
+(N may change from frame to frame):
+
+``position`` (N, 3) float32 (z = 0 in 2-D), ``velocity`` (N, 3) float32,
+``mass`` (N,), ``radius`` (N,) float32 (particle radius), ``density`` (N,),
+``pressure`` (N,), ``id`` (N,) int persistent unique ids.
+
+``position`` and ``radius`` are required; ``id`` defaults to ``arange(N)``;
+a missing ``velocity``/``mass``/``density`` is written as a value block for
+that frame (so no stale array of the wrong length is held over).
+
+Only numpy and usd-core (``pxr``) are used, and ``pxr`` is imported lazily
+inside :class:`UsdWriter`, so ``import warp_asph.usd`` works without it.
+
+Layout of the stage (one layer, ``.usdc`` or ``.usda`` by extension)::
+
+    /fluid                         Xform, defaultPrim
+    /fluid/points                  Points      (schema "points" or "both")
+    /fluid/instancer               PointInstancer (schema "instancer"/"both")
+    /fluid/instancer/prototypes    over (not traversed/drawn on its own)
+    /fluid/instancer/prototypes/sphere   Sphere, radius 1
+
+Time code = frame index; timeCodesPerSecond = framesPerSecond = fps.
+The layer is saved after every frame, so the file on disk is always a valid
+stage holding every completed frame.  (A ``.usda`` layer is rewritten in
+full on every save, so prefer ``.usdc`` for long runs.)
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "FrameWriter",
+    "NullWriter",
+    "UsdWriter",
+    "make_writer",
+    "read_usd_summary",
+    "SCHEMAS",
+]
+
+SCHEMAS = ("instancer", "points", "both")
+
+ROOT_PATH = "/fluid"
+POINTS_PATH = "/fluid/points"
+INSTANCER_PATH = "/fluid/instancer"
+PROTOTYPES_PATH = "/fluid/instancer/prototypes"
+SPHERE_PATH = "/fluid/instancer/prototypes/sphere"
+
+# primvars written on both prims: dict key -> primvar name
+_PRIMVARS = (("radius", "radius"), ("mass", "mass"), ("density", "density"))
+
+
+class FrameWriter:
+    """Interface for frame output: ``write_frame`` per frame, ``close`` once."""
+
+    def write_frame(self, frame: int, time: float, particles: dict) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class NullWriter(FrameWriter):
+    """Writes nothing."""
+
+    def write_frame(self, frame: int, time: float, particles: dict) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
+
+
+def _as_vec3(a: Any, n: int, name: str) -> np.ndarray:
+    a = np.ascontiguousarray(np.asarray(a, dtype=np.float32))
+    if a.ndim == 1 and a.size == 0 and n == 0:
+        a = a.reshape(0, 3)
+    if a.ndim != 2 or a.shape[0] != n or a.shape[1] not in (2, 3):
+        raise ValueError(f"particles[{name!r}] must have shape ({n}, 3), got {a.shape}")
+    if a.shape[1] == 2:  # tolerate (N, 2) in 2-D: pad z = 0
+        a = np.ascontiguousarray(np.concatenate([a, np.zeros((n, 1), np.float32)], axis=1))
+    return a
+
+
+def _as_scalar(a: Any, n: int, name: str, dtype=np.float32) -> np.ndarray:
+    a = np.ascontiguousarray(np.asarray(a, dtype=dtype).reshape(-1))
+    if a.shape[0] != n:
+        raise ValueError(f"particles[{name!r}] must have length {n}, got {a.shape[0]}")
+    return a
+
+
+def _prepare(particles: dict) -> dict:
+    """Validate and convert one frame's arrays; returns a dict of numpy arrays
+    (missing optional fields map to None)."""
+    if "position" not in particles or "radius" not in particles:
+        raise ValueError("particles must contain at least 'position' and 'radius'")
+    pos = np.asarray(particles["position"])
+    n = int(pos.shape[0]) if pos.ndim >= 1 else 0
+    out = {"n": n, "position": _as_vec3(pos, n, "position"),
+           "radius": _as_scalar(particles["radius"], n, "radius")}
+    if particles.get("id") is not None:
+        ids = _as_scalar(particles["id"], n, "id", np.int64)
+    else:
+        ids = np.arange(n, dtype=np.int64)
+    out["id"] = ids
+    v = particles.get("velocity")
+    out["velocity"] = None if v is None else _as_vec3(v, n, "velocity")
+    for key in ("mass", "density"):
+        val = particles.get(key)
+        out[key] = None if val is None else _as_scalar(val, n, key)
+    return out
+
+
+class UsdWriter(FrameWriter):
+    """Writes all frames into one time-sampled USD stage.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Output file; ``.usdc`` (binary crate) or ``.usda`` (text).  An existing
+        file is replaced.  Parent directories are created.
+    fps : float
+        Output frames per second (timeCodesPerSecond = framesPerSecond = fps).
+    dimension : int
+        2 or 3 (recorded in the layer's customLayerData).
+    schema : str
+        ``"instancer"`` (PointInstancer of spheres), ``"points"`` (UsdGeom.Points)
+        or ``"both"``.
+    up_axis : str
+        ``"Y"`` or ``"Z"``.
+    meters_per_unit : float
+        Stage linear unit.
+    start_frame : int
+        Stage startTimeCode (lowered if an earlier frame is written).
+    """
+
+    def __init__(self, path, *, fps: float, dimension: int, schema: str = "both",
+                 up_axis: str = "Y", meters_per_unit: float = 1.0, start_frame: int = 0):
+        if schema not in SCHEMAS:
+            raise ValueError(f"schema must be one of {SCHEMAS}, got {schema!r}")
+        if dimension not in (2, 3):
+            raise ValueError(f"dimension must be 2 or 3, got {dimension!r}")
+        if not (float(fps) > 0.0):
+            raise ValueError(f"fps must be positive, got {fps!r}")
+        up = str(up_axis).upper()
+        if up not in ("Y", "Z"):
+            raise ValueError(f"up_axis must be 'Y' or 'Z', got {up_axis!r}")
+        if not (float(meters_per_unit) > 0.0):
+            raise ValueError(f"meters_per_unit must be positive, got {meters_per_unit!r}")
+        path = os.fspath(path)
+        ext = os.path.splitext(path)[1].lower()
+        if ext not in (".usdc", ".usda", ".usd"):
+            raise ValueError(f"path must end in .usdc, .usda or .usd, got {path!r}")
+
+        from pxr import Gf, Sdf, Usd, UsdGeom, Vt  # lazy: optional dependency
+
+        self._Gf, self._Sdf, self._Usd, self._UsdGeom, self._Vt = Gf, Sdf, Usd, UsdGeom, Vt
+        self.path = path
+        self.fps = float(fps)
+        self.dimension = int(dimension)
+        self.schema = schema
+        self.start_frame = int(start_frame)
+        self._first = None
+        self._last = None
+        self._closed = False
+
+        parent = os.path.dirname(os.path.abspath(path))
+        os.makedirs(parent, exist_ok=True)
+        layer = Sdf.Layer.Find(path)
+        if layer is not None:  # already open in this process: reuse and wipe
+            layer.Clear()
+        else:
+            layer = Sdf.Layer.CreateNew(path)
+            if layer is None:
+                raise RuntimeError(f"could not create USD layer {path!r}")
+        self._layer = layer
+        stage = Usd.Stage.Open(layer)
+        self._stage = stage
+
+        stage.SetTimeCodesPerSecond(self.fps)
+        stage.SetFramesPerSecond(self.fps)
+        stage.SetStartTimeCode(self.start_frame)
+        stage.SetEndTimeCode(self.start_frame)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up == "Y" else UsdGeom.Tokens.z)
+        UsdGeom.SetStageMetersPerUnit(stage, float(meters_per_unit))
+        layer.customLayerData = {
+            "warp_asph": {"dimension": self.dimension, "schema": schema, "fps": self.fps}
+        }
+
+        root = UsdGeom.Xform.Define(stage, ROOT_PATH)
+        stage.SetDefaultPrim(root.GetPrim())
+        self._sim_time = root.GetPrim().CreateAttribute(
+            "warp_asph:simTime", Sdf.ValueTypeNames.Double, custom=True)
+
+        self._points = None
+        self._inst = None
+        if schema in ("points", "both"):
+            pts = UsdGeom.Points.Define(stage, POINTS_PATH)
+            self._points = {
+                "prim": pts,
+                "points": pts.CreatePointsAttr(),
+                "widths": pts.CreateWidthsAttr(),
+                "velocities": pts.CreateVelocitiesAttr(),
+                "ids": pts.CreateIdsAttr(),
+                "extent": pts.CreateExtentAttr(),
+                "primvars": self._make_primvars(pts.GetPrim()),
+            }
+            pts.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
+        if schema in ("instancer", "both"):
+            inst = UsdGeom.PointInstancer.Define(stage, INSTANCER_PATH)
+            sphere = UsdGeom.Sphere.Define(stage, SPHERE_PATH)
+            # Standard way to keep a prototype from being drawn / traversed on
+            # its own: its container beneath the instancer is an "over", not a
+            # "def" (Define above authored "def" for the ancestor, so re-specify).
+            stage.GetPrimAtPath(PROTOTYPES_PATH).SetSpecifier(Sdf.SpecifierOver)
+            sphere.CreateRadiusAttr(1.0)
+            sphere.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-1.0, -1.0, -1.0),
+                                                   Gf.Vec3f(1.0, 1.0, 1.0)]))
+            inst.CreatePrototypesRel().SetTargets([Sdf.Path(SPHERE_PATH)])
+            self._inst = {
+                "prim": inst,
+                "positions": inst.CreatePositionsAttr(),
+                "protoIndices": inst.CreateProtoIndicesAttr(),
+                "ids": inst.CreateIdsAttr(),
+                "scales": inst.CreateScalesAttr(),
+                "velocities": inst.CreateVelocitiesAttr(),
+                "extent": inst.CreateExtentAttr(),
+                "primvars": self._make_primvars(inst.GetPrim()),
+            }
+        self._save()
+
+    # ------------------------------------------------------------------ helpers
+    def _make_primvars(self, prim):
+        api = self._UsdGeom.PrimvarsAPI(prim)
+        return {
+            key: api.CreatePrimvar(name, self._Sdf.ValueTypeNames.FloatArray,
+                                   self._UsdGeom.Tokens.vertex)
+            for key, name in _PRIMVARS
+        }
+
+    def _save(self) -> None:
+        if not self._layer.Save():
+            raise RuntimeError(f"failed to save USD layer {self.path!r}")
+
+    def _set(self, attr, value, tc) -> None:
+        if value is None:
+            attr.Set(self._Sdf.ValueBlock(), tc)
+        else:
+            attr.Set(value, tc)
+
+    # ---------------------------------------------------------------- interface
+    def write_frame(self, frame: int, time: float, particles: dict) -> None:
+        if self._closed:
+            raise RuntimeError("UsdWriter is closed")
+        Vt, Gf = self._Vt, self._Gf
+        d = _prepare(particles)
+        n = d["n"]
+        frame = int(frame)
+        tc = self._Usd.TimeCode(float(frame))
+
+        pos = d["position"]
+        rad = d["radius"]
+        v3 = Vt.Vec3fArray.FromNumpy
+        vf = Vt.FloatArray.FromNumpy
+        positions = v3(pos)
+        ids = Vt.Int64Array.FromNumpy(d["id"])
+        vel = None if d["velocity"] is None else v3(d["velocity"])
+        pv_vals = {key: (None if d[key] is None else vf(d[key])) for key, _ in _PRIMVARS}
+
+        if n > 0:
+            lo_c = pos.min(axis=0)
+            hi_c = pos.max(axis=0)
+        else:
+            lo_c = hi_c = np.zeros(3, np.float32)
+
+        if self._points is not None:
+            p = self._points
+            rmax = float(rad.max()) if n > 0 else 0.0
+            lo, hi = lo_c - rmax, hi_c + rmax
+            p["points"].Set(positions, tc)
+            p["widths"].Set(vf(np.ascontiguousarray(2.0 * rad, dtype=np.float32)), tc)
+            self._set(p["velocities"], vel, tc)
+            p["ids"].Set(ids, tc)
+            p["extent"].Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)),
+                                           Gf.Vec3f(*map(float, hi))]), tc)
+            for key, _ in _PRIMVARS:
+                self._set(p["primvars"][key], pv_vals[key], tc)
+
+        if self._inst is not None:
+            q = self._inst
+            if n > 0:
+                lo = (pos - rad[:, None]).min(axis=0)
+                hi = (pos + rad[:, None]).max(axis=0)
+            else:
+                lo, hi = lo_c, hi_c
+            q["positions"].Set(positions, tc)
+            q["protoIndices"].Set(Vt.IntArray.FromNumpy(np.zeros(n, np.int32)), tc)
+            q["ids"].Set(ids, tc)
+            q["scales"].Set(v3(np.ascontiguousarray(np.repeat(rad[:, None], 3, axis=1))), tc)
+            self._set(q["velocities"], vel, tc)
+            q["extent"].Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)),
+                                           Gf.Vec3f(*map(float, hi))]), tc)
+            for key, _ in _PRIMVARS:
+                self._set(q["primvars"][key], pv_vals[key], tc)
+
+        self._sim_time.Set(float(time), tc)
+
+        self._first = frame if self._first is None else min(self._first, frame)
+        self._last = frame if self._last is None else max(self._last, frame)
+        self._stage.SetStartTimeCode(min(self.start_frame, self._first))
+        self._stage.SetEndTimeCode(max(self._last, self.start_frame))
+        self._save()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._save()
+        self._closed = True
+        self._stage = None
+        self._points = None
+        self._inst = None
+        self._sim_time = None
+        self._layer = None
+
+
+def make_writer(path=None, **kwargs) -> FrameWriter:
+    """``NullWriter()`` when ``path`` is None/empty, else ``UsdWriter(path, **kwargs)``."""
+    if not path:
+        return NullWriter()
+    return UsdWriter(path, **kwargs)
+
+
+def read_usd_summary(path) -> dict:
+    """Read back a stage written by :class:`UsdWriter` (fresh from disk).
+
+    Returns ``{"frames": [time codes], "counts": {t: n}, "ids": {t: array},
+    "radius": {t: array}, "fps": float, "prim": path used}``; data come from
+    /fluid/points if present, else /fluid/instancer.
+    """
+    from pxr import Sdf, Usd, UsdGeom
+
+    layer = Sdf.Layer.OpenAsAnonymous(os.fspath(path))  # bypass the layer registry
+    if layer is None:
+        raise RuntimeError(f"could not open USD layer {path!r}")
+    stage = Usd.Stage.Open(layer)
+    prim = stage.GetPrimAtPath(POINTS_PATH)
+    if prim and prim.IsA(UsdGeom.Points):
+        pos_attr = UsdGeom.Points(prim).GetPointsAttr()
+        ids_attr = UsdGeom.Points(prim).GetIdsAttr()
+    else:
+        prim = stage.GetPrimAtPath(INSTANCER_PATH)
+        if not prim:
+            raise RuntimeError(f"{path!r} has neither {POINTS_PATH} nor {INSTANCER_PATH}")
+        pos_attr = UsdGeom.PointInstancer(prim).GetPositionsAttr()
+        ids_attr = UsdGeom.PointInstancer(prim).GetIdsAttr()
+    rad_pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("radius")
+
+    frames = [float(t) for t in pos_attr.GetTimeSamples()]
+    counts, ids, radius = {}, {}, {}
+    for t in frames:
+        p = pos_attr.Get(t)
+        counts[t] = 0 if p is None else len(p)
+        i = ids_attr.Get(t)
+        ids[t] = np.asarray(i if i is not None else [], dtype=np.int64)
+        r = rad_pv.Get(t) if rad_pv else None
+        radius[t] = np.asarray(r if r is not None else [], dtype=np.float32)
+    return {
+        "frames": frames,
+        "counts": counts,
+        "ids": ids,
+        "radius": radius,
+        "fps": float(stage.GetTimeCodesPerSecond()),
+        "prim": str(prim.GetPath()),
+    }

@@ -1,0 +1,46 @@
+"""Reference data of ../shared/VALIDATION.md and the measurements compared against it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Martin & Moyce (1952), n^2 = 2: surge front Z = x_front / a against T = t sqrt(2 g / a)
+MARTIN_MOYCE_FRONT_T = np.array([0.41, 0.84, 1.19, 1.43, 1.63, 1.83, 1.98, 2.20, 2.32, 2.51, 2.65, 2.83, 2.98, 3.11, 3.33])
+MARTIN_MOYCE_FRONT_Z = np.array([1.11, 1.22, 1.44, 1.67, 1.89, 2.11, 2.33, 2.56, 2.78, 3.00, 3.22, 3.44, 3.67, 3.89, 4.11])
+#: residual column height H = eta / (n^2 a) against tau = t sqrt(g / a)
+MARTIN_MOYCE_HEIGHT_TAU = np.array([0.56, 0.77, 0.93, 1.08, 1.28, 1.46, 1.66, 1.84, 2.00, 2.21, 2.45, 2.70, 3.06, 3.44, 4.20, 5.25, 7.40])
+MARTIN_MOYCE_HEIGHT_H = np.array([0.94, 0.89, 0.83, 0.78, 0.72, 0.67, 0.61, 0.56, 0.50, 0.44, 0.39, 0.33, 0.28, 0.22, 0.17, 0.11, 0.06])
+
+
+def surge_front(x: np.ndarray, spacing: np.ndarray | float, x_wall: float = 0.0) -> float:
+    """Front of the contiguous fluid along x (VALIDATION.md: robust to stray particles).
+
+    Sort the particles' x; the front is where the first gap wider than two local
+    spacings opens beyond the bulk, plus half a spacing (the particle's extent).
+    """
+    x = np.asarray(x, dtype=np.float64) - x_wall
+    sp = np.broadcast_to(np.asarray(spacing, dtype=np.float64), x.shape)
+    order = np.argsort(x)
+    xs, ss = x[order], sp[order]
+    gaps = np.diff(xs)
+    big = np.nonzero(gaps > 2.0 * ss[1:])[0]
+    # ignore gaps in the left half of the fluid (there are none in a collapsing column)
+    big = big[xs[big] > np.median(xs)]
+    k = big[0] if len(big) else len(xs) - 1
+    return float(xs[k] + 0.5 * ss[k])
+
+
+def front_errors(times, fronts, a: float, g: float = 9.81, shift: float = 0.0):
+    """Relative errors of the front against Martin & Moyce at the tabulated T (interpolating the run).
+
+    times [s], fronts [m] (distance from the wall the column stood against), a the column width [m].
+    shift: the experiment's release delay added to the run's T (VALIDATION.md).
+    Returns (T, Z_ref, Z_sim, rel_err) for the reference points inside the run.
+    """
+    T = np.asarray(times) * np.sqrt(2.0 * g / a) + shift
+    Z = np.asarray(fronts) / a
+    inside = (MARTIN_MOYCE_FRONT_T >= T.min()) & (MARTIN_MOYCE_FRONT_T <= T.max())
+    Tr = MARTIN_MOYCE_FRONT_T[inside]
+    Zr = MARTIN_MOYCE_FRONT_Z[inside]
+    Zs = np.interp(Tr, T, Z)
+    return Tr, Zr, Zs, (Zs - Zr) / Zr
