@@ -87,14 +87,27 @@ class Solver:
         self.grid = wp.HashGrid(*dims, device=dev)
 
     # ------------------------------------------------------------------
-    def compute_dt(self, state: ParticleArrays, dt_limit: float) -> float:
-        """CFL time step on the device, capped by dt_limit (e.g. the frame boundary); returns it on the host."""
+    def compute_dt(self, state: ParticleArrays, dt_limit: float = float("inf")) -> float:
+        """CFL time step (SPEC 5) on the device, then fitted to dt_limit (the frame boundary); returns it.
+
+        Near a frame boundary the remaining time is split rather than clipped: a
+        sliver of a step is dangerous in IISPH, whose pressure corrects the remaining
+        density error within one step (velocity ~ error / dt).
+        """
         cfg = self.model.scene.solver
         n = state.n
         self.dt.fill_(1.0e30)
         wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt], device=self.model.device)
-        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[min(cfg.dt_min, dt_limit), min(cfg.dt_max, dt_limit)], outputs=[self.dt], device=self.model.device)
-        return float(self.dt.numpy()[0])
+        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[cfg.dt_min, cfg.dt_max], outputs=[self.dt], device=self.model.device)
+        dt = float(self.dt.numpy()[0])
+        if dt_limit <= dt * 1.0001:
+            dt_new = dt_limit
+        elif dt_limit < 2.0 * dt:
+            dt_new = 0.5 * dt_limit
+        else:
+            return dt
+        self.dt.fill_(dt_new)
+        return dt_new
 
     def neighbours(self, state: ParticleArrays) -> None:
         self.grid.build(state.x[: state.n], self.model.params.h_max)

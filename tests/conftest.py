@@ -1,0 +1,23 @@
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("WARP_ASPH_QUIET", "1")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _warp():
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    yield
+
+
+@pytest.fixture
+def root():
+    return ROOT

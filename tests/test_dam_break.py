@@ -1,0 +1,49 @@
+"""2-D dam break, column height = 2 x width, against Martin & Moyce (1952) (VALIDATION.md).
+
+Time shift: the experiment's release was not instantaneous; the simulated T is
+shifted by +0.1 (the lower end of the 0.1..0.2 VALIDATION.md allows)."""
+
+import os
+
+import numpy as np
+import pytest
+
+from warp_asph import Simulation, load_scene
+from warp_asph.validation import front_errors, surge_front
+
+SHIFT = 0.1
+
+
+def run_front(scene, t_end_T=2.6):
+    a = scene.fluid.blocks[0].max[0] - scene.fluid.blocks[0].min[0]
+    g = -scene.simulation.gravity[1]
+    sim = Simulation(scene, device="cpu")
+    ts, fs = [0.0], [surge_front(sim.particles()["position"][:, 0], scene.fluid.spacing)]
+    t_end = t_end_T / np.sqrt(2 * g / a)
+    while sim.time < t_end - 1e-9:
+        sim.advance(0.01)
+        x = sim.particles()["position"][:, 0]
+        ts.append(sim.time)
+        fs.append(surge_front(x, scene.fluid.spacing))
+    return front_errors(ts, fs, a, g=g, shift=SHIFT), sim
+
+
+def test_dam_break_coarse_within_10_percent(root):
+    scene = load_scene(root / "examples" / "dam_break_2d.toml")
+    scene.fluid.spacing = 0.02  # a / 20: the test's coarse resolution
+    (T, Zr, Zs, err), sim = run_front(scene)
+    sel = T <= 2.5
+    assert sel.sum() >= 9
+    worst = np.abs(err[sel]).max()
+    assert worst < 0.10, "front errors: " + ", ".join(f"T={t:.2f}: {100 * e:+.1f}%" for t, e in zip(T[sel], err[sel]))
+    # total mass is exactly conserved without adaptivity
+    assert sim.total_mass() == pytest.approx(float(np.sum(sim.particles()["mass"].astype(np.float64))))
+
+
+@pytest.mark.skipif(os.environ.get("WARP_ASPH_SKIP_SLOW") == "1", reason="slow")
+def test_shipped_example_within_5_percent(root):
+    scene = load_scene(root / "examples" / "dam_break_2d.toml")  # default resolution a / 40
+    (T, Zr, Zs, err), _ = run_front(scene)
+    sel = T <= 2.5
+    worst = np.abs(err[sel]).max()
+    assert worst < 0.05, "front errors: " + ", ".join(f"T={t:.2f}: {100 * e:+.1f}%" for t, e in zip(T[sel], err[sel]))

@@ -1,0 +1,80 @@
+"""SPEC (8): pair pressure forces are antisymmetric with h_ij = (h_i + h_j)/2, so they sum to zero
+for any configuration of mixed sizes; XSPH viscosity conserves momentum the same way."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from warp_asph import iisph
+from warp_asph.scene import parse_scene
+from warp_asph.solver import Model, Solver
+from warp_asph.particles import ParticleArrays
+
+
+def _random_state(dim, n, seed):
+    rng = np.random.default_rng(seed)
+    L = 1.0
+    doc = {
+        "simulation": {"dimension": dim, "domain_min": [-10.0] * dim, "domain_max": [10.0] * dim, "gravity": [0.0] * dim},
+        "fluid": {"spacing": 0.05, "block": [{"min": [0.0] * dim, "max": [L] * dim}]},
+    }
+    scene = parse_scene(doc)
+    model = Model(scene, "cpu")
+    x = np.zeros((n, 3))
+    x[:, :dim] = rng.uniform(0, L, size=(n, dim))
+    # masses over two orders of magnitude (sizes over 1:100^(1/d)), SPEC (1) for h
+    m = 1000.0 * 0.05**dim * 10.0 ** rng.uniform(-2, 0, size=n)
+    h = 2.5 * (m / 1000.0) ** (1.0 / dim) * (1.0 if dim == 2 else 0.9)
+    st = ParticleArrays(n, "cpu")
+    st.set_from_numpy({"x": x, "v": np.zeros((n, 3)), "m": m, "h": h, "id": np.arange(n), "cls": np.full(n, 2), "p": rng.uniform(0, 1e4, n)})
+    model.set_h_max(h.max())
+    solver = Solver(model)
+    solver.neighbours(st)
+    solver.density(st)
+    return model, solver, st, rng
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_pressure_forces_sum_to_zero(dim):
+    model, solver, st, rng = _random_state(dim, 1500 if dim == 2 else 2000, seed=dim)
+    wp.launch(
+        iisph.pressure_accel,
+        dim=st.n,
+        inputs=[solver.grid.id, st.x, st.m, st.h, st.rho, st.omega, st.p, st.gw, model.params],
+        outputs=[st.a_p],
+        device="cpu",
+    )
+    m = st.numpy("m").astype(np.float64)
+    a = st.numpy("a_p").astype(np.float64)
+    # the walls are 10 m away: no wall force
+    assert np.abs(st.numpy("gw")).max() == 0.0
+    f = m[:, None] * a
+    total = np.abs(f.sum(0)).max()
+    scale = np.abs(f).sum(0).max()
+    assert scale > 0
+    assert total / scale < 1e-5, f"net pressure force {total:.3e} vs sum of |forces| {scale:.3e}"
+    # and the forces are not trivially zero: mixed sizes do interact
+    assert np.count_nonzero(np.linalg.norm(a, axis=1)) > 0.7 * st.n
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_xsph_viscosity_conserves_momentum(dim):
+    model, solver, st, rng = _random_state(dim, 800, seed=10 + dim)
+    v = np.zeros((st.n, 3))
+    v[:, :dim] = rng.normal(size=(st.n, dim))
+    st.v.assign(v.astype(np.float32))
+    model.params.xsph = 0.5
+    dt = wp.array([0.0], dtype=float, device="cpu")  # no gravity step: only the viscous exchange
+    wp.launch(
+        iisph.advect_kernel,
+        dim=st.n,
+        inputs=[solver.grid.id, st.x, st.v, st.m, st.h, st.rho, st.lam, model.params, dt],
+        outputs=[st.v_adv],
+        device="cpu",
+    )
+    m = st.numpy("m").astype(np.float64)
+    p0 = (m[:, None] * v).sum(0)
+    p1 = (m[:, None] * st.numpy("v_adv").astype(np.float64)).sum(0)
+    change = np.abs(st.numpy("v_adv") - v).max()
+    assert change > 1e-3  # it did something
+    assert np.abs(p1 - p0).max() / np.abs(m[:, None] * v).sum(0).max() < 1e-5
