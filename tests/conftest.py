@@ -21,3 +21,6 @@ def _warp():
 @pytest.fixture
 def root():
     return ROOT
+
+#: device the physics tests run on: "cpu" in CI; WARP_ASPH_TEST_DEVICE=cuda:0 on a GPU machine
+DEVICE = os.environ.get("WARP_ASPH_TEST_DEVICE", "cpu")

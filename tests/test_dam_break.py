@@ -3,6 +3,7 @@
 Time shift: the experiment's release was not instantaneous; the simulated T is
 shifted by +0.1 (the lower end of the 0.1..0.2 VALIDATION.md allows)."""
 
+from conftest import DEVICE
 import os
 
 import numpy as np
@@ -17,7 +18,7 @@ SHIFT = 0.1
 def run_front(scene, t_end_T=2.6):
     a = scene.fluid.blocks[0].max[0] - scene.fluid.blocks[0].min[0]
     g = -scene.simulation.gravity[1]
-    sim = Simulation(scene, device="cpu")
+    sim = Simulation(scene, device=DEVICE)
     ts, fs = [0.0], [surge_front(sim.particles()["position"][:, 0], scene.fluid.spacing)]
     t_end = t_end_T / np.sqrt(2 * g / a)
     while sim.time < t_end - 1e-9:

@@ -1,6 +1,7 @@
 """Hydrostatic tank (VALIDATION.md): at rest p = rho_0 g depth, density error within the
 solver tolerance, speeds decaying to about zero."""
 
+from conftest import DEVICE
 import numpy as np
 import pytest
 
@@ -19,8 +20,9 @@ def _tank(dim):
             "fluid": {"spacing": 0.02, "viscosity": 0.3, "block": [{"min": [0, 0], "max": [0.4, 0.3]}]},
         }, 0.3, 3.0
     return {
-        "simulation": {"dimension": 3, "domain_min": [0, 0, 0], "domain_max": [0.16, 0.24, 0.16], "gravity": [0, -G, 0]},
-        "fluid": {"spacing": 0.02, "viscosity": 0.25, "block": [{"min": [0, 0, 0], "max": [0.16, 0.16, 0.16]}]},
+        # 12 x 8 x 12 particles: narrower tanks put most particles beside a wall
+        "simulation": {"dimension": 3, "domain_min": [0, 0, 0], "domain_max": [0.24, 0.24, 0.24], "gravity": [0, -G, 0]},
+        "fluid": {"spacing": 0.02, "viscosity": 0.25, "block": [{"min": [0, 0, 0], "max": [0.24, 0.16, 0.24]}]},
     }, 0.16, 2.0
 
 
@@ -28,7 +30,7 @@ def _tank(dim):
 def test_hydrostatic_tank(dim):
     doc, H, t_settle = _tank(dim)
     scene = parse_scene(doc)
-    sim = Simulation(scene, device="cpu")
+    sim = Simulation(scene, device=DEVICE)
     sim.advance(t_settle)
     steps = sim.advance(0.1)
     p = sim.particles()

@@ -1,5 +1,6 @@
 """Kernel W, grad W, dW/dh (SPEC 5, "Kernel") and the wall integrals (SPEC 6), evaluated by the Warp functions."""
 
+from conftest import DEVICE
 import numpy as np
 import pytest
 import warp as wp
@@ -22,11 +23,11 @@ def _eval_kernel(
 
 def _eval(pts, h, dim):
     n = len(pts)
-    p = wp.array(np.asarray(pts, np.float32), dtype=wp.vec3, device="cpu")
-    w = wp.zeros(n, dtype=float, device="cpu")
-    g = wp.zeros(n, dtype=wp.vec3, device="cpu")
-    dh = wp.zeros(n, dtype=float, device="cpu")
-    wp.launch(_eval_kernel, dim=n, inputs=[p, float(h), dim], outputs=[w, g, dh], device="cpu")
+    p = wp.array(np.asarray(pts, np.float32), dtype=wp.vec3, device=DEVICE)
+    w = wp.zeros(n, dtype=float, device=DEVICE)
+    g = wp.zeros(n, dtype=wp.vec3, device=DEVICE)
+    dh = wp.zeros(n, dtype=float, device=DEVICE)
+    wp.launch(_eval_kernel, dim=n, inputs=[p, float(h), dim], outputs=[w, g, dh], device=DEVICE)
     return w.numpy().astype(np.float64), g.numpy().astype(np.float64), dh.numpy().astype(np.float64)
 
 
@@ -105,15 +106,15 @@ def _eval_box(pts: wp.array(dtype=wp.vec3), h: float, lo: wp.vec3, hi: wp.vec3, 
 def test_box_integral_against_quadrature(dim):
     """The tabulated box integral (with its lattice term removed) matches brute-force quadrature of W over a box."""
     h = 0.1
-    tab = make_tables(dim, "cpu", spacing_over_h=0.0)  # pure integral, no lattice correction
+    tab = make_tables(dim, DEVICE, spacing_over_h=0.0)  # pure integral, no lattice correction
     lo = np.array([0.0, 0.0, 0.0])
     hi = np.array([0.13, 0.2, 0.07]) if dim == 3 else np.array([0.13, 0.2, 0.0])
     rng = np.random.default_rng(3)
     pts = rng.uniform(-0.1, 0.25, size=(12, 3))
     if dim == 2:
         pts[:, 2] = 0
-    out = wp.zeros(len(pts), dtype=wp.vec4, device="cpu")
-    wp.launch(_eval_box, dim=len(pts), inputs=[wp.array(pts.astype(np.float32), dtype=wp.vec3, device="cpu"), h, wp.vec3(*lo), wp.vec3(*hi), dim, tab], outputs=[out], device="cpu")
+    out = wp.zeros(len(pts), dtype=wp.vec4, device=DEVICE)
+    wp.launch(_eval_box, dim=len(pts), inputs=[wp.array(pts.astype(np.float32), dtype=wp.vec3, device=DEVICE), h, wp.vec3(*lo), wp.vec3(*hi), dim, tab], outputs=[out], device=DEVICE)
     got = out.numpy()
     from warp_asph.kernels import w_np
 
@@ -138,7 +139,7 @@ def test_initial_density_at_walls_is_rest_density(dim):
         doc = {"simulation": {"dimension": 2, "domain_min": [0, 0], "domain_max": [0.4, 0.5]}, "fluid": {"spacing": 0.02, "block": [{"min": [0, 0], "max": [0.4, 0.3]}]}}
     else:
         doc = {"simulation": {"dimension": 3, "domain_min": [0, 0, 0], "domain_max": [0.2, 0.3, 0.2]}, "fluid": {"spacing": 0.02, "block": [{"min": [0, 0, 0], "max": [0.2, 0.2, 0.2]}]}}
-    sim = Simulation(parse_scene(doc), device="cpu")
+    sim = Simulation(parse_scene(doc), device=DEVICE)
     p = sim.particles()
     x, rho = p["position"], p["density"]
     dx = 0.02

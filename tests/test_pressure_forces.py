@@ -1,6 +1,7 @@
 """SPEC (8): pair pressure forces are antisymmetric with h_ij = (h_i + h_j)/2, so they sum to zero
 for any configuration of mixed sizes; XSPH viscosity conserves momentum the same way."""
 
+from conftest import DEVICE
 import numpy as np
 import pytest
 import warp as wp
@@ -19,13 +20,13 @@ def _random_state(dim, n, seed):
         "fluid": {"spacing": 0.05, "block": [{"min": [0.0] * dim, "max": [L] * dim}]},
     }
     scene = parse_scene(doc)
-    model = Model(scene, "cpu")
+    model = Model(scene, DEVICE)
     x = np.zeros((n, 3))
     x[:, :dim] = rng.uniform(0, L, size=(n, dim))
     # masses over two orders of magnitude (sizes over 1:100^(1/d)), SPEC (1) for h
     m = 1000.0 * 0.05**dim * 10.0 ** rng.uniform(-2, 0, size=n)
     h = 2.5 * (m / 1000.0) ** (1.0 / dim) * (1.0 if dim == 2 else 0.9)
-    st = ParticleArrays(n, "cpu")
+    st = ParticleArrays(n, DEVICE)
     st.set_from_numpy({"x": x, "v": np.zeros((n, 3)), "m": m, "h": h, "id": np.arange(n), "cls": np.full(n, 2), "p": rng.uniform(0, 1e4, n)})
     model.set_h_max(h.max())
     solver = Solver(model)
@@ -42,7 +43,7 @@ def test_pressure_forces_sum_to_zero(dim):
         dim=st.n,
         inputs=[solver.grid.id, st.x, st.m, st.h, st.rho, st.omega, st.p, st.gw, model.params],
         outputs=[st.a_p],
-        device="cpu",
+        device=DEVICE,
     )
     m = st.numpy("m").astype(np.float64)
     a = st.numpy("a_p").astype(np.float64)
@@ -64,13 +65,13 @@ def test_xsph_viscosity_conserves_momentum(dim):
     v[:, :dim] = rng.normal(size=(st.n, dim))
     st.v.assign(v.astype(np.float32))
     model.params.xsph = 0.5
-    dt = wp.array([0.0], dtype=float, device="cpu")  # no gravity step: only the viscous exchange
+    dt = wp.array([0.0], dtype=float, device=DEVICE)  # no gravity step: only the viscous exchange
     wp.launch(
         iisph.advect_kernel,
         dim=st.n,
         inputs=[solver.grid.id, st.x, st.v, st.m, st.h, st.rho, st.lam, model.params, dt],
         outputs=[st.v_adv],
-        device="cpu",
+        device=DEVICE,
     )
     m = st.numpy("m").astype(np.float64)
     p0 = (m[:, None] * v).sum(0)
