@@ -18,7 +18,7 @@ def _warp():
     yield
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def root():
     return ROOT
 

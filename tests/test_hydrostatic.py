@@ -23,7 +23,7 @@ def _tank(dim):
         # 12 x 8 x 12 particles: narrower tanks put most particles beside a wall
         "simulation": {"dimension": 3, "domain_min": [0, 0, 0], "domain_max": [0.24, 0.24, 0.24], "gravity": [0, -G, 0]},
         "fluid": {"spacing": 0.02, "viscosity": 0.25, "block": [{"min": [0, 0, 0], "max": [0.24, 0.16, 0.24]}]},
-    }, 0.16, 2.0
+    }, 0.16, 3.0
 
 
 @pytest.mark.parametrize("dim", [2, 3])

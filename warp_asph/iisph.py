@@ -53,6 +53,8 @@ def density_kernel(
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
     cls: wp.array(dtype=wp.int32),
+    beta: wp.array(dtype=float),
+    rho_o: wp.array(dtype=float),
     fp: FluidParams,
     obstacles_lo: wp.array(dtype=wp.vec3),
     obstacles_hi: wp.array(dtype=wp.vec3),
@@ -96,6 +98,10 @@ def density_kernel(
             drho_dh += rho0 * wall_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
         om = 1.0 + hi / (float(dim) * rho_i) * drho_dh
         om = wp.clamp(om, fp.omega_min, fp.omega_max)
+    # SPEC (4): particles made by a split or merge blend towards the pre-operation density
+    b = beta[i]
+    if b > 0.0:
+        rho_i = (1.0 - b) * rho_i + b * rho_o[i]
     rho[i] = rho_i
     omega[i] = om
 
@@ -292,13 +298,22 @@ def integrate_kernel(
     v_adv: wp.array(dtype=wp.vec3),
     a_p: wp.array(dtype=wp.vec3),
     dt: wp.array(dtype=float),
+    v_o: wp.array(dtype=wp.vec3),
+    beta: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     x_old: wp.array(dtype=wp.vec3),
 ):
-    """Symplectic Euler: v = v_adv + dt a^p, x += dt v."""
+    """Symplectic Euler: v = v_adv + dt a^p (blended by SPEC (5) while beta > 0), x += dt v.
+
+    beta then drops by 0.1 (SPEC 4).
+    """
     i = wp.tid()
     vi = v_adv[i] + dt[0] * a_p[i]
+    b = beta[i]
+    if b > 0.0:
+        vi = (1.0 - b) * vi + b * v_o[i]
+        beta[i] = wp.max(b - 0.1, 0.0)
     x_old[i] = x[i]
     x[i] = x[i] + dt[0] * vi
     v[i] = vi

@@ -35,6 +35,9 @@ FIELDS: tuple[Field, ...] = (
     Field("beta", float, "blending weight of SPEC (4, 5); 0 = not blending"),
     Field("cls", wp.int32, "mass class of the previous step (SPEC 3): 0 S, 1 s, 2 o, 3 l, 4 L"),
     Field("phi", float, "distance to the free surface [m] (SPEC 2)"),
+    Field("rho_o", float, "blending target density rho_o of SPEC (4)"),
+    Field("v_o", wp.vec3, "blending target velocity v_o of SPEC (5)"),
+    Field("split_wait", wp.int32, "consecutive steps in class L (SPEC 8: split only when persistent)"),
     # scratch
     Field("x_old", wp.vec3, "position at the start of the step", persistent=False),
     Field("v_adv", wp.vec3, "advected velocity v + dt a_nonpressure", persistent=False),
@@ -44,6 +47,13 @@ FIELDS: tuple[Field, ...] = (
     Field("rho_adv", float, "density predicted from v_adv (IISPH source term)", persistent=False),
     Field("a_ii", float, "IISPH diagonal", persistent=False),
     Field("margin", float, "wall clearance [m]", persistent=False),
+    Field("m_opt", float, "optimal mass of SPEC (2)", persistent=False),
+    Field("n_split", wp.int32, "children requested by a split", persistent=False),
+    Field("claim", wp.int32, "one-operation-per-step claim word (0 = free)", persistent=False),
+    Field("deleted", wp.int32, "1 = merged away, removed by compaction", persistent=False),
+    Field("keep", wp.int32, "compaction: 1 - deleted", persistent=False),
+    Field("scan", wp.int32, "compaction: exclusive scan of keep", persistent=False),
+    Field("perm", wp.int32, "compaction / reordering: new index -> old index", persistent=False),
 )
 
 
@@ -108,18 +118,22 @@ class ParticleArrays:
             setattr(self, f.name, new)
         self.capacity = new_capacity
 
-    def permute(self, perm: wp.array) -> None:
-        """x_new[k] = x_old[perm[k]] for every persistent field (k < n)."""
-        n = self.n
+    def permute(self, perm: wp.array, n_new: int | None = None) -> None:
+        """x_new[k] = x_old[perm[k]] for every persistent field, k < n_new (default n).
+
+        Reordering (n_new = n) and compaction (n_new < n, perm listing the survivors)
+        are the same gather over the one registry of fields.
+        """
+        n = self.n if n_new is None else int(n_new)
         for f in FIELDS:
             if not f.persistent:
                 continue
             src = getattr(self, f.name)
             dst = wp.empty_like(src)
             wp.launch(_gather_kernel(f.dtype), dim=n, inputs=[src, perm], outputs=[dst], device=self.device)
-            if n < self.capacity:
-                wp.copy(dst, src, dest_offset=n, src_offset=n, count=self.capacity - n)
             setattr(self, f.name, dst)
+        self.n = n
+        self.count.fill_(n)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         return {f.name: self.numpy(f.name) for f in FIELDS if f.persistent}

@@ -34,6 +34,11 @@ def frame_metrics(sim: Simulation, frame: int, steps, wall: float) -> dict:
         "steps": len(steps),
         "dt_min": float(np.min([s.dt for s in steps])) if steps else 0.0,
         "wall_seconds": wall,
+        "splits": int(sum(s.splits for s in steps)),
+        "merges": int(sum(s.merges for s in steps)),
+        "redistributions": int(sum(s.redistributions for s in steps)),
+        "mass_min": float(np.min(sim.state.numpy("m"))) if n else 0.0,
+        "mass_max": float(np.max(sim.state.numpy("m"))) if n else 0.0,
     }
 
 

@@ -113,17 +113,32 @@ class Simulation:
         self.device = wp.get_device(device)
         self.dim = scene.simulation.dimension
         self.model = Model(scene, self.device)
-        data = seed_fluid(scene)
+        self.adaptive = bool(scene.adaptivity.enabled)
+        if self.adaptive:
+            from .adaptivity.controller import base_masses
+            from .adaptivity.sampling import seed_adaptive
+
+            _, _, phi_max = base_masses(scene, lattice_density_factor(self.dim, ETA[self.dim]))
+            data = seed_adaptive(scene, phi_max)
+        else:
+            data = seed_fluid(scene)
         self.state = ParticleArrays(max(len(data["x"]), 1), self.device)
         self.state.set_from_numpy(data)
         self.model.set_h_max(float(np.max(data["h"])) if len(data["h"]) else 0.0)
         self.solver = Solver(self.model)
+        if self.adaptive:
+            from .adaptivity.controller import Adaptivity
+
+            self.solver.adaptivity = Adaptivity(self.model, lattice_density_factor(self.dim, ETA[self.dim]))
+            self.solver.adaptivity.update_h_max(self.state)
         self.time = 0.0
         self.step_count = 0
         self.history: list[StepStats] = []
         # density and Omega of the initial state, so that particles() is meaningful before the first step
         self.solver.neighbours(self.state)
         self.solver.density(self.state)
+        if self.adaptive:
+            self.solver.adaptivity.surface_distance(self.solver, self.state, initial=True)
 
     # ------------------------------------------------------------------
     @property

@@ -72,6 +72,9 @@ class StepStats:
     iterations: int
     avg_density_error: float
     max_density_error: float
+    splits: int = 0
+    merges: int = 0
+    redistributions: int = 0
 
 
 class Solver:
@@ -85,6 +88,10 @@ class Solver:
         self.err_max = wp.zeros(1, dtype=float, device=dev)
         dims = (256, 256, 1) if model.dim == 2 else (128, 128, 128)
         self.grid = wp.HashGrid(*dims, device=dev)
+        #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
+        self.adaptivity = None
+        #: the hash grid matches the current positions (the adaptivity stage leaves it so)
+        self.grid_valid = False
 
     # ------------------------------------------------------------------
     def compute_dt(self, state: ParticleArrays, dt_limit: float = float("inf")) -> float:
@@ -117,7 +124,7 @@ class Solver:
         wp.launch(
             iisph.density_kernel,
             dim=state.n,
-            inputs=[self.grid.id, state.x, state.m, state.h, state.cls, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
+            inputs=[self.grid.id, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
             outputs=[state.rho, state.omega, state.gw, state.lam],
             device=m.device,
         )
@@ -130,7 +137,9 @@ class Solver:
         n = state.n
         fp = m.params
         dt_host = self.compute_dt(state, dt_limit)
-        self.neighbours(state)
+        if not self.grid_valid:
+            self.neighbours(state)
+        self.grid_valid = False
         gid = self.grid.id
         self.density(state)
         wp.launch(iisph.advect_kernel, dim=n, inputs=[gid, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
@@ -173,7 +182,7 @@ class Solver:
             outputs=[state.a_p],
             device=dev,
         )
-        wp.launch(iisph.integrate_kernel, dim=n, inputs=[state.v_adv, state.a_p, self.dt], outputs=[state.x, state.v, state.x_old], device=dev)
+        wp.launch(iisph.integrate_kernel, dim=n, inputs=[state.v_adv, state.a_p, self.dt, state.v_o], outputs=[state.beta, state.x, state.v, state.x_old], device=dev)
         wp.launch(iisph.wall_margin_kernel, dim=n, inputs=[state.m, fp.rest_density, m.dim, WALL_MARGIN], outputs=[state.margin], device=dev)
         wp.launch(
             enforce_walls,
@@ -182,4 +191,9 @@ class Solver:
             outputs=[state.x, state.v],
             device=dev,
         )
-        return StepStats(dt_host, it, avg, mx)
+        stats = StepStats(dt_host, it, avg, mx)
+        if self.adaptivity is not None:
+            c = self.adaptivity.apply(self, state)
+            self.grid_valid = True
+            stats.splits, stats.merges, stats.redistributions = c.splits, c.merges, c.redistributions
+        return stats

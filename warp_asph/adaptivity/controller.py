@@ -1,0 +1,163 @@
+"""The adaptivity stage of a step (SPEC 7): surface distance -> classification ->
+split / merge / redistribute -> compaction.
+
+Host reads per step: the number of children asked for (to grow the capacity
+before any split: a split is never dropped) and the particle count after the
+topology change (kernel launch sizes).  Both are single integers.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from ..kernels import ETA
+from ..particles import ParticleArrays
+from . import operations as ops
+
+#: default phi_max as a multiple of the base (coarsest) spacing
+PHI_MAX_BASE_SPACINGS = 3.0
+
+
+@dataclass
+class AdaptivityCounters:
+    splits: int = 0
+    merges: int = 0
+    redistributions: int = 0
+
+    def add(self, other: "AdaptivityCounters") -> None:
+        self.splits += other.splits
+        self.merges += other.merges
+        self.redistributions += other.redistributions
+
+
+def base_masses(scene, lattice_factor: float) -> tuple[float, float, float]:
+    """(m_fine, m_base, phi_max) of a scene: spacing is the finest spacing, ratio = m_base / m_fine."""
+    dim = scene.dimension
+    dx = scene.fluid.spacing
+    m_fine = scene.fluid.rest_density * dx**dim / lattice_factor
+    ratio = scene.adaptivity.ratio
+    m_base = m_fine * ratio
+    dx_base = dx * ratio ** (1.0 / dim)
+    phi_max = scene.adaptivity.phi_max if scene.adaptivity.phi_max is not None else PHI_MAX_BASE_SPACINGS * dx_base
+    return m_fine, m_base, phi_max
+
+
+class Adaptivity:
+    """Holds the adaptivity parameters and runs the adaptivity stage on a state."""
+
+    def __init__(self, model, lattice_factor: float, seed: int = 1):
+        from .surface import SurfaceDistance
+
+        scene = model.scene
+        self.model = model
+        self.device = model.device
+        dim = scene.dimension
+        m_fine, m_base, phi_max = base_masses(scene, lattice_factor)
+        self.m_fine, self.m_base, self.phi_max = m_fine, m_base, phi_max
+        ap = ops.AdaptParams()
+        ap.dim = dim
+        ap.rest_density = scene.fluid.rest_density
+        ap.m_base = m_base
+        ap.alpha = 1.0 / scene.adaptivity.ratio
+        ap.phi_max = phi_max
+        ap.eta = ETA[dim]
+        ap.max_children = 16
+        ap.split_delay = 3
+        ap.partner_radius = 0.5
+        ap.max_partners = 8
+        ap.h_max = 0.0
+        ap.domain_lo = model.params.domain_lo
+        ap.domain_hi = model.params.domain_hi
+        ap.wall_margin = 0.5
+        self.params = ap
+        self.pat_offsets, self.pat_start, nmax = ops.pattern_arrays(dim, self.device)
+        self.children_total = wp.zeros(1, dtype=wp.int32, device=self.device)
+        #: splits, merges, redistributions, refused (must stay 0)
+        self.counters = wp.zeros(4, dtype=wp.int32, device=self.device)
+        self.extrema = wp.zeros(3, dtype=float, device=self.device)
+        self.surface = SurfaceDistance(self.device, 1)
+        self.seed = seed
+        self.step_index = 0
+
+    # ------------------------------------------------------------------
+    def update_h_max(self, state: ParticleArrays) -> tuple[float, float, float]:
+        """Largest support radius (hash grid cell) and the mass range, from the device."""
+        self.extrema.assign(np.array([1e30, 0.0, 0.0], dtype=np.float32))
+        wp.launch(ops.mass_extrema_kernel, dim=state.n, inputs=[state.m, state.h], outputs=[self.extrema], device=self.device)
+        mn, mx, hmax = (float(v) for v in self.extrema.numpy())
+        self.model.set_h_max(hmax)
+        self.params.h_max = hmax
+        return mn, mx, hmax
+
+    def surface_distance(self, solver, state: ParticleArrays, initial: bool = False) -> None:
+        m = self.model
+        self.surface.update(
+            solver.grid.id, state.n, state.x, state.m, state.h, m.rest_density, m.dim, m.params.h_max,
+            m.params.domain_lo, m.params.domain_hi, m.obstacles_lo, m.obstacles_hi, m.tables,
+            self.phi_max, state.phi, sweeps=4, initial=initial,
+        )  # fmt: skip
+
+    def apply(self, solver, state: ParticleArrays) -> AdaptivityCounters:
+        """One adaptivity stage on the state after integration; leaves a valid hash grid."""
+        dev = self.device
+        ap = self.params
+        solver.neighbours(state)
+        self.surface_distance(solver, state)
+        self.counters.zero_()
+        self.children_total.zero_()
+        n = state.n
+        wp.launch(
+            ops.classify_kernel,
+            dim=n,
+            inputs=[state.m, state.phi, state.beta, ap],
+            outputs=[state.m_opt, state.cls, state.split_wait, state.n_split, state.claim, self.children_total],
+            device=dev,
+        )
+        need = int(self.children_total.numpy()[0])
+        if n + need > state.capacity:
+            state.grow(max(int(1.5 * (n + need)), state.capacity * 2))
+        if need > 0:
+            self.step_index += 1
+            wp.launch(
+                ops.split_kernel,
+                dim=n,
+                inputs=[state.n_split, self.pat_offsets, self.pat_start, ap, self.model.obstacles_lo, self.model.obstacles_hi, self.seed * 7919 + self.step_index, state.capacity],
+                outputs=[
+                    state.x, state.v, state.m, state.h, state.rho, state.p, state.omega, state.id, state.beta, state.cls,
+                    state.phi, state.rho_o, state.v_o, state.split_wait, state.claim, state.count, state.next_id, self.counters,
+                ],
+                device=dev,
+            )  # fmt: skip
+            state.sync_count()
+        n = state.n
+        state.deleted.zero_()
+        for mode in (0, 1):
+            wp.launch(
+                ops.merge_redistribute_kernel,
+                dim=n,
+                inputs=[solver.grid.id, ap, mode, state.m_opt, state.cls, state.beta, state.rho],
+                outputs=[state.x, state.v, state.m, state.h, state.rho_o, state.v_o, state.claim, state.deleted, self.counters],
+                device=dev,
+            )
+        c = self.counters.numpy()
+        if c[3] != 0:
+            raise RuntimeError(f"{c[3]} splits found no capacity (capacity {state.capacity}, n {n})")
+        if c[1] > 0:
+            self.compact(state)
+        self.update_h_max(state)
+        solver.neighbours(state)
+        return AdaptivityCounters(int(c[0]), int(c[1]), int(c[2]))
+
+    def compact(self, state: ParticleArrays) -> None:
+        """Remove merged particles: exclusive scan of keep flags, scatter of every persistent field."""
+        n = state.n
+        dev = self.device
+        wp.launch(ops.keep_flags_kernel, dim=n, inputs=[state.deleted], outputs=[state.keep], device=dev)
+        wp.utils.array_scan(state.keep[:n], state.scan[:n], inclusive=False)
+        wp.launch(ops.scatter_index_kernel, dim=n, inputs=[state.keep[:n], state.scan[:n]], outputs=[state.perm, state.count], device=dev)
+        new_n = int(state.count.numpy()[0])
+        state.permute(state.perm, new_n)

@@ -1,0 +1,343 @@
+"""Mass distribution on the device (SPEC 2-4): optimal mass, classification, split,
+merge, redistribute, blending, compaction.
+
+Every operation is a Warp kernel.  Topology changes follow mark -> claim -> scatter:
+
+- ``classify``: m_opt of SPEC (2) from phi, class S s o l L of SPEC (3), and for L
+  the number of children n = round(m / m_opt) (capped, SPEC 3), summed on the device;
+- ``split``: slots for the children come from an atomic counter on the device
+  (the host only checks that the capacity suffices, growing it first: a split is
+  never dropped); children are placed at the optimised pattern (SPEC 3.1) of the
+  parent's support radius, randomly rotated;
+- ``merge`` / ``redistribute``: a donor claims itself and then its partners with
+  compare-and-swap on a per-particle claim word, so a particle takes part in at
+  most one operation per step (SPEC 3), partners within half the pair support;
+  receivers keep mass, momentum and centre of mass exactly;
+- ``compact``: deleted particles leave by an exclusive scan and a scatter of every
+  persistent field (particles.FIELDS): nothing can be forgotten.
+
+Mass is moved, never created: each kernel conserves the total exactly up to
+float32 rounding of the sums, which the tests check in float64.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from ..boundary import inside_box
+
+CLASS_S = 0  # m_rel < 0.5: merge
+CLASS_s = 1  # 0.5 <= m_rel <= 0.9: may receive
+CLASS_o = 2  # fine
+CLASS_l = 3  # 1.1 <= m_rel <= 2: redistribute
+CLASS_L = 4  # m_rel > 2: split
+
+#: SPEC 4: blending weights right after an operation, and their decay per step
+BETA_SPLIT = 0.5
+BETA_MERGE = 0.2
+BETA_DECAY = 0.1
+
+
+@wp.struct
+class AdaptParams:
+    dim: int
+    rest_density: float
+    #: m_base of SPEC (2) [kg]
+    m_base: float
+    #: alpha = m_fine / m_base
+    alpha: float
+    #: phi_max [m]
+    phi_max: float
+    eta: float
+    #: largest number of children of one split (SPEC 3: 16)
+    max_children: int
+    #: steps a particle must stay in class L before it splits (SPEC 8)
+    split_delay: int
+    #: merge / redistribution partners within this fraction of the pair support (SPEC 3)
+    partner_radius: float
+    #: largest number of partners of one merge or redistribution
+    max_partners: int
+    h_max: float
+    domain_lo: wp.vec3
+    domain_hi: wp.vec3
+    #: keep children this fraction of their spacing off the walls
+    wall_margin: float
+
+
+@wp.func
+def optimal_mass(phi: float, ap: AdaptParams) -> float:
+    """SPEC (2)."""
+    return ap.m_base * (wp.min(wp.abs(phi), ap.phi_max) / ap.phi_max * (1.0 - ap.alpha) + ap.alpha)
+
+
+@wp.func
+def support_from_mass(m: float, ap: AdaptParams) -> float:
+    """SPEC (1) with rho_0."""
+    return ap.eta * wp.pow(m / ap.rest_density, 1.0 / float(ap.dim))
+
+
+@wp.kernel
+def classify_kernel(
+    m: wp.array(dtype=float),
+    phi: wp.array(dtype=float),
+    beta: wp.array(dtype=float),
+    ap: AdaptParams,
+    m_opt: wp.array(dtype=float),
+    cls: wp.array(dtype=wp.int32),
+    split_wait: wp.array(dtype=wp.int32),
+    n_split: wp.array(dtype=wp.int32),
+    claim: wp.array(dtype=wp.int32),
+    children_total: wp.array(dtype=wp.int32),
+):
+    """m_opt (SPEC 2), class (SPEC 3); L particles that have waited long enough ask for children."""
+    i = wp.tid()
+    mo = optimal_mass(phi[i], ap)
+    m_opt[i] = mo
+    r = m[i] / mo
+    c = CLASS_o
+    if r < 0.5:
+        c = CLASS_S
+    elif r <= 0.9:
+        c = CLASS_s
+    elif r < 1.1:
+        c = CLASS_o
+    elif r <= 2.0:
+        c = CLASS_l
+    else:
+        c = CLASS_L
+    cls[i] = c
+    claim[i] = 0
+    ns = int(0)
+    if c == CLASS_L:
+        split_wait[i] = split_wait[i] + 1
+        if beta[i] <= 0.0 and split_wait[i] >= ap.split_delay:
+            ns = wp.min(int(r + 0.5), ap.max_children)
+            wp.atomic_add(children_total, 0, ns - 1)
+    else:
+        split_wait[i] = 0
+    n_split[i] = ns
+
+
+@wp.func
+def random_rotation(state: wp.uint32, dim: int) -> wp.mat33:
+    if dim == 2:
+        a = wp.randf(state) * 2.0 * wp.pi
+        c = wp.cos(a)
+        s = wp.sin(a)
+        return wp.mat33(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+    # uniform random unit quaternion (Shoemake)
+    u1 = wp.randf(state)
+    u2 = wp.randf(state) * 2.0 * wp.pi
+    u3 = wp.randf(state) * 2.0 * wp.pi
+    a = wp.sqrt(1.0 - u1)
+    b = wp.sqrt(u1)
+    q = wp.quat(a * wp.sin(u2), a * wp.cos(u2), b * wp.sin(u3), b * wp.cos(u3))
+    return wp.quat_to_matrix(q)
+
+
+@wp.kernel
+def split_kernel(
+    n_split: wp.array(dtype=wp.int32),
+    pat_offsets: wp.array(dtype=wp.vec3),
+    pat_start: wp.array(dtype=wp.int32),
+    ap: AdaptParams,
+    obstacles_lo: wp.array(dtype=wp.vec3),
+    obstacles_hi: wp.array(dtype=wp.vec3),
+    seed: int,
+    capacity: int,
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    m: wp.array(dtype=float),
+    h: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
+    p: wp.array(dtype=float),
+    omega: wp.array(dtype=float),
+    pid: wp.array(dtype=wp.int32),
+    beta: wp.array(dtype=float),
+    cls: wp.array(dtype=wp.int32),
+    phi: wp.array(dtype=float),
+    rho_o: wp.array(dtype=float),
+    v_o: wp.array(dtype=wp.vec3),
+    split_wait: wp.array(dtype=wp.int32),
+    claim: wp.array(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+    next_id: wp.array(dtype=wp.int32),
+    counters: wp.array(dtype=wp.int32),
+):
+    """Split particle i into n children of mass m_i / n at the rotated optimised pattern.
+
+    The parent becomes child 0 (keeps its id); children 1..n-1 take fresh slots and ids.
+    The pattern is scaled by the parent's support radius h_o; children are kept inside
+    the domain and out of obstacles (SPEC 8: children inside a wall).
+    """
+    i = wp.tid()
+    ns = n_split[i]
+    if ns < 2:
+        return
+    base = wp.atomic_add(count, 0, ns - 1)
+    if base + ns - 1 > capacity:
+        # the host grew the capacity for children_total before this launch: cannot happen
+        wp.atomic_add(counters, 3, 1)
+        return
+    first_id = wp.atomic_add(next_id, 0, ns - 1)
+    wp.atomic_add(counters, 0, 1)
+    state = wp.rand_init(seed, i)
+    R = random_rotation(state, ap.dim)
+    xo = x[i]
+    vo = v[i]
+    ho = h[i]
+    mc = m[i] / float(ns)
+    hc = support_from_mass(mc, ap)
+    margin = ap.wall_margin * wp.pow(mc / ap.rest_density, 1.0 / float(ap.dim))
+    s0 = pat_start[ns]
+    # the pattern's centre of mass is the origin, so the children's centre of mass is x_o
+    for k in range(ns):
+        xc = xo + ho * (R * pat_offsets[s0 + k])
+        for a in range(ap.dim):
+            xc[a] = wp.clamp(xc[a], ap.domain_lo[a] + margin, ap.domain_hi[a] - margin)
+        for b in range(obstacles_lo.shape[0]):
+            if inside_box(xc, obstacles_lo[b] - wp.vec3(margin), obstacles_hi[b] + wp.vec3(margin), ap.dim) == 1:
+                xc = xo  # rare: a child placed inside an obstacle stays at the parent's position
+        j = i
+        if k > 0:
+            j = base + k - 1
+            pid[j] = first_id + k - 1
+            p[j] = p[i]
+            omega[j] = omega[i]
+            phi[j] = phi[i]
+            cls[j] = CLASS_o
+        x[j] = xc
+        v[j] = vo
+        m[j] = mc
+        h[j] = hc
+        rho[j] = rho[i]
+        rho_o[j] = rho[i]
+        v_o[j] = vo
+        beta[j] = BETA_SPLIT
+        split_wait[j] = 0
+        claim[j] = 1
+
+
+@wp.kernel
+def merge_redistribute_kernel(
+    grid: wp.uint64,
+    ap: AdaptParams,
+    mode: int,
+    m_opt: wp.array(dtype=float),
+    cls: wp.array(dtype=wp.int32),
+    beta: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    m: wp.array(dtype=float),
+    h: wp.array(dtype=float),
+    rho_o: wp.array(dtype=float),
+    v_o: wp.array(dtype=wp.vec3),
+    claim: wp.array(dtype=wp.int32),
+    deleted: wp.array(dtype=wp.int32),
+    counters: wp.array(dtype=wp.int32),
+):
+    """mode 0: Merge (class S gives all its mass to partners of class s or S and is deleted);
+    mode 1: Redistribute (class l gives m - m_opt to partners of class s).
+
+    Receivers j keep mass, momentum and centre of mass:
+    x_j' = (m_j x_j + dm x_i) / (m_j + dm), v_j' likewise.
+    """
+    i = wp.tid()
+    c = cls[i]
+    if mode == 0 and c != CLASS_S:
+        return
+    if mode == 1 and c != CLASS_l:
+        return
+    if beta[i] > 0.0:
+        return
+    me = i + 1
+    # claim myself: fails if a split, or another donor already took me as a partner
+    if wp.atomic_cas(claim, i, 0, me) != 0:
+        return
+    xi = x[i]
+    hi = h[i]
+    partners = wp.vector(dtype=wp.int32, length=8)
+    n = int(0)
+    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + ap.h_max))
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j != i and n < ap.max_partners and n < 8:
+            cj = cls[j]
+            ok = int(0)
+            if mode == 0 and (cj == CLASS_S or cj == CLASS_s):
+                ok = 1
+            if mode == 1 and cj == CLASS_s:
+                ok = 1
+            if ok == 1 and beta[j] <= 0.0:
+                r = wp.length(xi - x[j])
+                if r < ap.partner_radius * 0.5 * (hi + h[j]):
+                    if wp.atomic_cas(claim, j, 0, me) == 0:
+                        partners[n] = j
+                        n += 1
+    if n == 0:
+        return  # keep the self-claim: it takes part in nothing else this step either
+    mi = m[i]
+    give = mi
+    if mode == 1:
+        give = mi - m_opt[i]
+    dm = give / float(n)
+    vi = v[i]
+    for k in range(n):
+        jj = partners[k]
+        mj = m[jj]
+        mn = mj + dm
+        x[jj] = (mj * x[jj] + dm * xi) / mn
+        vn = (mj * v[jj] + dm * vi) / mn
+        v[jj] = vn
+        m[jj] = mn
+        h[jj] = support_from_mass(mn, ap)
+        if mode == 0:
+            rho_o[jj] = rho[jj]
+            v_o[jj] = vn
+            beta[jj] = BETA_MERGE
+    if mode == 0:
+        m[i] = 0.0
+        deleted[i] = 1
+        wp.atomic_add(counters, 1, 1)
+    else:
+        m[i] = mi - give
+        h[i] = support_from_mass(mi - give, ap)
+        wp.atomic_add(counters, 2, 1)
+
+
+@wp.kernel
+def keep_flags_kernel(deleted: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    keep[i] = 1 - deleted[i]
+
+
+@wp.kernel
+def scatter_index_kernel(keep: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32), perm: wp.array(dtype=wp.int32), new_count: wp.array(dtype=wp.int32)):
+    """perm[new] = old for kept particles (exclusive scan offsets)."""
+    i = wp.tid()
+    if keep[i] == 1:
+        perm[offsets[i]] = i
+    if i == keep.shape[0] - 1:
+        new_count[0] = offsets[i] + keep[i]
+
+
+@wp.kernel
+def mass_extrema_kernel(m: wp.array(dtype=float), h: wp.array(dtype=float), out: wp.array(dtype=float)):
+    """out = (min m, max m, max h)."""
+    i = wp.tid()
+    wp.atomic_min(out, 0, m[i])
+    wp.atomic_max(out, 1, m[i])
+    wp.atomic_max(out, 2, h[i])
+
+
+def pattern_arrays(dim: int, device):
+    from .patterns import load_split_patterns
+
+    t = load_split_patterns()[dim]
+    return (
+        wp.array(t.offsets.astype(np.float32), dtype=wp.vec3, device=device),
+        wp.array(t.start.astype(np.int32), dtype=wp.int32, device=device),
+        t.nmax,
+    )
