@@ -1,0 +1,516 @@
+"""Adaptive initial sampling: seed the fluid close to the optimal mass m_opt(phi) of SPEC (2).
+
+A uniform seeding at the finest spacing would make an adaptive scene spend its
+first second merging; ``seed_adaptive`` samples every region at (about) the
+particle size that SPEC (2) asks for at its depth instead.  Numpy only
+(setup code, run once), vectorised over cells and particles; loops run over
+refinement levels, candidate sub-lattices and shapes only.  Deterministic.
+
+Free-surface distance ``phi`` (``FluidGeometry.phi``)
+    distance from x to the boundary of the union of fluid shapes, without the
+    parts of that boundary that lie on a domain wall or on an obstacle (walls
+    are not a free surface, SPEC 2).  Per shape:
+
+    * block: min over its faces of the distance to the face.  A face on a
+      domain wall (within 1e-9 of the domain extent) is dropped.  The part of a
+      face that an obstacle or another fluid block covers from outside
+      (coincident face, or a box reaching across the face) is no free surface
+      either: for a point whose projection lies in such a covered rectangle C
+      the distance to the face is sqrt(d_plane^2 + e^2), e = distance within
+      the face plane to the nearest side of C that is interior to the face
+      (infinite when C covers the face: the face is dropped).  Several
+      covering rectangles take the max of their e: exact when they do not
+      abut, a lower bound when they do.
+    * sphere: r - |x - c| (a sphere touches a wall at a point at most).
+    * union: max over shapes of the per-shape inside distance.  Exact for one
+      shape; for overlapping spheres or a sphere overlapping a block it is a
+      lower bound (the true distance to the union's boundary is larger where one
+      shape's surface lies inside another), i.e. such regions are seeded finer
+      than needed, never coarser.
+    A point farther than any free surface (a block filling the domain) gets
+    ``phi_far`` = the domain diagonal instead of infinity.
+
+Target size
+    m_opt(phi) = m_base (min(phi, phi_max) / phi_max (1 - alpha) + alpha),
+    m_fine = rho_0 dx^d / S (the mass of seed_fluid, S = lattice_density_factor),
+    m_base = ratio m_fine, alpha = 1 / ratio; a particle of mass m stands for
+    the volume m S / rho_0, so the target spacing is
+    s(phi) = dx (m_opt / m_fine)^(1/d) = dx (1 + (ratio - 1) min(phi, phi_max) / phi_max)^(1/d).
+
+Sampling (cell refinement with a one-level look-ahead)
+    1. Base cells of edge ~ dx_base = dx ratio^(1/d) over the fluid's bounding
+       box; every block, obstacle and domain face is a grid plane (each interval
+       between consecutive planes is cut into round(L / dx_base) equal cells),
+       so a cell is either inside or outside every box and only spheres cut
+       cells.  With box faces on dx_base multiples of domain_min (the usual
+       scene) this is the grid anchored at domain_min.
+    2. A cell can become a leaf holding a K_1 x ... x K_d sub-lattice (a
+       particle at every sub-cell centre, mass rho_0 * sub-cell volume / S; only
+       points inside the fluid and outside obstacles are kept, seed_fluid's
+       rules).  Candidates: K_i in {k_i, k_i + 1} per axis, k_i =
+       max(1, floor(edge_i / s(centre))), plus the isotropic k - 1.  Mixed
+       K (e.g. 1 x 2) give the mass steps 1, 1/2, 1/4, 1/6, 1/9, ... (2-D) and
+       1, 1/2, 1/4, 1/8, 1/12, ... (3-D) of the cell mass: no two steps more
+       than a factor 2 apart, so every m_opt has a candidate within a factor
+       sqrt(2) (a plain k^d sub-lattice jumps from 1 to 1/4 or 1/8 of the cell
+       mass).  Sub-cell anisotropy is at most 2:1.
+    3. Cost of a candidate = sum over its kept particles of
+       (ln(m / m_opt))^2 + [m / m_opt outside (0.7, 1.4)]
+       + |kept volume - fluid volume in the cell| / sub-cell volume
+       (the last term, non-zero only in cells a sphere cuts, stops the choice
+       from favouring sub-lattices that happen to put a point inside a sliver).
+       The cheapest candidate is the cell's leaf.  A cell whose leaf keeps every
+       m / m_opt in [0.8, 1.25] stays a leaf; otherwise its 2^d children get their
+       own best leaves and the cell splits if their summed cost is lower (< 0.95 x)
+       than its own.  Children never get smaller than dx.  A plain "split while
+       s varies by > 25 % across the cell" rule fails where the sizing field is
+       steeper than particles can follow (|ds/dphi| = dx (ratio - 1) / (d phi_max)
+       at the surface, ~5 for the 2-D dam break at ratio 100, phi_max = 0.1): it
+       refines down to dx although a particle of spacing dx at depth dx / 2
+       already wants m_opt ~ 6 m_fine.  The look-ahead stops where the children
+       would be too light.
+
+Consequence for steep sizing fields: m_opt is evaluated at the particle's
+centre, and the surface particles sit half their own spacing deep, so the
+surface layer gets the self-consistent size s_0 = s(s_0 / 2), not dx; for
+the dam break above s_0 ~ 5 dx (m ~ m_base / 4 .. m_base / 2).  A solver whose
+surface detection sets phi = 0 at surface particles would ask for m_fine there
+and split them at once: the two phi conventions must agree.
+
+ratio == 1 returns ``seed_fluid(scene)`` itself (same particles, same order)
+with the analytic phi filled in.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+
+from ..kernels import ETA
+
+__all__ = ["seed_adaptive", "FluidGeometry", "optimal_mass", "target_spacing", "adaptive_masses"]
+
+#: m / m_opt band counted as "bad" in the cost (the class boundaries 0.5 / 2 of SPEC 3 are far wider)
+BAD_LO, BAD_HI = 0.7, 1.4
+#: a leaf whose particles all lie in this band is accepted without look-ahead
+GOOD_LO, GOOD_HI = 0.8, 1.25
+#: split only if the children's summed cost is below this fraction of the leaf's cost
+SPLIT_GAIN = 0.95
+#: at most this many sub-lattice points are generated at once (memory bound)
+CHUNK_POINTS = 2_000_000
+
+
+def optimal_mass(phi, m_base: float, alpha: float, phi_max: float):
+    """SPEC (2): m_base (min(|phi|, phi_max) / phi_max (1 - alpha) + alpha)."""
+    q = np.minimum(np.abs(np.asarray(phi, dtype=np.float64)), phi_max) / phi_max
+    return m_base * (q * (1.0 - alpha) + alpha)
+
+
+def target_spacing(phi, dx_fine: float, ratio: float, phi_max: float, dim: int):
+    """Lattice spacing whose particle mass is m_opt(phi): dx (1 + (ratio - 1) min(|phi|, phi_max) / phi_max)^(1/d)."""
+    q = np.minimum(np.abs(np.asarray(phi, dtype=np.float64)), phi_max) / phi_max
+    return dx_fine * (1.0 + (ratio - 1.0) * q) ** (1.0 / dim)
+
+
+def adaptive_masses(scene, phi_max: float) -> tuple[float, float, float]:
+    """(m_fine, m_base, alpha) of a scene: m_fine = rho_0 dx^d / S (seed_fluid's mass), m_base = ratio m_fine."""
+    from ..simulation import lattice_density_factor
+
+    dim = scene.simulation.dimension
+    s = lattice_density_factor(dim, ETA[dim])
+    m_fine = scene.fluid.rest_density * scene.fluid.spacing**dim / s
+    ratio = float(scene.adaptivity.ratio)
+    return m_fine, m_fine * ratio, 1.0 / ratio
+
+
+# ---------------------------------------------------------------------------
+# geometry
+# ---------------------------------------------------------------------------
+
+
+class FluidGeometry:
+    """Inside tests (seed_fluid's rules), first-shape velocity and the analytic free-surface distance."""
+
+    def __init__(self, scene):
+        sim, fluid = scene.simulation, scene.fluid
+        self.dim = d = sim.dimension
+        self.dx = float(fluid.spacing)
+        self.dom_lo = np.array(sim.domain_min, dtype=np.float64)
+        self.dom_hi = np.array(sim.domain_max, dtype=np.float64)
+        self.tol = 1e-9 * float(np.max(self.dom_hi - self.dom_lo))
+        self.phi_far = float(np.linalg.norm(self.dom_hi - self.dom_lo))
+        self.blocks = [(np.array(b.min, float), np.array(b.max, float), np.array(b.velocity, float)) for b in fluid.blocks]
+        self.spheres = [(np.array(s.center, float), float(s.radius), np.array(s.velocity, float)) for s in fluid.spheres]
+        self.obstacles = [(np.array(o.min, float), np.array(o.max, float)) for o in scene.obstacles]
+        # per block: list of faces (axis, side, plane, covers); covers = list of (clo, chi, lo_interior, hi_interior)
+        # over the other axes; a face that is dropped entirely is left out
+        self.block_faces = [self._faces(i) for i in range(len(self.blocks))]
+
+    def _faces(self, i):
+        d, tol = self.dim, self.tol
+        lo, hi, _ = self.blocks[i]
+        others = [(o_lo, o_hi) for o_lo, o_hi in self.obstacles]
+        others += [(b_lo, b_hi) for j, (b_lo, b_hi, _) in enumerate(self.blocks) if j != i]
+        faces = []
+        for k in range(d):
+            rest = [a for a in range(d) if a != k]
+            for side in (0, 1):
+                c = lo[k] if side == 0 else hi[k]
+                wall = self.dom_lo[k] if side == 0 else self.dom_hi[k]
+                if abs(c - wall) <= tol:
+                    continue  # on a domain wall
+                covers, dropped = [], False
+                for b_lo, b_hi in others:
+                    if side == 1:
+                        reaches = b_lo[k] <= c + tol and b_hi[k] > c + tol
+                    else:
+                        reaches = b_hi[k] >= c - tol and b_lo[k] < c - tol
+                    if not reaches:
+                        continue
+                    clo = np.array([max(lo[a], b_lo[a]) for a in rest])
+                    chi = np.array([min(hi[a], b_hi[a]) for a in rest])
+                    if np.any(chi - clo <= tol):
+                        continue  # touches along an edge at most
+                    lo_int = np.array([clo[n] > lo[a] + tol for n, a in enumerate(rest)])
+                    hi_int = np.array([chi[n] < hi[a] - tol for n, a in enumerate(rest)])
+                    if not lo_int.any() and not hi_int.any():
+                        dropped = True  # the whole face is covered
+                        break
+                    covers.append((clo, chi, lo_int, hi_int))
+                if not dropped:
+                    faces.append((k, side, c, rest, covers))
+        return faces
+
+    # -- membership ---------------------------------------------------------
+    def in_block(self, x, i):
+        lo, hi, _ = self.blocks[i]
+        e = 1e-9 * self.dx
+        return np.all((x >= lo - e) & (x <= hi + e), axis=1)
+
+    def in_sphere(self, x, i):
+        c, r, _ = self.spheres[i]
+        return np.sum((x - c) ** 2, axis=1) <= r * r * (1 + 1e-9)
+
+    def inside(self, x):
+        """seed_fluid's keep rule: in some fluid shape, strictly inside the domain, not strictly inside an obstacle."""
+        ins = np.zeros(len(x), dtype=bool)
+        for i in range(len(self.blocks)):
+            ins |= self.in_block(x, i)
+        for i in range(len(self.spheres)):
+            ins |= self.in_sphere(x, i)
+        ins &= np.all((x > self.dom_lo) & (x < self.dom_hi), axis=1)
+        for o_lo, o_hi in self.obstacles:
+            ins &= ~np.all((x > o_lo) & (x < o_hi), axis=1)
+        return ins
+
+    def velocity(self, x):
+        """Velocity of the first shape (blocks, then spheres, in file order) that contains x."""
+        v = np.zeros_like(x)
+        done = np.zeros(len(x), dtype=bool)
+        tests = [(self.in_block, i, b[2]) for i, b in enumerate(self.blocks)]
+        tests += [(self.in_sphere, i, s[2]) for i, s in enumerate(self.spheres)]
+        for fn, i, vel in tests:
+            m = fn(x, i) & ~done
+            v[m] = vel
+            done |= m
+        return v
+
+    # -- free-surface distance --------------------------------------------
+    def _block_distance(self, x, i):
+        ins = self.in_block(x, i)
+        dist = np.full(len(x), np.inf)
+        for k, side, c, rest, covers in self.block_faces[i]:
+            plane = (x[:, k] - c) if side == 0 else (c - x[:, k])
+            e = np.zeros(len(x))
+            for clo, chi, lo_int, hi_int in covers:
+                y = x[:, rest]
+                inc = np.all((y >= clo - self.tol) & (y <= chi + self.tol), axis=1)
+                ex = np.full(len(x), np.inf)
+                for n in range(len(rest)):
+                    if lo_int[n]:
+                        ex = np.minimum(ex, y[:, n] - clo[n])
+                    if hi_int[n]:
+                        ex = np.minimum(ex, chi[n] - y[:, n])
+                e = np.maximum(e, np.where(inc, np.maximum(ex, 0.0), 0.0))
+            dist = np.minimum(dist, np.sqrt(plane**2 + e**2))
+        return np.where(ins, dist, -np.inf)
+
+    def phi(self, x):
+        """Analytic free-surface distance (>= 0 inside the fluid; <= 0 or -inf outside), capped at phi_far."""
+        x = np.asarray(x, dtype=np.float64)
+        out = np.full(len(x), -np.inf)
+        for i in range(len(self.blocks)):
+            out = np.maximum(out, self._block_distance(x, i))
+        for c, r, _ in self.spheres:
+            out = np.maximum(out, r - np.sqrt(np.sum((x - c) ** 2, axis=1)))
+        return np.minimum(out, self.phi_far)
+
+    def sphere_cut(self, lo, ext):
+        """Cells (lo, ext) that some sphere's surface may cross."""
+        cut = np.zeros(len(lo), dtype=bool)
+        for c, r, _ in self.spheres:
+            near = np.maximum(np.maximum(lo - c, 0.0), c - (lo + ext))  # per-axis gap to the sphere centre
+            dmin = np.sqrt(np.sum(near**2, axis=1))
+            far = np.maximum(np.abs(lo - c), np.abs(lo + ext - c))
+            dmax = np.sqrt(np.sum(far**2, axis=1))
+            cut |= (dmin < r) & (dmax > r)
+        return cut
+
+    def bounding_box(self):
+        los = [b[0] for b in self.blocks] + [s[0] - s[1] for s in self.spheres]
+        his = [b[1] for b in self.blocks] + [s[0] + s[1] for s in self.spheres]
+        lo = np.maximum(np.min(los, axis=0), self.dom_lo)
+        hi = np.minimum(np.max(his, axis=0), self.dom_hi)
+        return lo, hi
+
+
+# ---------------------------------------------------------------------------
+# cells and sub-lattices
+# ---------------------------------------------------------------------------
+
+
+def _sublattice(lo, ext, K, cells=None):
+    """Sub-cell centres of cells (lo, ext) with K (n, d) points per axis: (cell index, points)."""
+    if cells is None:
+        cells = np.arange(len(lo))
+    Kc = K[cells]
+    cnt = np.prod(Kc, axis=1)
+    owner = np.repeat(cells, cnt)
+    if len(owner) == 0:
+        return owner, np.zeros((0, lo.shape[1]))
+    start = np.cumsum(cnt) - cnt
+    local = np.arange(len(owner)) - np.repeat(start, cnt)
+    Ko = K[owner]
+    pts = np.empty((len(owner), lo.shape[1]))
+    for a in range(lo.shape[1]):
+        ia = local % Ko[:, a]
+        local = local // Ko[:, a]
+        pts[:, a] = lo[owner, a] + (ia + 0.5) * ext[owner, a] / Ko[:, a]
+    return owner, pts
+
+
+def _chunks(cnt, limit=CHUNK_POINTS):
+    """Split cell indices 0..n-1 into consecutive runs of at most ~limit points."""
+    n = len(cnt)
+    if n == 0:
+        return []
+    cum = np.cumsum(cnt)
+    cuts = np.searchsorted(cum, np.arange(limit, cum[-1], limit), side="left")
+    bounds = np.unique(np.concatenate([[0], cuts + 1, [n]]))
+    bounds = bounds[bounds <= n]
+    return [np.arange(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+class _Sampler:
+    def __init__(self, scene, phi_max):
+        from ..simulation import lattice_density_factor
+
+        self.geo = FluidGeometry(scene)
+        self.dim = d = scene.simulation.dimension
+        self.dx = float(scene.fluid.spacing)
+        self.rho0 = float(scene.fluid.rest_density)
+        self.ratio = float(scene.adaptivity.ratio)
+        self.phi_max = float(phi_max)
+        self.S = lattice_density_factor(d, ETA[d])
+        self.m_fine = self.rho0 * self.dx**d / self.S
+        self.m_base = self.m_fine * self.ratio
+        self.alpha = 1.0 / self.ratio
+        self.dx_base = self.dx * self.ratio ** (1.0 / d)
+
+    # -- sizing field ------------------------------------------------------
+    def m_opt(self, phi):
+        return optimal_mass(np.maximum(phi, 0.0), self.m_base, self.alpha, self.phi_max)
+
+    def spacing(self, phi):
+        return target_spacing(np.maximum(phi, 0.0), self.dx, self.ratio, self.phi_max, self.dim)
+
+    # -- base grid ---------------------------------------------------------
+    def base_cells(self):
+        g, d = self.geo, self.dim
+        lo, hi = g.bounding_box()
+        merge = 0.1 * self.dx
+        axes = []
+        for k in range(d):
+            planes = [lo[k], hi[k]]
+            planes += [v for b in g.blocks for v in (b[0][k], b[1][k])]
+            planes += [v for o in g.obstacles for v in (o[0][k], o[1][k])]
+            planes = sorted(p for p in planes if lo[k] - g.tol <= p <= hi[k] + g.tol)
+            kept = [lo[k]]
+            for p in planes:
+                if p - kept[-1] > merge:
+                    kept.append(p)
+            if len(kept) > 1 and hi[k] - kept[-1] <= merge:
+                kept[-1] = hi[k]  # the last plane sits on the bounding box
+            elif kept[-1] != hi[k]:
+                kept.append(hi[k])
+            lines = [kept[0]]
+            for a, b in zip(kept[:-1], kept[1:]):
+                n = max(1, int(round((b - a) / self.dx_base)))
+                lines += list(a + (b - a) * np.arange(1, n + 1) / n)
+            lines = np.array(lines)
+            axes.append(lines)
+        grids = np.meshgrid(*[np.arange(len(a) - 1) for a in axes], indexing="ij")
+        idx = np.stack([q.ravel() for q in grids], axis=1)
+        clo = np.stack([axes[k][idx[:, k]] for k in range(d)], axis=1)
+        chi = np.stack([axes[k][idx[:, k] + 1] for k in range(d)], axis=1)
+        ext = chi - clo
+        c = clo + 0.5 * ext
+        # drop cells outside the fluid: boxes are grid-aligned (centre test), spheres by overlap
+        keep = np.zeros(len(c), dtype=bool)
+        for i in range(len(g.blocks)):
+            keep |= g.in_block(c, i)
+        for sc, r, _ in g.spheres:
+            near = np.maximum(np.maximum(clo - sc, 0.0), sc - chi)
+            keep |= np.sum(near**2, axis=1) < r * r
+        for o_lo, o_hi in g.obstacles:
+            keep &= ~np.all((c > o_lo) & (c < o_hi), axis=1)
+        return clo[keep], ext[keep]
+
+    # -- fluid volume of cut cells -------------------------------------------
+    def fluid_volume(self, lo, ext):
+        vol = np.prod(ext, axis=1)
+        cut = np.nonzero(self.geo.sphere_cut(lo, ext))[0]
+        if len(cut):
+            P = 8 if self.dim == 2 else 6
+            K = np.full((len(lo), self.dim), P)
+            for part in _chunks(np.full(len(cut), P**self.dim)):
+                cells = cut[part]
+                owner, pts = _sublattice(lo, ext, K, cells)
+                frac = np.bincount(owner, weights=self.geo.inside(pts), minlength=len(lo))[cells] / P**self.dim
+                vol[cells] *= frac
+        return vol
+
+    # -- candidate evaluation --------------------------------------------------
+    def evaluate(self, lo, ext, K, vfluid):
+        """Per cell: cost, number of kept points, max |ln(m / m_opt)| over kept points."""
+        n = len(lo)
+        cost = np.zeros(n)
+        kept = np.zeros(n)
+        dev = np.zeros(n)
+        cnt = np.prod(K, axis=1)
+        vsub = np.prod(ext, axis=1) / cnt
+        for part in _chunks(cnt):
+            owner, pts = _sublattice(lo, ext, K, part)
+            ins = self.geo.inside(pts)
+            owner, pts = owner[ins], pts[ins]
+            r = self.rho0 * vsub[owner] / self.S / self.m_opt(self.geo.phi(pts))
+            lr = np.log(r)
+            pen = lr**2 + ((r < BAD_LO) | (r > BAD_HI))
+            cost += np.bincount(owner, weights=pen, minlength=n)
+            kept += np.bincount(owner, minlength=n)
+            np.maximum.at(dev, owner, np.abs(lr))
+        cost += np.abs(kept * vsub - vfluid) / vsub
+        return cost, kept, dev
+
+    def best_leaf(self, lo, ext):
+        """Cheapest sub-lattice per cell: (K, cost, kept, dev)."""
+        n, d = lo.shape
+        vfluid = self.fluid_volume(lo, ext)
+        s_c = self.spacing(self.geo.phi(lo + 0.5 * ext))
+        f = np.maximum(1, np.floor(ext / s_c[:, None] + 1e-9)).astype(np.int64)
+        cands = [f + np.array(bits, dtype=np.int64) for bits in itertools.product((0, 1), repeat=d)]
+        cands.append(np.maximum(f - 1, 1))
+        best_K = cands[0].copy()
+        best = None
+        for K in cands:
+            cost, kept, dev = self.evaluate(lo, ext, K, vfluid)
+            if best is None:
+                best = [cost, kept, dev]
+                continue
+            better = cost < best[0] - 1e-12
+            best_K[better] = K[better]
+            for arr, new in zip(best, (cost, kept, dev)):
+                arr[better] = new[better]
+        return best_K, best[0], best[1], best[2]
+
+    # -- refinement ------------------------------------------------------------
+    def leaves(self):
+        d = self.dim
+        lo, ext = self.base_cells()
+        K, cost, kept, dev = self.best_leaf(lo, ext)
+        out_lo, out_ext, out_K = [], [], []
+        offs = np.array(list(itertools.product((0, 1), repeat=d)), dtype=np.float64)  # (2^d, d)
+        while len(lo):
+            good = (dev <= math.log(GOOD_HI)) & (dev <= -math.log(GOOD_LO)) & (cost < 0.5 + kept * math.log(GOOD_HI) ** 2)
+            good |= kept == 0
+            can = np.all(ext / 2 >= self.dx * (1 - 1e-6), axis=1)
+            final = good | ~can
+            out_lo.append(lo[final]), out_ext.append(ext[final]), out_K.append(K[final])
+            cand = np.nonzero(~final)[0]
+            if len(cand) == 0:
+                break
+            nc = len(offs)
+            c_lo = (lo[cand][:, None, :] + offs[None] * ext[cand][:, None, :] / 2).reshape(-1, d)
+            c_ext = np.repeat(ext[cand] / 2, nc, axis=0)
+            parent = np.repeat(np.arange(len(cand)), nc)
+            cK, ccost, ckept, cdev = self.best_leaf(c_lo, c_ext)
+            split_cost = np.bincount(parent, weights=ccost, minlength=len(cand))
+            do = split_cost < SPLIT_GAIN * cost[cand]
+            stay = cand[~do]
+            out_lo.append(lo[stay]), out_ext.append(ext[stay]), out_K.append(K[stay])
+            sel = do[parent]
+            lo, ext, K, cost, kept, dev = c_lo[sel], c_ext[sel], cK[sel], ccost[sel], ckept[sel], cdev[sel]
+        return np.concatenate(out_lo), np.concatenate(out_ext), np.concatenate(out_K)
+
+    def particles(self):
+        lo, ext, K = self.leaves()
+        vsub = np.prod(ext, axis=1) / np.prod(K, axis=1)
+        xs, ms = [], []
+        for part in _chunks(np.prod(K, axis=1)):
+            owner, pts = _sublattice(lo, ext, K, part)
+            ins = self.geo.inside(pts)
+            xs.append(pts[ins])
+            ms.append(self.rho0 * vsub[owner[ins]] / self.S)
+        d = self.dim
+        x = np.concatenate(xs) if xs else np.zeros((0, d))
+        m = np.concatenate(ms) if ms else np.zeros(0)
+        return x, m
+
+
+def _pack(scene, x, m, phi, v) -> dict[str, np.ndarray]:
+    d = scene.simulation.dimension
+    rho0 = scene.fluid.rest_density
+    n = len(x)
+    x3 = np.zeros((n, 3))
+    x3[:, :d] = x
+    v3 = np.zeros((n, 3))
+    v3[:, :d] = v
+    return {
+        "x": x3,
+        "v": v3,
+        "m": m.astype(np.float64),
+        "h": ETA[d] * (m / rho0) ** (1.0 / d),
+        "rho": np.full(n, rho0),
+        "p": np.zeros(n),
+        "omega": np.ones(n),
+        "id": np.arange(n),
+        "beta": np.zeros(n),
+        "cls": np.full(n, 2),
+        "phi": phi.astype(np.float64),
+    }
+
+
+def seed_adaptive(scene, phi_max: float, *, force_refinement: bool = False) -> dict[str, np.ndarray]:
+    """Seed the initial fluid with masses close to m_opt(phi) (SPEC 2); seed_fluid's dict layout.
+
+    ``phi_max`` is SPEC (2)'s depth of the base mass [m].  The returned ``phi``
+    is the analytic free-surface distance (``FluidGeometry.phi``), ``h`` follows
+    SPEC (1) with rho_0, ids are 0..n-1, ``cls`` = 2 ("o"), ``beta`` = 0.  With
+    ``scene.adaptivity.ratio == 1`` the particles are seed_fluid's (same order)
+    unless ``force_refinement`` runs the general path (tests).
+    """
+    from ..simulation import seed_fluid
+
+    if not (phi_max > 0 and math.isfinite(phi_max)):
+        raise ValueError(f"phi_max must be > 0 and finite, got {phi_max!r}")
+    dim = scene.simulation.dimension
+    geo = FluidGeometry(scene)
+    if float(scene.adaptivity.ratio) == 1.0 and not force_refinement:
+        data = seed_fluid(scene)
+        data["phi"] = geo.phi(data["x"][:, :dim])
+        return data
+    sampler = _Sampler(scene, phi_max)
+    x, m = sampler.particles()
+    return _pack(scene, x, m, geo.phi(x), geo.velocity(x))
