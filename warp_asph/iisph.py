@@ -313,7 +313,10 @@ def integrate_kernel(
     b = beta[i]
     if b > 0.0:
         vi = (1.0 - b) * vi + b * v_o[i]
-        beta[i] = wp.max(b - 0.1, 0.0)
+        nb = b - 0.1
+        if nb < 1.0e-4:
+            nb = 0.0  # float32: 0.5 - 5 x 0.1 is not exactly 0
+        beta[i] = nb
     x_old[i] = x[i]
     x[i] = x[i] + dt[0] * vi
     v[i] = vi

@@ -129,7 +129,7 @@ class ParticleArrays:
             if not f.persistent:
                 continue
             src = getattr(self, f.name)
-            dst = wp.empty_like(src)
+            dst = wp.zeros_like(src)
             wp.launch(_gather_kernel(f.dtype), dim=n, inputs=[src, perm], outputs=[dst], device=self.device)
             setattr(self, f.name, dst)
         self.n = n

@@ -103,10 +103,17 @@ class Adaptivity:
 
     def apply(self, solver, state: ParticleArrays) -> AdaptivityCounters:
         """One adaptivity stage on the state after integration; leaves a valid hash grid."""
-        dev = self.device
-        ap = self.params
         solver.neighbours(state)
         self.surface_distance(solver, state)
+        return self.distribute(solver, state)
+
+    def distribute(self, solver, state: ParticleArrays) -> AdaptivityCounters:
+        """Classification, split, merge, redistribution and compaction for the current phi.
+
+        Expects a hash grid on the current positions; leaves one on the new particles.
+        """
+        dev = self.device
+        ap = self.params
         self.counters.zero_()
         self.children_total.zero_()
         n = state.n

@@ -98,6 +98,8 @@ BAD_LO, BAD_HI = 0.7, 1.4
 GOOD_LO, GOOD_HI = 0.8, 1.25
 #: split only if the children's summed cost is below this fraction of the leaf's cost
 SPLIT_GAIN = 0.95
+#: largest allowed sub-cell aspect ratio (edge max / edge min) of a leaf's sub-lattice
+MAX_ANISOTROPY = 2.0
 #: at most this many sub-lattice points are generated at once (memory bound)
 CHUNK_POINTS = 2_000_000
 
@@ -405,53 +407,79 @@ class _Sampler:
         return cost, kept, dev
 
     def best_leaf(self, lo, ext):
-        """Cheapest sub-lattice per cell: (K, cost, kept, dev)."""
+        """Cheapest sub-lattice per cell: (K, cost, kept, dev).
+
+        Candidates whose sub-cells are more than 2:1 anisotropic are skipped
+        unless no candidate of the cell is that isotropic (a cell thinner than
+        half its target spacing).
+        """
         n, d = lo.shape
         vfluid = self.fluid_volume(lo, ext)
         s_c = self.spacing(self.geo.phi(lo + 0.5 * ext))
         f = np.maximum(1, np.floor(ext / s_c[:, None] + 1e-9)).astype(np.int64)
         cands = [f + np.array(bits, dtype=np.int64) for bits in itertools.product((0, 1), repeat=d)]
         cands.append(np.maximum(f - 1, 1))
+        aniso = [np.max(ext / K, axis=1) / np.min(ext / K, axis=1) for K in cands]
+        any_iso = np.any([a <= MAX_ANISOTROPY * (1 + 1e-9) for a in aniso], axis=0)
         best_K = cands[0].copy()
-        best = None
-        for K in cands:
+        best_cost = np.full(n, np.inf)
+        best_kept = np.zeros(n)
+        best_dev = np.zeros(n)
+        for K, an in zip(cands, aniso):
+            allowed = (an <= MAX_ANISOTROPY * (1 + 1e-9)) | ~any_iso
             cost, kept, dev = self.evaluate(lo, ext, K, vfluid)
-            if best is None:
-                best = [cost, kept, dev]
-                continue
-            better = cost < best[0] - 1e-12
+            better = allowed & (cost < best_cost - 1e-12)
             best_K[better] = K[better]
-            for arr, new in zip(best, (cost, kept, dev)):
-                arr[better] = new[better]
-        return best_K, best[0], best[1], best[2]
+            best_cost[better], best_kept[better], best_dev[better] = cost[better], kept[better], dev[better]
+        return best_K, best_cost, best_kept, best_dev
 
     # -- refinement ------------------------------------------------------------
     def leaves(self):
+        """Refine the base cells; return the leaves (lo, ext, K)."""
         d = self.dim
         lo, ext = self.base_cells()
         K, cost, kept, dev = self.best_leaf(lo, ext)
         out_lo, out_ext, out_K = [], [], []
-        offs = np.array(list(itertools.product((0, 1), repeat=d)), dtype=np.float64)  # (2^d, d)
+        # split options: every non-empty subset of axes, halved
+        subsets = [np.array(bits, dtype=bool) for bits in itertools.product((0, 1), repeat=d) if any(bits)]
+        lg = math.log(GOOD_HI)
         while len(lo):
-            good = (dev <= math.log(GOOD_HI)) & (dev <= -math.log(GOOD_LO)) & (cost < 0.5 + kept * math.log(GOOD_HI) ** 2)
+            good = (dev <= lg) & (dev <= -math.log(GOOD_LO)) & (cost <= kept * lg**2 + 0.5)
             good |= kept == 0
-            can = np.all(ext / 2 >= self.dx * (1 - 1e-6), axis=1)
-            final = good | ~can
+            splittable = ext / 2 >= self.dx * (1 - 1e-6)  # (n, d)
+            final = good | ~np.any(splittable, axis=1)
             out_lo.append(lo[final]), out_ext.append(ext[final]), out_K.append(K[final])
             cand = np.nonzero(~final)[0]
             if len(cand) == 0:
                 break
-            nc = len(offs)
-            c_lo = (lo[cand][:, None, :] + offs[None] * ext[cand][:, None, :] / 2).reshape(-1, d)
-            c_ext = np.repeat(ext[cand] / 2, nc, axis=0)
-            parent = np.repeat(np.arange(len(cand)), nc)
-            cK, ccost, ckept, cdev = self.best_leaf(c_lo, c_ext)
-            split_cost = np.bincount(parent, weights=ccost, minlength=len(cand))
-            do = split_cost < SPLIT_GAIN * cost[cand]
+            best_split = np.full(len(cand), np.inf)
+            best_opt = np.full(len(cand), -1)
+            options = []
+            for o, sub in enumerate(subsets):
+                ok = np.all(splittable[cand][:, sub], axis=1)
+                offs = np.array([bits for bits in itertools.product((0, 1), repeat=d) if not np.any(np.array(bits)[~sub])], dtype=np.float64)
+                nc = len(offs)
+                pc = cand[ok]
+                half = np.where(sub, 0.5, 1.0)
+                c_ext = np.repeat(ext[pc] * half, nc, axis=0)
+                c_lo = (lo[pc][:, None, :] + offs[None] * (ext[pc] * half)[:, None, :]).reshape(-1, d)
+                parent = np.repeat(np.nonzero(ok)[0], nc)
+                res = self.best_leaf(c_lo, c_ext)
+                sc = np.full(len(cand), np.inf)
+                sc[ok] = np.bincount(parent, weights=res[1], minlength=len(cand))[ok]
+                better = sc < best_split - 1e-12
+                best_split[better] = sc[better]
+                best_opt[better] = o
+                options.append((parent, c_lo, c_ext) + res)
+            do = best_split < SPLIT_GAIN * cost[cand]
             stay = cand[~do]
             out_lo.append(lo[stay]), out_ext.append(ext[stay]), out_K.append(K[stay])
-            sel = do[parent]
-            lo, ext, K, cost, kept, dev = c_lo[sel], c_ext[sel], cK[sel], ccost[sel], ckept[sel], cdev[sel]
+            nxt = [[] for _ in range(6)]
+            for o, (parent, c_lo, c_ext, cK, ccost, ckept, cdev) in enumerate(options):
+                sel = do[parent] & (best_opt[parent] == o)
+                for lst, arr in zip(nxt, (c_lo, c_ext, cK, ccost, ckept, cdev)):
+                    lst.append(arr[sel])
+            lo, ext, K, cost, kept, dev = (np.concatenate(v) for v in nxt)
         return np.concatenate(out_lo), np.concatenate(out_ext), np.concatenate(out_K)
 
     def particles(self):

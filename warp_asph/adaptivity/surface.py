@@ -30,13 +30,25 @@ z = 0 in 2-D, ``dim`` a run-time int):
    spacing further out, is at about phi = -r/2).  Every other particle gets
    phi_i = min(phi_max, min_{j != i} (phi_j + r_ij)) over its neighbours (r_ij <
    h_ij, walls excluded: distance is measured through the fluid).  Fixed number
-   of Jacobi sweeps per call, ping-pong buffers, no host reads, warm-started from
-   the previous step's phi.  The particle's own old value is not part of the
-   minimum, so stale values can both fall and rise (a stale low value rises by
-   at least one neighbour distance per sweep).  ``full=True`` (the default with
-   ``initial=True``) starts from phi_max and sweeps until a device-side
-   "changed" flag stays 0 (a host read per batch of sweeps: initialisation only).
-   One sweep moves information up to one support radius.
+   of Jacobi sweeps per call, ping-pong buffers, no host reads.  One sweep moves
+   information up to one support radius, so k sweeps give the exact graph
+   distance to every particle within k hops of the surface, whatever the start.
+   ``full=True`` (the default with ``initial=True``) starts from phi_max and
+   sweeps until a device-side "changed" flag stays 0 (a host read per batch of
+   sweeps: initialisation only).
+
+   Warm start: the sweeps start from the previous step's phi *raised by*
+   ``warm_inflation * r_i`` (default 0.5 r_i), phi_max at most.  Without the
+   raise, a value that is too low (the surface moved away, or a particle was
+   briefly flagged surface by mistake: the cone test does that on rough rims)
+   is an almost-consistent distance field, which min-plus sweeps hardly lift
+   (each sweep adds only r_ij (1 - cos theta) for the best-aligned neighbour), so
+   phantom low values would persist for many steps and refine too much.  With
+   the raise, values that are too high are corrected at once (within k hops),
+   values that are too low rise by at least warm_inflation * r_i per step.  The
+   price: particles further than k hops from every surface particle (beyond the
+   reach of this step's sweeps) are biased up by about warm_inflation * r per k
+   hops of depth (5 % of the depth at the defaults).
 
 3. **Smoothing and temporal clamp.**  phi_i <- sum_j V_j phi_j W_ij / sum_j V_j W_ij
    (V_j = m_j / rho_0, self term included) for the interior particles; surface
@@ -58,6 +70,8 @@ from ..kernels import kernel_w, pair_support
 COS_CONE = 0.8660254037844386
 #: a particle with fewer neighbours (fluid + virtual wall) than this fraction of the nominal count is a surface particle
 FEW_NEIGHBOURS = 0.25
+#: warm start: the previous phi raised by this many particle spacings before the sweeps (module docstring)
+WARM_INFLATION = 0.5
 #: full propagation: host check of the "changed" flag every this many sweeps (even: keeps the ping-pong parity)
 FULL_BATCH = 8
 #: full propagation: safety bound on the number of sweeps
@@ -218,6 +232,25 @@ def distance_init_kernel(surf: wp.array(dtype=wp.int32), phi_max: float, d: wp.a
 
 
 @wp.kernel
+def distance_warm_kernel(
+    m: wp.array(dtype=float),
+    rest_density: float,
+    dim: int,
+    surf: wp.array(dtype=wp.int32),
+    phi: wp.array(dtype=float),
+    inflation: float,
+    phi_max: float,
+    d: wp.array(dtype=float),
+):
+    """Warm start of the relaxation: 0 on the surface, the previous phi + inflation * r_i elsewhere."""
+    i = wp.tid()
+    if surf[i] == 1:
+        d[i] = 0.0
+    else:
+        d[i] = wp.min(phi[i] + inflation * spacing(m[i], rest_density, dim), phi_max)
+
+
+@wp.kernel
 def distance_sweep_kernel(
     grid: wp.uint64,
     x: wp.array(dtype=wp.vec3),
@@ -339,6 +372,7 @@ class SurfaceDistance:
         initial=False,
         full=None,
         smooth_surface=False,
+        warm_inflation=WARM_INFLATION,
     ) -> None:
         """Update phi[:n] in place (warm start from its contents unless ``initial``).
 
@@ -350,6 +384,7 @@ class SurfaceDistance:
         initial: cold start (phi_max everywhere off the surface), no per-step clamp;
         implies ``full`` unless full is given.
         full: sweep until nothing changes (reads a device flag on the host per batch).
+        warm_inflation: the warm start is phi + warm_inflation * r_i (module docstring).
         smooth_surface: smooth the surface particles too (they then hold about 0.3 r
         instead of 0; default False: the finest mass of SPEC (2) needs phi = 0 there).
         """
@@ -375,12 +410,16 @@ class SurfaceDistance:
         )
         if initial:
             wp.launch(distance_init_kernel, dim=n, inputs=[surf, phi_max], outputs=[self.d_a], device=dev)
-            src = self.d_a
-            bufs = (self.d_b, self.d_a)
         else:
-            # warm start: the first sweep reads phi itself
-            src = phi
-            bufs = (self.d_a, self.d_b)
+            wp.launch(
+                distance_warm_kernel,
+                dim=n,
+                inputs=[m, rho0, dim, surf, phi, float(warm_inflation), phi_max],
+                outputs=[self.d_a],
+                device=dev,
+            )
+        src = self.d_a
+        bufs = (self.d_b, self.d_a)
 
         def sweep(k: int, src):
             dst = bufs[k % 2]

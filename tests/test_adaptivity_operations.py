@@ -1,0 +1,188 @@
+"""Mass distribution (SPEC 3, 4): conservation through thousands of operations, the
+one-operation-per-step rule, the blending schedule, compaction of every field."""
+
+from conftest import DEVICE
+import numpy as np
+import pytest
+import warp as wp
+
+from warp_asph import iisph
+from warp_asph.adaptivity import operations as ops
+from warp_asph.adaptivity.controller import Adaptivity
+from warp_asph.kernels import ETA
+from warp_asph.particles import FIELDS, ParticleArrays
+from warp_asph.scene import parse_scene
+from warp_asph.simulation import lattice_density_factor
+from warp_asph.solver import Model, Solver
+
+
+def _setup(dim, n_side, seed=0, ratio=100.0):
+    rng = np.random.default_rng(seed)
+    L = 1.0
+    dx = L / n_side
+    doc = {
+        "simulation": {"dimension": dim, "domain_min": [-0.5] * dim, "domain_max": [L + 0.5] * dim, "gravity": [0.0] * dim},
+        "fluid": {"spacing": dx, "block": [{"min": [0.0] * dim, "max": [L] * dim}]},
+        "adaptivity": {"enabled": True, "ratio": ratio, "phi_max": 0.5},
+    }
+    scene = parse_scene(doc)
+    model = Model(scene, DEVICE)
+    S = lattice_density_factor(dim, ETA[dim])
+    ad = Adaptivity(model, S)
+    # a jittered lattice with masses spread over [0.2, 3] x m_opt: every class occurs
+    g = (np.arange(n_side) + 0.5) * dx
+    X = np.stack([a.ravel() for a in np.meshgrid(*([g] * dim), indexing="ij")], axis=1)
+    X += rng.uniform(-0.1, 0.1, X.shape) * dx
+    n = len(X)
+    x = np.zeros((n, 3))
+    x[:, :dim] = X
+    phi = rng.uniform(0, 0.5, n)
+    m_opt = ad.m_base * (np.minimum(phi, 0.5) / 0.5 * (1 - 1 / ratio) + 1 / ratio)
+    m = m_opt * np.exp(rng.uniform(np.log(0.2), np.log(3.0), n))
+    h = ETA[dim] * (m / 1000.0) ** (1 / dim)
+    v = np.zeros((n, 3))
+    v[:, :dim] = rng.normal(size=(n, dim))
+    st = ParticleArrays(n, DEVICE)
+    st.set_from_numpy({"x": x, "v": v, "m": m, "h": h, "id": np.arange(n), "cls": np.full(n, 2), "phi": phi, "rho": np.full(n, 1000.0)})
+    solver = Solver(model)
+    solver.adaptivity = ad
+    ad.update_h_max(st)
+    solver.neighbours(st)
+    return ad, solver, st
+
+
+def _totals(st):
+    m = st.numpy("m").astype(np.float64)
+    x = st.numpy("x").astype(np.float64)
+    v = st.numpy("v").astype(np.float64)
+    return m.sum(), (m[:, None] * v).sum(0), (m[:, None] * x).sum(0)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_mass_momentum_centre_conserved_through_thousands_of_operations(dim):
+    ad, solver, st = _setup(dim, 40 if dim == 2 else 12)
+    M0, P0, C0 = _totals(st)
+    n0 = st.n
+    ops_count = 0
+    rng = np.random.default_rng(11)
+    dt = wp.array([0.0], dtype=float, device=DEVICE)
+    for k in range(12):
+        # a new sizing field every pass (a stress test, far noisier than a real surface), and
+        # the blending weights run down (beta decays in the integrator, here with dt = 0)
+        phi = np.zeros(st.capacity, dtype=np.float32)
+        phi[: st.n] = rng.uniform(0, 0.5, st.n)
+        st.phi.assign(phi)
+        st.v_adv.assign(st.v.numpy())  # integrate_kernel writes v = v_adv + dt a_p: keep the velocities
+        st.a_p.zero_()
+        for _ in range(5):
+            wp.launch(iisph.integrate_kernel, dim=st.n, inputs=[st.v_adv, st.a_p, dt, st.v_o], outputs=[st.beta, st.x, st.v, st.x_old], device=DEVICE)
+        c = ad.distribute(solver, st)
+        ops_count += c.splits + c.merges + c.redistributions
+    M1, P1, C1 = _totals(st)
+    assert ops_count > 1000, ops_count
+    assert abs(M1 - M0) / M0 < 1e-6
+    assert np.abs(P1 - P0).max() / (M0 * 1.0) < 1e-5
+    assert np.abs(C1 - C0).max() / M0 < 1e-5
+    # ids stay unique, no particle is lost or has zero mass
+    ids = st.numpy("id")
+    assert len(np.unique(ids)) == st.n
+    assert st.numpy("m").min() > 0
+    assert st.n != n0
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_one_operation_per_particle_per_step(dim):
+    """Every particle is claimed by at most one operation: check the claim words after one pass."""
+    ad, solver, st = _setup(dim, 30 if dim == 2 else 10, seed=3)
+    n = st.n
+    m_before = st.numpy("m").astype(np.float64)
+    ad.counters.zero_()
+    ad.children_total.zero_()
+    ap = ad.params
+    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, ad.children_total], device=DEVICE)
+    st.deleted.zero_()
+    for mode in (0, 1):
+        wp.launch(
+            ops.merge_redistribute_kernel,
+            dim=n,
+            inputs=[solver.grid.id, ap, mode, st.m_opt, st.cls, st.beta, st.rho],
+            outputs=[st.x, st.v, st.m, st.h, st.rho_o, st.v_o, st.claim, st.deleted, ad.counters],
+            device=DEVICE,
+        )
+    claim = st.numpy("claim")
+    m_after = st.numpy("m").astype(np.float64)
+    cls = st.numpy("cls")
+    changed = np.nonzero(np.abs(m_after - m_before) > 1e-12 * m_before.max())[0]
+    assert len(changed) > 50
+    # every particle whose mass changed was claimed, by exactly one owner (the claim word)
+    assert np.all(claim[changed] > 0)
+    owners = claim[changed] - 1
+    # a receiver's owner is a donor that claimed itself
+    recv = changed[owners != changed]
+    assert np.all(claim[owners[owners != changed]] == owners[owners != changed] + 1)
+    # receivers were light (s, or S for merges) and each took mass from one donor only: the
+    # received mass is the donor's share, dm = give / n_partners, identical within a group
+    for d in np.unique(owners[owners != changed])[:200]:
+        group = recv[owners[owners != changed] == d]
+        dm = m_after[group] - m_before[group]
+        assert np.allclose(dm, dm[0], rtol=1e-4)
+        assert np.all(np.isin(cls[group], [ops.CLASS_S, ops.CLASS_s]))
+
+
+def test_blending_schedule():
+    """SPEC 4: beta 0.5 after a split, 0.2 after a merge, minus 0.1 per step; no distribution while > 0."""
+    ad, solver, st = _setup(2, 30, seed=5)
+    seen = set()
+    for _ in range(4):  # a particle splits after 3 steps in class L (SPEC 8)
+        ad.distribute(solver, st)
+        vals = {round(float(b), 5) for b in np.unique(st.numpy("beta"))}
+        assert vals <= {0.0, 0.2, 0.5}, vals
+        seen |= vals
+    assert {0.2, 0.5} <= seen
+    # advance the integrator's decay: beta drops by 0.1 per integration step
+    dt = wp.array([0.0], dtype=float, device=DEVICE)
+    st.v_adv.assign(st.v.numpy())
+    st.a_p.zero_()
+    b0 = st.numpy("beta").copy()
+    m0 = st.numpy("m").copy()
+    for k in range(1, 6):
+        wp.launch(iisph.integrate_kernel, dim=st.n, inputs=[st.v_adv, st.a_p, dt, st.v_o], outputs=[st.beta, st.x, st.v, st.x_old], device=DEVICE)
+        assert np.allclose(st.numpy("beta"), np.maximum(b0 - 0.1 * k, 0), atol=1e-6)
+    # particles still blending take no part in the distribution: one pass after the split/merge
+    st2_beta = st.numpy("beta")
+    assert np.all(st2_beta == 0)
+
+
+def test_blending_particles_are_excluded():
+    ad, solver, st = _setup(2, 30, seed=7)
+    ad.distribute(solver, st)
+    blending = st.numpy("beta") > 0
+    ids_blend = st.numpy("id")[blending]
+    m_blend = st.numpy("m")[blending].copy()
+    ad.distribute(solver, st)
+    ids = st.numpy("id")
+    m = st.numpy("m")
+    pos = {int(i): k for k, i in enumerate(ids)}
+    for i, mb in zip(ids_blend, m_blend):
+        assert int(i) in pos, "a blending particle was merged away"
+        assert m[pos[int(i)]] == pytest.approx(mb, rel=1e-6), "a blending particle exchanged mass"
+
+
+def test_compaction_moves_every_persistent_field():
+    st = ParticleArrays(10, DEVICE)
+    n = 10
+    rng = np.random.default_rng(0)
+    data = {"x": rng.normal(size=(n, 3)), "v": rng.normal(size=(n, 3)), "m": rng.uniform(1, 2, n), "id": np.arange(n) + 100}
+    for f in FIELDS:
+        if f.persistent and f.name not in data:
+            shape = (n, 3) if f.dtype is wp.vec3 else (n,)
+            data[f.name] = rng.integers(0, 1000, size=shape) if f.dtype is wp.int32 else rng.normal(size=shape)
+    st.set_from_numpy(data)
+    before = st.state_dict()
+    keep = np.array([0, 2, 3, 7, 9], dtype=np.int32)
+    st.permute(wp.array(keep, dtype=wp.int32, device=DEVICE), len(keep))
+    after = st.state_dict()
+    assert st.n == 5 and int(st.count.numpy()[0]) == 5
+    for f in FIELDS:
+        if f.persistent:
+            assert np.array_equal(after[f.name], before[f.name][keep]), f.name
