@@ -70,7 +70,9 @@ def density_kernel(
     hi = h[i]
     dim = fp.dim
     rho_i = float(0.0)
-    # d rho_i / d h_i: h_ij = (h_i + h_j)/2, so d h_ij / d h_i = 1/2 for j != i and 1 for the self term
+    # SPEC (7): sum_j m_j dW_ij/dh, the derivative with respect to the pair support h_ij
+    # (as the SPEC writes it; halving the j != i terms by the chain rule of h_ij = (h_i + h_j)/2
+    # would leave Omega ~ 0.87 inside a uniform fluid, where the continuum gives exactly 1)
     drho_dh = float(0.0)
     query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
     j = int(0)
@@ -80,10 +82,7 @@ def density_kernel(
         hij = pair_support(hi, h[j])
         if r < hij:
             rho_i += m[j] * kernel_w(r, hij, dim)
-            if j == i:
-                drho_dh += m[j] * kernel_dw_dh(r, hij, dim)
-            else:
-                drho_dh += 0.5 * m[j] * kernel_dw_dh(r, hij, dim)
+            drho_dh += m[j] * kernel_dw_dh(r, hij, dim)
     lamv = wall_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
     rho0 = fp.rest_density
     rho_i += rho0 * lamv[0]

@@ -90,11 +90,8 @@ class SolverConfig:
     """largest time step [s]"""
     velocity_floor: float = 0.1
     """speed [m/s] below which the CFL condition no longer grows dt"""
-    grad_h: bool = False
-    """use Omega of SPEC (7); false (default) sets Omega = 1.  With h from the mass alone
-    (SPEC 1 with rho_0) dh/drho = 0, and Omega != 1 at the free surface only adds spurious
-    forces: measured on the 2-D dam break at a/40, the front error at T = 2.5 grows from
-    2.4 % to 12 % with it (docs/validation.md)."""
+    grad_h: bool = True
+    """use Omega of SPEC (7) (default); false sets Omega = 1, the constant-h form"""
 
 
 @dataclass
@@ -347,7 +344,7 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         dt_min=_number(sv, "dt_min", "solver", 1.0e-6, positive=True),
         dt_max=_number(sv, "dt_max", "solver", 0.005, positive=True),
         velocity_floor=_number(sv, "velocity_floor", "solver", 0.1, positive=True),
-        grad_h=_bool(sv, "grad_h", "solver", False),
+        grad_h=_bool(sv, "grad_h", "solver", True),
     )
     if solver.min_iterations > solver.max_iterations:
         raise SceneError("solver.min_iterations", f"must not exceed max_iterations ({solver.max_iterations})")

@@ -98,8 +98,16 @@ BAD_LO, BAD_HI = 0.7, 1.4
 GOOD_LO, GOOD_HI = 0.8, 1.25
 #: split only if the children's summed cost is below this fraction of the leaf's cost
 SPLIT_GAIN = 0.95
+#: cost of one sub-cell volume of fluid left empty (or of excess volume) in a cell a sphere cuts
+COVERAGE_WEIGHT = 1.0
 #: largest allowed sub-cell aspect ratio (edge max / edge min) of a leaf's sub-lattice
 MAX_ANISOTROPY = 2.0
+#: cost per particle of a sub-lattice more anisotropic than that
+ANISOTROPY_PENALTY = 4.0
+#: probes per axis that measure the fluid volume of a 1/2^d sub-cell of a cell a sphere cuts (base cells: twice that)
+PROBES = {2: 6, 3: 4}
+#: root cells span this many base cells (edge dx_base) per axis
+BASE_GROUP = 2
 #: at most this many sub-lattice points are generated at once (memory bound)
 CHUNK_POINTS = 2_000_000
 
@@ -274,23 +282,31 @@ class FluidGeometry:
 
 
 def _sublattice(lo, ext, K, cells=None):
-    """Sub-cell centres of cells (lo, ext) with K (n, d) points per axis: (cell index, points)."""
+    """Sub-cell centres of cells (lo, ext) with K (n, d) points per axis: (cell index, points).
+
+    Cells are grouped by K (few distinct values) and each group is broadcast;
+    the points come grouped by K, in cell order within a group.
+    """
     if cells is None:
         cells = np.arange(len(lo))
+    d = lo.shape[1]
+    if len(cells) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, d))
     Kc = K[cells]
-    cnt = np.prod(Kc, axis=1)
-    owner = np.repeat(cells, cnt)
-    if len(owner) == 0:
-        return owner, np.zeros((0, lo.shape[1]))
-    start = np.cumsum(cnt) - cnt
-    local = np.arange(len(owner)) - np.repeat(start, cnt)
-    Ko = K[owner]
-    pts = np.empty((len(owner), lo.shape[1]))
-    for a in range(lo.shape[1]):
-        ia = local % Ko[:, a]
-        local = local // Ko[:, a]
-        pts[:, a] = lo[owner, a] + (ia + 0.5) * ext[owner, a] / Ko[:, a]
-    return owner, pts
+    base = int(Kc.max()) + 1
+    key = np.zeros(len(Kc), dtype=np.int64)
+    for a in range(d):
+        key = key * base + Kc[:, a]
+    ukeys, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    owners, points = [], []
+    for g in range(len(ukeys)):
+        kg = Kc[first[g]]
+        sel = cells[inv == g]
+        grid = np.stack([q.ravel() for q in np.meshgrid(*[np.arange(k) + 0.5 for k in kg], indexing="ij")], axis=1)
+        step = ext[sel] / kg
+        points.append((lo[sel][:, None, :] + grid[None] * step[:, None, :]).reshape(-1, d))
+        owners.append(np.repeat(sel, len(grid)))
+    return np.concatenate(owners), np.concatenate(points)
 
 
 def _chunks(cnt, limit=CHUNK_POINTS):
@@ -352,6 +368,10 @@ class _Sampler:
                 n = max(1, int(round((b - a) / self.dx_base)))
                 lines += list(a + (b - a) * np.arange(1, n + 1) / n)
             lines = np.array(lines)
+            if BASE_GROUP > 1:
+                # root cells of BASE_GROUP base cells per axis (the last one of an axis may be shorter):
+                # coarse roots give mass steps between m_base and m_base / 2^d (e.g. 2 x 3 sub-cells)
+                lines = np.unique(np.concatenate([lines[::BASE_GROUP], lines[-1:]]))
             axes.append(lines)
         grids = np.meshgrid(*[np.arange(len(a) - 1) for a in axes], indexing="ij")
         idx = np.stack([q.ravel() for q in grids], axis=1)
@@ -371,24 +391,33 @@ class _Sampler:
         return clo[keep], ext[keep]
 
     # -- fluid volume of cut cells -------------------------------------------
-    def fluid_volume(self, lo, ext):
-        vol = np.prod(ext, axis=1)
+    def fluid_volume(self, lo, ext, P):
+        """Fluid volume of each cell and a point to size it by: the centre, or in a cell a sphere cuts,
+        the centroid of its fluid part (probed on a P^d lattice)."""
+        ref = lo + 0.5 * ext
+        # a cell no sphere surface crosses is all fluid or all not (box faces are grid planes)
+        vol = np.prod(ext, axis=1) * self.geo.inside(ref)
         cut = np.nonzero(self.geo.sphere_cut(lo, ext))[0]
         if len(cut):
-            P = 8 if self.dim == 2 else 6
             K = np.full((len(lo), self.dim), P)
             for part in _chunks(np.full(len(cut), P**self.dim)):
                 cells = cut[part]
                 owner, pts = _sublattice(lo, ext, K, cells)
-                frac = np.bincount(owner, weights=self.geo.inside(pts), minlength=len(lo))[cells] / P**self.dim
-                vol[cells] *= frac
-        return vol
+                ins = self.geo.inside(pts)
+                nin = np.bincount(owner, weights=ins, minlength=len(lo))[cells]
+                vol[cells] = np.prod(ext[cells], axis=1) * nin / P**self.dim
+                for a in range(self.dim):
+                    sa = np.bincount(owner, weights=ins * pts[:, a], minlength=len(lo))[cells]
+                    ref[cells, a] = np.where(nin > 0, sa / np.maximum(nin, 1), ref[cells, a])
+        return vol, ref
 
     # -- candidate evaluation --------------------------------------------------
-    def evaluate(self, lo, ext, K, vfluid):
-        """Per cell: cost, number of kept points, max |ln(m / m_opt)| over kept points."""
+    def evaluate(self, lo, ext, K, vfluid, vtarget):
+        """Per cell: cost, number of kept points, max |ln(m / m_opt)| over kept points, and the part of
+        the cost that comes from too heavy particles (m > m_opt: refining the cell can remove it)."""
         n = len(lo)
         cost = np.zeros(n)
+        heavy = np.zeros(n)
         kept = np.zeros(n)
         dev = np.zeros(n)
         cnt = np.prod(K, axis=1)
@@ -401,51 +430,55 @@ class _Sampler:
             lr = np.log(r)
             pen = lr**2 + ((r < BAD_LO) | (r > BAD_HI))
             cost += np.bincount(owner, weights=pen, minlength=n)
+            heavy += np.bincount(owner, weights=pen * (r > 1.0), minlength=n)
             kept += np.bincount(owner, minlength=n)
             np.maximum.at(dev, owner, np.abs(lr))
-        cost += np.abs(kept * vsub - vfluid) / vsub
-        return cost, kept, dev
+        cost += COVERAGE_WEIGHT * np.abs(kept * vsub - vfluid) / vtarget
+        return cost, kept, dev, heavy
 
-    def best_leaf(self, lo, ext):
-        """Cheapest sub-lattice per cell: (K, cost, kept, dev).
+    def best_leaf(self, lo, ext, vol_ref=None):
+        """Cheapest sub-lattice per cell: (K, cost, kept, dev, heavy) (see evaluate).
 
-        Candidates whose sub-cells are more than 2:1 anisotropic are skipped
-        unless no candidate of the cell is that isotropic (a cell thinner than
-        half its target spacing).
+        Candidates whose sub-cells are more than MAX_ANISOTROPY : 1 anisotropic pay
+        ANISOTROPY_PENALTY per particle (so a split into cells too thin for their
+        target spacing is not taken).
         """
         n, d = lo.shape
-        vfluid = self.fluid_volume(lo, ext)
-        s_c = self.spacing(self.geo.phi(lo + 0.5 * ext))
+        vfluid, ref = self.fluid_volume(lo, ext, 2 * PROBES[d]) if vol_ref is None else vol_ref
+        s_c = self.spacing(self.geo.phi(ref))
+        vtarget = s_c**d
         f = np.maximum(1, np.floor(ext / s_c[:, None] + 1e-9)).astype(np.int64)
         cands = [f + np.array(bits, dtype=np.int64) for bits in itertools.product((0, 1), repeat=d)]
         cands.append(np.maximum(f - 1, 1))
-        aniso = [np.max(ext / K, axis=1) / np.min(ext / K, axis=1) for K in cands]
-        any_iso = np.any([a <= MAX_ANISOTROPY * (1 + 1e-9) for a in aniso], axis=0)
         best_K = cands[0].copy()
         best_cost = np.full(n, np.inf)
         best_kept = np.zeros(n)
         best_dev = np.zeros(n)
-        for K, an in zip(cands, aniso):
-            allowed = (an <= MAX_ANISOTROPY * (1 + 1e-9)) | ~any_iso
-            cost, kept, dev = self.evaluate(lo, ext, K, vfluid)
-            better = allowed & (cost < best_cost - 1e-12)
+        best_heavy = np.zeros(n)
+        for K in cands:
+            cost, kept, dev, heavy = self.evaluate(lo, ext, K, vfluid, vtarget)
+            sub = ext / K
+            too_aniso = np.max(sub, axis=1) > MAX_ANISOTROPY * (1 + 1e-9) * np.min(sub, axis=1)
+            cost = cost + ANISOTROPY_PENALTY * kept * too_aniso
+            better = cost < best_cost - 1e-12
             best_K[better] = K[better]
-            best_cost[better], best_kept[better], best_dev[better] = cost[better], kept[better], dev[better]
-        return best_K, best_cost, best_kept, best_dev
+            best_cost[better], best_kept[better] = cost[better], kept[better]
+            best_dev[better], best_heavy[better] = dev[better], heavy[better]
+        return best_K, best_cost, best_kept, best_dev, best_heavy
 
     # -- refinement ------------------------------------------------------------
     def leaves(self):
         """Refine the base cells; return the leaves (lo, ext, K)."""
         d = self.dim
         lo, ext = self.base_cells()
-        K, cost, kept, dev = self.best_leaf(lo, ext)
+        K, cost, kept, dev, _ = self.best_leaf(lo, ext)
         out_lo, out_ext, out_K = [], [], []
         # split options: every non-empty subset of axes, halved
         subsets = [np.array(bits, dtype=bool) for bits in itertools.product((0, 1), repeat=d) if any(bits)]
+        quarters = np.array(list(itertools.product((0, 1), repeat=d)), dtype=np.float64)
         lg = math.log(GOOD_HI)
         while len(lo):
             good = (dev <= lg) & (dev <= -math.log(GOOD_LO)) & (cost <= kept * lg**2 + 0.5)
-            good |= kept == 0
             splittable = ext / 2 >= self.dx * (1 - 1e-6)  # (n, d)
             final = good | ~np.any(splittable, axis=1)
             out_lo.append(lo[final]), out_ext.append(ext[final]), out_K.append(K[final])
@@ -454,24 +487,47 @@ class _Sampler:
                 break
             best_split = np.full(len(cand), np.inf)
             best_opt = np.full(len(cand), -1)
+            best_hope = np.full(len(cand), np.inf)
+            hope_opt = np.full(len(cand), -1)
             options = []
+            # fluid volume and centroid of the 2^d quarter cells, probed once; every split option's
+            # children are unions of them
+            nq = len(quarters)
+            q_lo = (lo[cand][:, None, :] + quarters[None] * ext[cand][:, None, :] / 2).reshape(-1, d)
+            q_vol, q_ref = self.fluid_volume(q_lo, np.repeat(ext[cand] / 2, nq, axis=0), PROBES[d])
+            q_vol, q_mom = q_vol.reshape(-1, nq), (q_ref * q_vol[:, None]).reshape(-1, nq, d)
             for o, sub in enumerate(subsets):
                 ok = np.all(splittable[cand][:, sub], axis=1)
-                offs = np.array([bits for bits in itertools.product((0, 1), repeat=d) if not np.any(np.array(bits)[~sub])], dtype=np.float64)
+                kids = [bits for bits in itertools.product((0, 1), repeat=d) if not np.any(np.array(bits)[~sub])]
+                offs = np.array(kids, dtype=np.float64)
                 nc = len(offs)
                 pc = cand[ok]
                 half = np.where(sub, 0.5, 1.0)
                 c_ext = np.repeat(ext[pc] * half, nc, axis=0)
                 c_lo = (lo[pc][:, None, :] + offs[None] * (ext[pc] * half)[:, None, :]).reshape(-1, d)
                 parent = np.repeat(np.nonzero(ok)[0], nc)
-                res = self.best_leaf(c_lo, c_ext)
+                member = np.array([[np.all(quarters[q][sub] == np.array(b)[sub]) for q in range(nq)] for b in kids], dtype=np.float64)
+                c_vol = (q_vol[ok] @ member.T).reshape(-1)  # (n_ok * nc)
+                c_mom = np.einsum("nqa,cq->nca", q_mom[ok], member).reshape(-1, d)
+                c_ref = np.where(c_vol[:, None] > 0, c_mom / np.maximum(c_vol, 1e-300)[:, None], c_lo + 0.5 * c_ext)
+                res = self.best_leaf(c_lo, c_ext, (c_vol, c_ref))
                 sc = np.full(len(cand), np.inf)
                 sc[ok] = np.bincount(parent, weights=res[1], minlength=len(cand))[ok]
                 better = sc < best_split - 1e-12
                 best_split[better] = sc[better]
                 best_opt[better] = o
-                options.append((parent, c_lo, c_ext) + res)
+                # optimistic: a child that can still split may shed the cost of its too heavy particles
+                c_can = np.any(c_ext / 2 >= self.dx * (1 - 1e-6), axis=1)
+                hc = np.full(len(cand), np.inf)
+                hc[ok] = np.bincount(parent, weights=res[1] - res[4] * c_can, minlength=len(cand))[ok]
+                better = hc < best_hope - 1e-12
+                best_hope[better] = hc[better]
+                hope_opt[better] = o
+                options.append((parent, c_lo, c_ext) + res[:4])
             do = best_split < SPLIT_GAIN * cost[cand]
+            hope = ~do & (best_hope < SPLIT_GAIN * cost[cand])
+            best_opt[hope] = hope_opt[hope]
+            do |= hope
             stay = cand[~do]
             out_lo.append(lo[stay]), out_ext.append(ext[stay]), out_K.append(K[stay])
             nxt = [[] for _ in range(6)]

@@ -10,6 +10,11 @@ z = 0 in 2-D, ``dim`` a run-time int):
    otherwise it is a *surface* particle.  A particle with fewer than a quarter of
    the nominal neighbour count (unit-ball volume * (h_i / r_i)^d, about 20 in 2-D
    and 45 in 3-D, so a threshold of about 5 / 11) is a surface particle too.
+   Mixed sizes: a neighbour j larger than i covers a wider angle, so for it the
+   cone is widened by asin(r_j / 2 r_ij) - asin(r_i / 2 r_ij) (r = spacing
+   (m / rho_0)^(1/d)); equal or smaller neighbours use the plain 30 degrees.
+   Without this, a fine particle resting on coarser ones (1:8 in mass) sees the
+   gaps between them and is flagged surface.
 
    Walls are not a free surface.  They enter the test exactly as neighbours do:
    near a wall the solid (outside the domain box, inside an obstacle box) is
@@ -38,7 +43,7 @@ z = 0 in 2-D, ``dim`` a run-time int):
    sweeps: initialisation only).
 
    Warm start: the sweeps start from the previous step's phi *raised by*
-   ``warm_inflation * r_i`` (default 0.5 r_i), phi_max at most.  Without the
+   ``warm_inflation * r_i`` (default 0.25 r_i), phi_max at most.  Without the
    raise, a value that is too low (the surface moved away, or a particle was
    briefly flagged surface by mistake: the cone test does that on rough rims)
    is an almost-consistent distance field, which min-plus sweeps hardly lift
@@ -48,7 +53,7 @@ z = 0 in 2-D, ``dim`` a run-time int):
    values that are too low rise by at least warm_inflation * r_i per step.  The
    price: particles further than k hops from every surface particle (beyond the
    reach of this step's sweeps) are biased up by about warm_inflation * r per k
-   hops of depth (5 % of the depth at the defaults).
+   hops of depth (with 4 sweeps of about 2.5 r each: 2.5 % of the depth).
 
 3. **Smoothing and temporal clamp.**  phi_i <- sum_j V_j phi_j W_ij / sum_j V_j W_ij
    (V_j = m_j / rho_0, self term included) for the interior particles; surface
@@ -66,12 +71,13 @@ import warp as wp
 from ..boundary import inside_box
 from ..kernels import kernel_w, pair_support
 
-#: cos(30 deg): half-angle of the cone of the surface test
+#: half-angle of the cone of the surface test (30 degrees) and its cosine
+CONE_ANGLE = 0.5235987755982988
 COS_CONE = 0.8660254037844386
 #: a particle with fewer neighbours (fluid + virtual wall) than this fraction of the nominal count is a surface particle
 FEW_NEIGHBOURS = 0.25
 #: warm start: the previous phi raised by this many particle spacings before the sweeps (module docstring)
-WARM_INFLATION = 0.5
+WARM_INFLATION = 0.25
 #: full propagation: host check of the "changed" flag every this many sweeps (even: keeps the ping-pong parity)
 FULL_BATCH = 8
 #: full propagation: safety bound on the number of sweeps
@@ -136,6 +142,20 @@ def spacing(m: float, rest_density: float, dim: int) -> float:
     return wp.pow(m / rest_density, 1.0 / float(dim))
 
 
+@wp.func
+def cone_cos(ri: float, rj: float, r: float) -> float:
+    """cos of the cone half-angle for a neighbour of spacing rj at distance r from a particle of spacing ri.
+
+    30 degrees for neighbours no larger than the particle (SPEC 2); a larger
+    neighbour covers a wider angle (its extent rj/2 seen from distance r), so the
+    cone is widened by the difference of the angular radii asin(rj / 2r) - asin(ri / 2r).
+    """
+    if rj <= ri:
+        return COS_CONE
+    wide = wp.asin(wp.min(0.5 * rj / r, 1.0)) - wp.asin(wp.min(0.5 * ri / r, 1.0))
+    return wp.cos(CONE_ANGLE + wide)
+
+
 @wp.kernel
 def surface_detect_kernel(
     grid: wp.uint64,
@@ -156,8 +176,9 @@ def surface_detect_kernel(
     xi = x[i]
     hi = h[i]
     ri = spacing(m[i], rest_density, dim)
-    # virtual wall lattice: offsets k r_i, |k| <= K
-    K = int(hi / ri)
+    # virtual wall lattice: offsets k rv, |k| <= K; rv = r_i (h_i = eta r_i, so K = 2), at most 4 points per support radius
+    rv = wp.max(ri, 0.25 * hi)
+    K = int(hi / rv)
     kz = K
     if dim == 2:
         kz = 0
@@ -179,7 +200,7 @@ def surface_detect_kernel(
         for a in range(-K, K + 1):
             for b in range(-K, K + 1):
                 for c in range(-kz, kz + 1):
-                    off = wp.vec3(float(a), float(b), float(c)) * ri
+                    off = wp.vec3(float(a), float(b), float(c)) * rv
                     rr = wp.length(off)
                     if rr > 0.0 and rr < hi:
                         if in_solid(xi + off, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi) == 1:
@@ -206,13 +227,13 @@ def surface_detect_kernel(
             xji = x[j] - xi
             r = wp.length(xji)
             if r < pair_support(hi, h[j]) and r > 1.0e-9 * hi:
-                if wp.dot(xji, n) > COS_CONE * r:
+                if wp.dot(xji, n) > cone_cos(ri, spacing(m[j], rest_density, dim), r) * r:
                     interior = 1
     if interior == 0 and wall == 1:
         for a in range(-K, K + 1):
             for b in range(-K, K + 1):
                 for c in range(-kz, kz + 1):
-                    off = wp.vec3(float(a), float(b), float(c)) * ri
+                    off = wp.vec3(float(a), float(b), float(c)) * rv
                     rr = wp.length(off)
                     if rr > 0.0 and rr < hi:
                         if wp.dot(off, n) > COS_CONE * rr:
