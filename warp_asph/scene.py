@@ -90,8 +90,10 @@ class SolverConfig:
     """largest time step [s]"""
     velocity_floor: float = 0.1
     """speed [m/s] below which the CFL condition no longer grows dt"""
-    grad_h: bool = True
-    """use Omega of SPEC (7) (default); false sets Omega = 1, the constant-h form"""
+    grad_h: bool = False
+    """use Omega of SPEC (7); false (default) sets Omega = 1.  With h from the mass alone
+    (SPEC 1 with rho_0) dh/drho = 0, and the measured hydrostatic pressure is closer to
+    rho_0 g d without it (docs/validation.md: 2-D 0.95-0.98 with, 0.99-1.02 without)."""
 
 
 @dataclass
@@ -344,7 +346,7 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         dt_min=_number(sv, "dt_min", "solver", 1.0e-6, positive=True),
         dt_max=_number(sv, "dt_max", "solver", 0.005, positive=True),
         velocity_floor=_number(sv, "velocity_floor", "solver", 0.1, positive=True),
-        grad_h=_bool(sv, "grad_h", "solver", True),
+        grad_h=_bool(sv, "grad_h", "solver", False),
     )
     if solver.min_iterations > solver.max_iterations:
         raise SceneError("solver.min_iterations", f"must not exceed max_iterations ({solver.max_iterations})")

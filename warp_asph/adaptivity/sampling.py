@@ -83,6 +83,7 @@ with the analytic phi filled in.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -108,6 +109,8 @@ ANISOTROPY_PENALTY = 4.0
 PROBES = {2: 6, 3: 4}
 #: root cells span this many base cells (edge dx_base) per axis
 BASE_GROUP = 2
+#: look two levels deep for cells with particles outside the band that one level does not improve
+LOOKAHEAD_DEEP = True
 #: at most this many sub-lattice points are generated at once (memory bound)
 CHUNK_POINTS = 2_000_000
 
@@ -281,6 +284,12 @@ class FluidGeometry:
 # ---------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=4096)
+def _unit_grid(K: tuple) -> np.ndarray:
+    """Sub-cell centres of a K_1 x ... x K_d lattice in index units ((i + 0.5) per axis)."""
+    return np.stack([q.ravel() for q in np.meshgrid(*[np.arange(k) + 0.5 for k in K], indexing="ij")], axis=1)
+
+
 def _sublattice(lo, ext, K, cells=None):
     """Sub-cell centres of cells (lo, ext) with K (n, d) points per axis: (cell index, points).
 
@@ -297,13 +306,15 @@ def _sublattice(lo, ext, K, cells=None):
     key = np.zeros(len(Kc), dtype=np.int64)
     for a in range(d):
         key = key * base + Kc[:, a]
-    ukeys, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    starts = np.nonzero(np.concatenate([[True], skey[1:] != skey[:-1]]))[0]
+    ends = np.concatenate([starts[1:], [len(skey)]])
     owners, points = [], []
-    for g in range(len(ukeys)):
-        kg = Kc[first[g]]
-        sel = cells[inv == g]
-        grid = np.stack([q.ravel() for q in np.meshgrid(*[np.arange(k) + 0.5 for k in kg], indexing="ij")], axis=1)
-        step = ext[sel] / kg
+    for a0, a1 in zip(starts, ends):
+        sel = cells[order[a0:a1]]
+        grid = _unit_grid(tuple(int(k) for k in Kc[order[a0]]))
+        step = ext[sel] / Kc[order[a0]]
         points.append((lo[sel][:, None, :] + grid[None] * step[:, None, :]).reshape(-1, d))
         owners.append(np.repeat(sel, len(grid)))
     return np.concatenate(owners), np.concatenate(points)
@@ -467,76 +478,106 @@ class _Sampler:
         return best_K, best_cost, best_kept, best_dev, best_heavy
 
     # -- refinement ------------------------------------------------------------
+    def _good(self, cost, kept, dev):
+        """Leaves accepted without look-ahead: every m / m_opt in [GOOD_LO, GOOD_HI], little volume error."""
+        lg = math.log(GOOD_HI)
+        return (dev <= lg) & (dev <= -math.log(GOOD_LO)) & (cost <= kept * lg**2 + 0.5)
+
+    def _splittable(self, ext):
+        return ext / 2 >= self.dx * (1 - 1e-6)
+
+    def _split(self, lo, ext, depth):
+        """Best way to split each cell (halving a non-empty subset of its axes).
+
+        Returns (cost, option, options): cost = summed cost of the children of the
+        best option (inf where no option applies); each child costs its best leaf,
+        or with depth 2 the cheaper of that and its own best split.  options[o] =
+        (parent, c_lo, c_ext, K, cost, kept, dev, heavy) of option o's children
+        (best-leaf data).
+        """
+        n, d = lo.shape
+        splittable = self._splittable(ext)
+        # fluid volume and centroid of the 2^d quarter cells, probed once; every option's children
+        # are unions of them
+        quarters = self.quarters
+        nq = len(quarters)
+        q_lo = (lo[:, None, :] + quarters[None] * ext[:, None, :] / 2).reshape(-1, d)
+        q_vol, q_ref = self.fluid_volume(q_lo, np.repeat(ext / 2, nq, axis=0), PROBES[d])
+        q_vol, q_mom = q_vol.reshape(-1, nq), (q_ref * q_vol[:, None]).reshape(-1, nq, d)
+        best = np.full(n, np.inf)
+        opt = np.full(n, -1)
+        options = []
+        for o, sub in enumerate(self.subsets):
+            ok = np.all(splittable[:, sub], axis=1)
+            kids = [bits for bits in itertools.product((0, 1), repeat=d) if not np.any(np.array(bits)[~sub])]
+            offs = np.array(kids, dtype=np.float64)
+            nc = len(offs)
+            half = np.where(sub, 0.5, 1.0)
+            c_ext = np.repeat(ext[ok] * half, nc, axis=0)
+            c_lo = (lo[ok][:, None, :] + offs[None] * (ext[ok] * half)[:, None, :]).reshape(-1, d)
+            parent = np.repeat(np.nonzero(ok)[0], nc)
+            member = np.array([[np.all(quarters[q][sub] == np.array(b)[sub]) for q in range(nq)] for b in kids], dtype=np.float64)
+            c_vol = (q_vol[ok] @ member.T).reshape(-1)
+            c_mom = np.einsum("nqa,cq->nca", q_mom[ok], member).reshape(-1, d)
+            c_ref = np.where(c_vol[:, None] > 0, c_mom / np.maximum(c_vol, 1e-300)[:, None], c_lo + 0.5 * c_ext)
+            res = self.best_leaf(c_lo, c_ext, (c_vol, c_ref))
+            ccost = res[1]
+            if depth > 1:
+                deeper = ~self._good(res[1], res[2], res[3]) & np.any(self._splittable(c_ext), axis=1)
+                if deeper.any():
+                    ccost = ccost.copy()
+                    ccost[deeper] = np.minimum(ccost[deeper], self._split(c_lo[deeper], c_ext[deeper], depth - 1)[0])
+            sc = np.full(n, np.inf)
+            sc[ok] = np.bincount(parent, weights=ccost, minlength=n)[ok]
+            better = sc < best - 1e-12
+            best[better] = sc[better]
+            opt[better] = o
+            options.append((parent, c_lo, c_ext) + res)
+        return best, opt, options
+
     def leaves(self):
-        """Refine the base cells; return the leaves (lo, ext, K)."""
+        """Refine the root cells; return the leaves (lo, ext, K).
+
+        Level by level: a cell that is not good splits by the option whose
+        children cost least, if that is below SPLIT_GAIN x its leaf cost; a cell
+        with particles outside the band that no split improves gets a second
+        look two levels deep (LOOKAHEAD_DEEP).
+        """
         d = self.dim
+        self.subsets = [np.array(bits, dtype=bool) for bits in itertools.product((0, 1), repeat=d) if any(bits)]
+        self.quarters = np.array(list(itertools.product((0, 1), repeat=d)), dtype=np.float64)
         lo, ext = self.base_cells()
         K, cost, kept, dev, _ = self.best_leaf(lo, ext)
-        out_lo, out_ext, out_K = [], [], []
-        # split options: every non-empty subset of axes, halved
-        subsets = [np.array(bits, dtype=bool) for bits in itertools.product((0, 1), repeat=d) if any(bits)]
-        quarters = np.array(list(itertools.product((0, 1), repeat=d)), dtype=np.float64)
-        lg = math.log(GOOD_HI)
+        out = [[], [], []]
+        bad_dev = min(math.log(BAD_HI), -math.log(BAD_LO))
         while len(lo):
-            good = (dev <= lg) & (dev <= -math.log(GOOD_LO)) & (cost <= kept * lg**2 + 0.5)
-            splittable = ext / 2 >= self.dx * (1 - 1e-6)  # (n, d)
-            final = good | ~np.any(splittable, axis=1)
-            out_lo.append(lo[final]), out_ext.append(ext[final]), out_K.append(K[final])
+            final = self._good(cost, kept, dev) | ~np.any(self._splittable(ext), axis=1)
+            for lst, arr in zip(out, (lo, ext, K)):
+                lst.append(arr[final])
             cand = np.nonzero(~final)[0]
             if len(cand) == 0:
                 break
-            best_split = np.full(len(cand), np.inf)
-            best_opt = np.full(len(cand), -1)
-            best_hope = np.full(len(cand), np.inf)
-            hope_opt = np.full(len(cand), -1)
-            options = []
-            # fluid volume and centroid of the 2^d quarter cells, probed once; every split option's
-            # children are unions of them
-            nq = len(quarters)
-            q_lo = (lo[cand][:, None, :] + quarters[None] * ext[cand][:, None, :] / 2).reshape(-1, d)
-            q_vol, q_ref = self.fluid_volume(q_lo, np.repeat(ext[cand] / 2, nq, axis=0), PROBES[d])
-            q_vol, q_mom = q_vol.reshape(-1, nq), (q_ref * q_vol[:, None]).reshape(-1, nq, d)
-            for o, sub in enumerate(subsets):
-                ok = np.all(splittable[cand][:, sub], axis=1)
-                kids = [bits for bits in itertools.product((0, 1), repeat=d) if not np.any(np.array(bits)[~sub])]
-                offs = np.array(kids, dtype=np.float64)
-                nc = len(offs)
-                pc = cand[ok]
-                half = np.where(sub, 0.5, 1.0)
-                c_ext = np.repeat(ext[pc] * half, nc, axis=0)
-                c_lo = (lo[pc][:, None, :] + offs[None] * (ext[pc] * half)[:, None, :]).reshape(-1, d)
-                parent = np.repeat(np.nonzero(ok)[0], nc)
-                member = np.array([[np.all(quarters[q][sub] == np.array(b)[sub]) for q in range(nq)] for b in kids], dtype=np.float64)
-                c_vol = (q_vol[ok] @ member.T).reshape(-1)  # (n_ok * nc)
-                c_mom = np.einsum("nqa,cq->nca", q_mom[ok], member).reshape(-1, d)
-                c_ref = np.where(c_vol[:, None] > 0, c_mom / np.maximum(c_vol, 1e-300)[:, None], c_lo + 0.5 * c_ext)
-                res = self.best_leaf(c_lo, c_ext, (c_vol, c_ref))
-                sc = np.full(len(cand), np.inf)
-                sc[ok] = np.bincount(parent, weights=res[1], minlength=len(cand))[ok]
-                better = sc < best_split - 1e-12
-                best_split[better] = sc[better]
-                best_opt[better] = o
-                # optimistic: a child that can still split may shed the cost of its too heavy particles
-                c_can = np.any(c_ext / 2 >= self.dx * (1 - 1e-6), axis=1)
-                hc = np.full(len(cand), np.inf)
-                hc[ok] = np.bincount(parent, weights=res[1] - res[4] * c_can, minlength=len(cand))[ok]
-                better = hc < best_hope - 1e-12
-                best_hope[better] = hc[better]
-                hope_opt[better] = o
-                options.append((parent, c_lo, c_ext) + res[:4])
-            do = best_split < SPLIT_GAIN * cost[cand]
-            hope = ~do & (best_hope < SPLIT_GAIN * cost[cand])
-            best_opt[hope] = hope_opt[hope]
-            do |= hope
+            best, opt, options = self._split(lo[cand], ext[cand], 1)
+            do = best < SPLIT_GAIN * cost[cand]
+            groups = [(cand, do, opt, options)]
+            stuck = np.nonzero(~do & (dev[cand] > bad_dev))[0]
+            if LOOKAHEAD_DEEP and len(stuck):
+                best2, opt2, options2 = self._split(lo[cand[stuck]], ext[cand[stuck]], 2)
+                do2 = best2 < SPLIT_GAIN * cost[cand[stuck]]
+                do[stuck] = do2
+                groups[0] = (cand, do & ~np.isin(np.arange(len(cand)), stuck), opt, options)
+                groups.append((cand[stuck], do2, opt2, options2))
             stay = cand[~do]
-            out_lo.append(lo[stay]), out_ext.append(ext[stay]), out_K.append(K[stay])
+            for lst, arr in zip(out, (lo, ext, K)):
+                lst.append(arr[stay])
             nxt = [[] for _ in range(6)]
-            for o, (parent, c_lo, c_ext, cK, ccost, ckept, cdev) in enumerate(options):
-                sel = do[parent] & (best_opt[parent] == o)
-                for lst, arr in zip(nxt, (c_lo, c_ext, cK, ccost, ckept, cdev)):
-                    lst.append(arr[sel])
+            for _, gdo, gopt, goptions in groups:
+                for o, (parent, c_lo, c_ext, cK, ccost, ckept, cdev, _) in enumerate(goptions):
+                    sel = gdo[parent] & (gopt[parent] == o)
+                    for lst, arr in zip(nxt, (c_lo, c_ext, cK, ccost, ckept, cdev)):
+                        lst.append(arr[sel])
             lo, ext, K, cost, kept, dev = (np.concatenate(v) for v in nxt)
-        return np.concatenate(out_lo), np.concatenate(out_ext), np.concatenate(out_K)
+        return tuple(np.concatenate(v) for v in out)
 
     def particles(self):
         lo, ext, K = self.leaves()
