@@ -16,7 +16,7 @@ from warp_asph.simulation import lattice_density_factor
 from warp_asph.solver import Model, Solver
 
 
-def _setup(dim, n_side, seed=0, ratio=100.0):
+def _setup(dim, n_side, seed=0, ratio=100.0, delay=1):
     rng = np.random.default_rng(seed)
     L = 1.0
     dx = L / n_side
@@ -46,6 +46,7 @@ def _setup(dim, n_side, seed=0, ratio=100.0):
     st.set_from_numpy({"x": x, "v": v, "m": m, "h": h, "id": np.arange(n), "cls": np.full(n, 2), "phi": phi, "rho": np.full(n, 1000.0)})
     solver = Solver(model)
     solver.adaptivity = ad
+    ad.params.split_delay = delay  # the persistence rule has its own test
     ad.update_h_max(st)
     solver.neighbours(st)
     return ad, solver, st
@@ -105,7 +106,7 @@ def test_one_operation_per_particle_per_step(dim):
         wp.launch(
             ops.merge_redistribute_kernel,
             dim=n,
-            inputs=[solver.grid.id, ap, mode, st.m_opt, st.cls, st.beta, st.rho],
+            inputs=[solver.grid.id, ap, mode, st.m_opt, st.cls, st.split_wait, st.beta, st.rho],
             outputs=[st.x, st.v, st.m, st.h, st.rho_o, st.v_o, st.claim, st.deleted, ad.counters],
             device=DEVICE,
         )
@@ -186,3 +187,13 @@ def test_compaction_moves_every_persistent_field():
     for f in FIELDS:
         if f.persistent:
             assert np.array_equal(after[f.name], before[f.name][keep]), f.name
+
+
+def test_split_and_merge_wait_for_a_persistent_class():
+    """SPEC 8: a particle must be L (or S) for several consecutive steps before it splits (merges)."""
+    ad, solver, st = _setup(2, 30, seed=9, delay=3)
+    c1 = ad.distribute(solver, st)
+    c2 = ad.distribute(solver, st)
+    assert c1.splits == c1.merges == c2.splits == c2.merges == 0
+    c3 = ad.distribute(solver, st)
+    assert c3.splits > 0 and c3.merges > 0

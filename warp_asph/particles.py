@@ -37,7 +37,7 @@ FIELDS: tuple[Field, ...] = (
     Field("phi", float, "distance to the free surface [m] (SPEC 2)"),
     Field("rho_o", float, "blending target density rho_o of SPEC (4)"),
     Field("v_o", wp.vec3, "blending target velocity v_o of SPEC (5)"),
-    Field("split_wait", wp.int32, "consecutive steps in class L (SPEC 8: split only when persistent)"),
+    Field("split_wait", wp.int32, "consecutive steps in the current class (SPEC 8: split / merge only when persistent)"),
     # scratch
     Field("x_old", wp.vec3, "position at the start of the step", persistent=False),
     Field("v_adv", wp.vec3, "advected velocity v + dt a_nonpressure", persistent=False),

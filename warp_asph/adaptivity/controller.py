@@ -146,7 +146,7 @@ class Adaptivity:
             wp.launch(
                 ops.merge_redistribute_kernel,
                 dim=n,
-                inputs=[solver.grid.id, ap, mode, state.m_opt, state.cls, state.beta, state.rho],
+                inputs=[solver.grid.id, ap, mode, state.m_opt, state.cls, state.split_wait, state.beta, state.rho],
                 outputs=[state.x, state.v, state.m, state.h, state.rho_o, state.v_o, state.claim, state.deleted, self.counters],
                 device=dev,
             )

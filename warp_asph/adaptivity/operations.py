@@ -52,7 +52,7 @@ class AdaptParams:
     eta: float
     #: largest number of children of one split (SPEC 3: 16)
     max_children: int
-    #: steps a particle must stay in class L before it splits (SPEC 8)
+    #: steps a particle must stay in class L before it splits, or in class S before it merges (SPEC 8)
     split_delay: int
     #: merge / redistribution partners within this fraction of the pair support (SPEC 3)
     partner_radius: float
@@ -106,16 +106,18 @@ def classify_kernel(
         c = CLASS_l
     else:
         c = CLASS_L
+    # steps spent in the current class: splits and merges need a persistent class (SPEC 8),
+    # so that noise in the sizing field does not make particles flip between them
+    age = int(1)
+    if cls[i] == c:
+        age = split_wait[i] + 1
+    split_wait[i] = age
     cls[i] = c
     claim[i] = 0
     ns = int(0)
-    if c == CLASS_L:
-        split_wait[i] = split_wait[i] + 1
-        if beta[i] <= 0.0 and split_wait[i] >= ap.split_delay:
-            ns = wp.min(int(r + 0.5), ap.max_children)
-            wp.atomic_add(children_total, 0, ns - 1)
-    else:
-        split_wait[i] = 0
+    if c == CLASS_L and beta[i] <= 0.0 and age >= ap.split_delay:
+        ns = wp.min(int(r + 0.5), ap.max_children)
+        wp.atomic_add(children_total, 0, ns - 1)
     n_split[i] = ns
 
 
@@ -226,6 +228,7 @@ def merge_redistribute_kernel(
     mode: int,
     m_opt: wp.array(dtype=float),
     cls: wp.array(dtype=wp.int32),
+    class_age: wp.array(dtype=wp.int32),
     beta: wp.array(dtype=float),
     rho: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
@@ -246,7 +249,7 @@ def merge_redistribute_kernel(
     """
     i = wp.tid()
     c = cls[i]
-    if mode == 0 and c != CLASS_S:
+    if mode == 0 and (c != CLASS_S or class_age[i] < ap.split_delay):
         return
     if mode == 1 and c != CLASS_l:
         return

@@ -486,12 +486,13 @@ class _Sampler:
     def _splittable(self, ext):
         return ext / 2 >= self.dx * (1 - 1e-6)
 
-    def _split(self, lo, ext, depth):
+    def _split(self, lo, ext, depth, subsets=None):
         """Best way to split each cell (halving a non-empty subset of its axes).
 
         Returns (cost, option, options): cost = summed cost of the children of the
         best option (inf where no option applies); each child costs its best leaf,
-        or with depth 2 the cheaper of that and its own best split.  options[o] =
+        or with depth 2 the cheaper of that and its own best split along the same
+        axes or along all of them.  options[o] =
         (parent, c_lo, c_ext, K, cost, kept, dev, heavy) of option o's children
         (best-leaf data).
         """
@@ -506,8 +507,10 @@ class _Sampler:
         q_vol, q_mom = q_vol.reshape(-1, nq), (q_ref * q_vol[:, None]).reshape(-1, nq, d)
         best = np.full(n, np.inf)
         opt = np.full(n, -1)
+        hope = np.full(n, np.inf)
+        hope_opt = np.full(n, -1)
         options = []
-        for o, sub in enumerate(self.subsets):
+        for o, sub in enumerate(self.subsets if subsets is None else subsets):
             ok = np.all(splittable[:, sub], axis=1)
             kids = [bits for bits in itertools.product((0, 1), repeat=d) if not np.any(np.array(bits)[~sub])]
             offs = np.array(kids, dtype=np.float64)
@@ -526,14 +529,23 @@ class _Sampler:
                 deeper = ~self._good(res[1], res[2], res[3]) & np.any(self._splittable(c_ext), axis=1)
                 if deeper.any():
                     ccost = ccost.copy()
-                    ccost[deeper] = np.minimum(ccost[deeper], self._split(c_lo[deeper], c_ext[deeper], depth - 1)[0])
+                    # the children split again along the same axes, or along all
+                    inner = [sub] if sub.all() else [sub, self.subsets[-1]]
+                    ccost[deeper] = np.minimum(ccost[deeper], self._split(c_lo[deeper], c_ext[deeper], depth - 1, inner)[0])
             sc = np.full(n, np.inf)
             sc[ok] = np.bincount(parent, weights=ccost, minlength=n)[ok]
             better = sc < best - 1e-12
             best[better] = sc[better]
             opt[better] = o
+            # optimistic: a child that can still split may shed the cost of its too heavy particles
+            hc = np.full(n, np.inf)
+            c_can = np.any(self._splittable(c_ext), axis=1)
+            hc[ok] = np.bincount(parent, weights=np.minimum(ccost, res[1] - res[4] * c_can), minlength=n)[ok]
+            better = hc < hope - 1e-12
+            hope[better] = hc[better]
+            hope_opt[better] = o
             options.append((parent, c_lo, c_ext) + res)
-        return best, opt, options
+        return best, opt, hope, hope_opt, options
 
     def leaves(self):
         """Refine the root cells; return the leaves (lo, ext, K).
@@ -557,13 +569,17 @@ class _Sampler:
             cand = np.nonzero(~final)[0]
             if len(cand) == 0:
                 break
-            best, opt, options = self._split(lo[cand], ext[cand], 1)
+            best, opt, hope, hope_opt, options = self._split(lo[cand], ext[cand], 1)
             do = best < SPLIT_GAIN * cost[cand]
             groups = [(cand, do, opt, options)]
             stuck = np.nonzero(~do & (dev[cand] > bad_dev))[0]
             if LOOKAHEAD_DEEP and len(stuck):
-                best2, opt2, options2 = self._split(lo[cand[stuck]], ext[cand[stuck]], 2)
+                best2, opt2, hope2, hope_opt2, options2 = self._split(lo[cand[stuck]], ext[cand[stuck]], 2)
                 do2 = best2 < SPLIT_GAIN * cost[cand[stuck]]
+                # last resort: the optimistic estimate (too heavy children refine further)
+                h2 = ~do2 & (hope2 < SPLIT_GAIN * cost[cand[stuck]])
+                opt2[h2] = hope_opt2[h2]
+                do2 |= h2
                 do[stuck] = do2
                 groups[0] = (cand, do & ~np.isin(np.arange(len(cand)), stuck), opt, options)
                 groups.append((cand[stuck], do2, opt2, options2))
