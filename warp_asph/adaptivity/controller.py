@@ -18,8 +18,9 @@ from ..kernels import ETA
 from ..particles import ParticleArrays
 from . import operations as ops
 
-#: default phi_max as a multiple of the base (coarsest) spacing
-PHI_MAX_BASE_SPACINGS = 3.0
+#: largest growth of the particle spacing per unit depth at the surface, d s / d phi
+#: (sets the default phi_max: see base_masses)
+SPACING_GRADIENT = 0.3
 
 
 @dataclass
@@ -35,14 +36,23 @@ class AdaptivityCounters:
 
 
 def base_masses(scene, lattice_factor: float) -> tuple[float, float, float]:
-    """(m_fine, m_base, phi_max) of a scene: spacing is the finest spacing, ratio = m_base / m_fine."""
+    """(m_fine, m_base, phi_max) of a scene: spacing is the finest spacing, ratio = m_base / m_fine.
+
+    Default phi_max: with SPEC (2) the mass grows linearly with depth, so the spacing
+    s = s_fine (1 + phi / (alpha phi_max))^(1/d) grows fastest at the surface, at
+    ds/dphi = s_fine / (d alpha phi_max).  Neighbours of very different size make the
+    symmetric-h density estimate inconsistent, so the default keeps that growth at
+    SPACING_GRADIENT: phi_max = ratio * s_fine / (d * 0.3), i.e. ratio^(1 - 1/d) / (0.3 d)
+    base spacings (2-D, 1:100: 16.7 base spacings; three base spacings, a first guess,
+    made the spacing grow by 1.7 spacings per spacing of depth and the tank boiled).
+    """
     dim = scene.dimension
     dx = scene.fluid.spacing
     m_fine = scene.fluid.rest_density * dx**dim / lattice_factor
     ratio = scene.adaptivity.ratio
     m_base = m_fine * ratio
-    dx_base = dx * ratio ** (1.0 / dim)
-    phi_max = scene.adaptivity.phi_max if scene.adaptivity.phi_max is not None else PHI_MAX_BASE_SPACINGS * dx_base
+    phi_default = ratio * dx / (dim * SPACING_GRADIENT)
+    phi_max = scene.adaptivity.phi_max if scene.adaptivity.phi_max is not None else phi_default
     return m_fine, m_base, phi_max
 
 

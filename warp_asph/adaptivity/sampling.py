@@ -37,45 +37,64 @@ Target size
     the volume m S / rho_0, so the target spacing is
     s(phi) = dx (m_opt / m_fine)^(1/d) = dx (1 + (ratio - 1) min(phi, phi_max) / phi_max)^(1/d).
 
-Sampling (cell refinement with a one-level look-ahead)
+Sampling (cell refinement with look-ahead)
     1. Base cells of edge ~ dx_base = dx ratio^(1/d) over the fluid's bounding
        box; every block, obstacle and domain face is a grid plane (each interval
        between consecutive planes is cut into round(L / dx_base) equal cells),
        so a cell is either inside or outside every box and only spheres cut
        cells.  With box faces on dx_base multiples of domain_min (the usual
-       scene) this is the grid anchored at domain_min.
-    2. A cell can become a leaf holding a K_1 x ... x K_d sub-lattice (a
-       particle at every sub-cell centre, mass rho_0 * sub-cell volume / S; only
-       points inside the fluid and outside obstacles are kept, seed_fluid's
-       rules).  Candidates: K_i in {k_i, k_i + 1} per axis, k_i =
-       max(1, floor(edge_i / s(centre))), plus the isotropic k - 1.  Mixed
-       K (e.g. 1 x 2) give the mass steps 1, 1/2, 1/4, 1/6, 1/9, ... (2-D) and
-       1, 1/2, 1/4, 1/8, 1/12, ... (3-D) of the cell mass: no two steps more
-       than a factor 2 apart, so every m_opt has a candidate within a factor
-       sqrt(2) (a plain k^d sub-lattice jumps from 1 to 1/4 or 1/8 of the cell
-       mass).  Sub-cell anisotropy is at most 2:1.
-    3. Cost of a candidate = sum over its kept particles of
+       scene) this is the grid anchored at domain_min.  Root cells group 2 base
+       cells per axis (BASE_GROUP).
+    2. Leaf: a cell holding a K_1 x ... x K_d sub-lattice (a particle at every
+       sub-cell centre, mass rho_0 * sub-cell volume / S; only points inside the
+       fluid and outside obstacles are kept, seed_fluid's rules).  Candidates:
+       K_i in {k_i, k_i + 1} per axis, k_i = max(1, floor(edge_i / s(ref))),
+       plus the isotropic k - 1 (ref = the cell centre, or the centroid of the
+       fluid part of a cell a sphere cuts).  Mixed K (1 x 2, 2 x 3, ...) and
+       the 2-base-cell roots make the available masses dense: no two steps more
+       than a factor 1.5 apart between m_base / 2^d and m_base, and 2 below, so
+       every m_opt has a candidate within sqrt(2) (a plain k^d sub-lattice in
+       dx_base cells jumps from m_base to m_base / 4 or / 8).  Sub-cells more
+       than 2:1 anisotropic cost ANISOTROPY_PENALTY per particle.
+    3. Cost of a leaf = sum over its kept particles of
        (ln(m / m_opt))^2 + [m / m_opt outside (0.7, 1.4)]
-       + |kept volume - fluid volume in the cell| / sub-cell volume
-       (the last term, non-zero only in cells a sphere cuts, stops the choice
-       from favouring sub-lattices that happen to put a point inside a sliver).
-       The cheapest candidate is the cell's leaf.  A cell whose leaf keeps every
-       m / m_opt in [0.8, 1.25] stays a leaf; otherwise its 2^d children get their
-       own best leaves and the cell splits if their summed cost is lower (< 0.95 x)
-       than its own.  Children never get smaller than dx.  A plain "split while
-       s varies by > 25 % across the cell" rule fails where the sizing field is
-       steeper than particles can follow (|ds/dphi| = dx (ratio - 1) / (d phi_max)
-       at the surface, ~5 for the 2-D dam break at ratio 100, phi_max = 0.1): it
-       refines down to dx although a particle of spacing dx at depth dx / 2
-       already wants m_opt ~ 6 m_fine.  The look-ahead stops where the children
-       would be too light.
+       + |kept volume - fluid volume in the cell| / s(ref)^d
+       (the last term, non-zero only in cells a sphere cuts, counts the
+       target-size particles missing or in excess there; the fluid volume is
+       probed on a small lattice).  The cheapest candidate is the cell's leaf.
+    4. Split: halving any non-empty subset of the axes (2^d - 1 options: a cell
+       at a flat surface splits across it only and keeps its tangential
+       extent, so that thin surface layers can hold wide particles).  A cell
+       whose leaf keeps every m / m_opt in [0.8, 1.25] stays a leaf; otherwise
+       the option whose children's best leaves cost least is taken if that is
+       below 0.95 x the cell's own cost.  A cell that still has particles
+       outside the band looks two levels deep (children may split again along
+       the same axes or along all), and as a last resort takes an optimistic
+       estimate (children that can still split are not charged for their too
+       heavy particles).  Children never get smaller than dx.
+       Why not "split while s varies by > 25 % across the cell": where the
+       sizing field is steeper than particles can follow (|ds/dphi| =
+       dx (ratio - 1) / (d phi_max) at the surface, ~5 for the 2-D dam break at
+       ratio 100, phi_max = 0.1) that rule refines down to dx although a
+       particle of spacing dx at depth dx / 2 already wants m_opt ~ 6 m_fine;
+       the cost comparison stops where children would be too light.
 
 Consequence for steep sizing fields: m_opt is evaluated at the particle's
 centre, and the surface particles sit half their own spacing deep, so the
 surface layer gets the self-consistent size s_0 = s(s_0 / 2), not dx; for
-the dam break above s_0 ~ 5 dx (m ~ m_base / 4 .. m_base / 2).  A solver whose
-surface detection sets phi = 0 at surface particles would ask for m_fine there
-and split them at once: the two phi conventions must agree.
+the dam break above s_0 ~ 5 dx (m = m_base / 2, 50 m_fine, at depth 0.05).
+adaptivity/surface.py uses another convention: phi = 0 at the *centres* of the
+surface particles.  Under it these surface particles want m_fine and would be
+split at once (class L).  The two must agree: either surface.py starts surface
+particles at phi = r_i / 2 (the geometric distance, as here), or the sampler
+must put a layer exactly dx thick at the surface, which dyadic cells of
+2 dx_base (20 dx in the dam break) cannot do; an experiment with that
+convention here gave only 16-21 % of the particles in the band for steep
+fields (99 % for phi_max = 0.4).
+
+Cost: about 0.2-0.5 ms per seeded particle where spheres cut cells (a 3-D
+sphere seeded with 46 k particles instead of 0.9 M uniform: 10 s), far less
+for boxes (3-D block, 11 k particles instead of 2 M: 0.7 s).
 
 ratio == 1 returns ``seed_fluid(scene)`` itself (same particles, same order)
 with the analytic phi filled in.
@@ -107,7 +126,8 @@ MAX_ANISOTROPY = 2.0
 ANISOTROPY_PENALTY = 4.0
 #: probes per axis that measure the fluid volume of a 1/2^d sub-cell of a cell a sphere cuts (base cells: twice that)
 PROBES = {2: 6, 3: 4}
-#: root cells span this many base cells (edge dx_base) per axis
+#: root cells span this many base cells (edge dx_base) per axis: coarse roots add the mass steps
+#: between m_base and m_base / 2^d (a 2 x 2 root holds 2 x 3 sub-cells of 2/3 m_base)
 BASE_GROUP = 2
 #: look two levels deep for cells with particles outside the band that one level does not improve
 LOOKAHEAD_DEEP = True
@@ -127,7 +147,7 @@ def target_spacing(phi, dx_fine: float, ratio: float, phi_max: float, dim: int):
     return dx_fine * (1.0 + (ratio - 1.0) * q) ** (1.0 / dim)
 
 
-def adaptive_masses(scene, phi_max: float) -> tuple[float, float, float]:
+def adaptive_masses(scene) -> tuple[float, float, float]:
     """(m_fine, m_base, alpha) of a scene: m_fine = rho_0 dx^d / S (seed_fluid's mass), m_base = ratio m_fine."""
     from ..simulation import lattice_density_factor
 
@@ -374,15 +394,14 @@ class _Sampler:
                 kept[-1] = hi[k]  # the last plane sits on the bounding box
             elif kept[-1] != hi[k]:
                 kept.append(hi[k])
+            # each interval between planes: round(L / dx_base) base cells, grouped BASE_GROUP at a time
+            # into root cells (the last root of an interval may hold fewer base cells)
             lines = [kept[0]]
             for a, b in zip(kept[:-1], kept[1:]):
                 n = max(1, int(round((b - a) / self.dx_base)))
-                lines += list(a + (b - a) * np.arange(1, n + 1) / n)
+                j = np.append(np.arange(BASE_GROUP, n, BASE_GROUP), n)
+                lines += list(a + (b - a) * j / n)
             lines = np.array(lines)
-            if BASE_GROUP > 1:
-                # root cells of BASE_GROUP base cells per axis (the last one of an axis may be shorter):
-                # coarse roots give mass steps between m_base and m_base / 2^d (e.g. 2 x 3 sub-cells)
-                lines = np.unique(np.concatenate([lines[::BASE_GROUP], lines[-1:]]))
             axes.append(lines)
         grids = np.meshgrid(*[np.arange(len(a) - 1) for a in axes], indexing="ij")
         idx = np.stack([q.ravel() for q in grids], axis=1)
@@ -596,14 +615,16 @@ class _Sampler:
         return tuple(np.concatenate(v) for v in out)
 
     def particles(self):
+        """Positions (n, d) and masses of the particles of all leaves."""
         lo, ext, K = self.leaves()
         vsub = np.prod(ext, axis=1) / np.prod(K, axis=1)
         xs, ms = [], []
         for part in _chunks(np.prod(K, axis=1)):
             owner, pts = _sublattice(lo, ext, K, part)
             ins = self.geo.inside(pts)
-            xs.append(pts[ins])
-            ms.append(self.rho0 * vsub[owner[ins]] / self.S)
+            owner, pts = owner[ins], pts[ins]
+            xs.append(pts)
+            ms.append(self.rho0 * vsub[owner] / self.S)
         d = self.dim
         x = np.concatenate(xs) if xs else np.zeros((0, d))
         m = np.concatenate(ms) if ms else np.zeros(0)
@@ -633,7 +654,9 @@ def _pack(scene, x, m, phi, v) -> dict[str, np.ndarray]:
     }
 
 
-def seed_adaptive(scene, phi_max: float, *, force_refinement: bool = False) -> dict[str, np.ndarray]:
+def seed_adaptive(
+    scene, phi_max: float, *, force_refinement: bool = False
+) -> dict[str, np.ndarray]:
     """Seed the initial fluid with masses close to m_opt(phi) (SPEC 2); seed_fluid's dict layout.
 
     ``phi_max`` is SPEC (2)'s depth of the base mass [m].  The returned ``phi``
@@ -641,6 +664,11 @@ def seed_adaptive(scene, phi_max: float, *, force_refinement: bool = False) -> d
     SPEC (1) with rho_0, ids are 0..n-1, ``cls`` = 2 ("o"), ``beta`` = 0.  With
     ``scene.adaptivity.ratio == 1`` the particles are seed_fluid's (same order)
     unless ``force_refinement`` runs the general path (tests).
+
+    phi convention: the returned phi and the sizing use the geometric distance
+    (a surface particle has phi = half its spacing).  adaptivity/surface.py sets
+    phi = 0 at the centres of surface particles instead; see the module
+    docstring ("Consequence for steep sizing fields").
     """
     from ..simulation import seed_fluid
 
@@ -650,8 +678,7 @@ def seed_adaptive(scene, phi_max: float, *, force_refinement: bool = False) -> d
     geo = FluidGeometry(scene)
     if float(scene.adaptivity.ratio) == 1.0 and not force_refinement:
         data = seed_fluid(scene)
-        data["phi"] = geo.phi(data["x"][:, :dim])
+        data["phi"] = np.maximum(geo.phi(data["x"][:, :dim]), 0.0)
         return data
-    sampler = _Sampler(scene, phi_max)
-    x, m = sampler.particles()
-    return _pack(scene, x, m, geo.phi(x), geo.velocity(x))
+    x, m = _Sampler(scene, phi_max).particles()
+    return _pack(scene, x, m, np.maximum(geo.phi(x), 0.0), geo.velocity(x))
