@@ -20,7 +20,7 @@ from . import operations as ops
 
 #: largest growth of the particle spacing per unit depth at the surface, d s / d phi
 #: (sets the default phi_max: see base_masses)
-SPACING_GRADIENT = 0.3
+SPACING_GRADIENT = 0.1
 
 
 @dataclass
