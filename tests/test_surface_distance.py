@@ -141,7 +141,7 @@ def test_disc_distance(phi_max):
           f"max |phi - exact| = {err.max() / DX:.3f} dx (off-centre {err[rc > 0.5 * h].max() / DX:.3f} dx), mean {err.mean() / DX:.3f} dx")  # fmt: skip
     assert depth[f].max() < DX  # surface particles are on the rim
     assert f.sum() >= 2 * np.pi * R / DX * 0.9  # and the rim is closed
-    assert np.all(phi[f] == 0.0)
+    assert np.allclose(phi[f], 0.5 * DX, rtol=1e-2)  # a surface particle sits half its spacing inside the surface
     assert err[rc > 0.5 * h].max() < DX
     assert err.max() < 1.5 * DX
 

@@ -243,11 +243,17 @@ def surface_detect_kernel(
 
 
 @wp.kernel
-def distance_init_kernel(surf: wp.array(dtype=wp.int32), phi_max: float, d: wp.array(dtype=float)):
-    """Cold start of the relaxation: 0 on the surface, phi_max elsewhere."""
+def distance_init_kernel(
+    m: wp.array(dtype=float), rest_density: float, dim: int, surf: wp.array(dtype=wp.int32), phi_max: float, d: wp.array(dtype=float)
+):
+    """Cold start of the relaxation: half a spacing on the surface, phi_max elsewhere.
+
+    A surface particle's centre lies half its spacing inside the free surface: phi is
+    the distance to the surface itself, as the initial sampling measures it.
+    """
     i = wp.tid()
     if surf[i] == 1:
-        d[i] = 0.0
+        d[i] = 0.5 * spacing(m[i], rest_density, dim)
     else:
         d[i] = phi_max
 
@@ -263,10 +269,10 @@ def distance_warm_kernel(
     phi_max: float,
     d: wp.array(dtype=float),
 ):
-    """Warm start of the relaxation: 0 on the surface, the previous phi + inflation * r_i elsewhere."""
+    """Warm start of the relaxation: half a spacing on the surface, the previous phi + inflation * r_i elsewhere."""
     i = wp.tid()
     if surf[i] == 1:
-        d[i] = 0.0
+        d[i] = 0.5 * spacing(m[i], rest_density, dim)
     else:
         d[i] = wp.min(phi[i] + inflation * spacing(m[i], rest_density, dim), phi_max)
 
@@ -283,9 +289,9 @@ def distance_sweep_kernel(
     d_out: wp.array(dtype=float),
     changed: wp.array(dtype=wp.int32),
 ):
-    """One Jacobi sweep: d_i = 0 on the surface, else min(phi_max, min_{j != i} d_j + r_ij)."""
+    """One Jacobi sweep: d_i fixed on the surface, else min(phi_max, min_{j != i} d_j + r_ij)."""
     i = wp.tid()
-    best = float(0.0)
+    best = d_in[i]
     if surf[i] == 0:
         xi = x[i]
         hi = h[i]
@@ -430,7 +436,7 @@ class SurfaceDistance:
             device=dev,
         )
         if initial:
-            wp.launch(distance_init_kernel, dim=n, inputs=[surf, phi_max], outputs=[self.d_a], device=dev)
+            wp.launch(distance_init_kernel, dim=n, inputs=[m, rho0, dim, surf, phi_max], outputs=[self.d_a], device=dev)
         else:
             wp.launch(
                 distance_warm_kernel,
