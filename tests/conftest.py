@@ -24,3 +24,39 @@ def root():
 
 #: device the physics tests run on: "cpu" in CI; WARP_ASPH_TEST_DEVICE=cuda:0 on a GPU machine
 DEVICE = os.environ.get("WARP_ASPH_TEST_DEVICE", "cpu")
+
+
+def run_dam_break_front(scene, t_end_T=2.6, shift=0.2):
+    """Run a 2-D dam break scene and return (front_errors(...), sim, mean particle count)."""
+    import numpy as np
+
+    from warp_asph import Simulation
+    from warp_asph.validation import front_errors, surge_front
+
+    a = scene.fluid.blocks[0].max[0] - scene.fluid.blocks[0].min[0]
+    g = -scene.simulation.gravity[1]
+    sim = Simulation(scene, device=DEVICE)
+    p = sim.particles()
+    ts, fs, ns = [0.0], [surge_front(p["position"][:, 0], 2 * p["radius"])], []
+    t_end = t_end_T / np.sqrt(2 * g / a)
+    while sim.time < t_end - 1e-9:
+        sim.advance(0.01)
+        p = sim.particles()
+        ts.append(sim.time)
+        fs.append(surge_front(p["position"][:, 0], 2 * p["radius"]))
+        ns.append(sim.particle_count)
+    return front_errors(ts, fs, a, g=g, shift=shift), sim, float(np.mean(ns))
+
+
+@pytest.fixture(scope="session")
+def example_front(root):
+    """The shipped 2-D dam break at its default resolution (shared by the uniform and adaptive tests)."""
+    import time
+
+    from warp_asph import load_scene
+
+    t0 = time.perf_counter()
+    (T, Zr, Zs, err), sim, n = run_dam_break_front(load_scene(root / "examples" / "dam_break_2d.toml"))
+    wall = time.perf_counter() - t0
+    print("uniform front errors: " + ", ".join(f"T={t:.2f}: {100 * e:+.1f}%" for t, e in zip(T, err)))
+    return T, err, n, wall

@@ -8,34 +8,17 @@ first tabulated point, T = 0.41, the shifted run is behind by about 7 %; the 5 %
 requirement for the shipped example therefore holds from T = 0.8 to 2.5 only, and
 the full-range check is kept as an expected failure that documents the gap."""
 
-from conftest import DEVICE
 import numpy as np
 import pytest
 
-from warp_asph import Simulation, load_scene
-from warp_asph.validation import front_errors, surge_front
-
-SHIFT = 0.2
-
-
-def run_front(scene, t_end_T=2.6):
-    a = scene.fluid.blocks[0].max[0] - scene.fluid.blocks[0].min[0]
-    g = -scene.simulation.gravity[1]
-    sim = Simulation(scene, device=DEVICE)
-    ts, fs = [0.0], [surge_front(sim.particles()["position"][:, 0], scene.fluid.spacing)]
-    t_end = t_end_T / np.sqrt(2 * g / a)
-    while sim.time < t_end - 1e-9:
-        sim.advance(0.01)
-        x = sim.particles()["position"][:, 0]
-        ts.append(sim.time)
-        fs.append(surge_front(x, scene.fluid.spacing))
-    return front_errors(ts, fs, a, g=g, shift=SHIFT), sim
+from conftest import run_dam_break_front
+from warp_asph import load_scene
 
 
 def test_dam_break_coarse_within_10_percent(root):
     scene = load_scene(root / "examples" / "dam_break_2d.toml")
     scene.fluid.spacing = 0.02  # a / 20: the test's coarse resolution
-    (T, Zr, Zs, err), sim = run_front(scene)
+    (T, Zr, Zs, err), sim, _ = run_dam_break_front(scene)
     sel = T <= 2.5
     assert sel.sum() >= 9
     worst = np.abs(err[sel]).max()
@@ -44,16 +27,8 @@ def test_dam_break_coarse_within_10_percent(root):
     assert sim.total_mass() == pytest.approx(float(np.sum(sim.particles()["mass"].astype(np.float64))))
 
 
-@pytest.fixture(scope="module")
-def example_front(root):
-    scene = load_scene(root / "examples" / "dam_break_2d.toml")  # default resolution a / 40
-    (T, Zr, Zs, err), _ = run_front(scene)
-    print("front errors: " + ", ".join(f"T={t:.2f}: {100 * e:+.1f}%" for t, e in zip(T, err)))
-    return T, err
-
-
 def test_shipped_example_within_5_percent_from_T_08(example_front):
-    T, err = example_front
+    T, err, _, _ = example_front
     sel = (T >= 0.8) & (T <= 2.5)
     assert sel.sum() >= 8
     worst = np.abs(err[sel]).max()
@@ -64,6 +39,6 @@ def test_shipped_example_within_5_percent_from_T_08(example_front):
 
 @pytest.mark.xfail(strict=True, reason="T = 0.41 is 7 % behind with the 0.2 shift (gradual release); see module docstring")
 def test_shipped_example_within_5_percent_all_T(example_front):
-    T, err = example_front
+    T, err, _, _ = example_front
     sel = T <= 2.5
     assert np.abs(err[sel]).max() < 0.05

@@ -254,7 +254,7 @@ def pressure_update(
     """One relaxed Jacobi sweep: p_i <- max(0, p_i + omega (rho_0 - rho_adv_i - (A p)_i) / a_ii).
 
     The density error of the current iterate, (rho_adv + A p - rho_0) / rho_0, is
-    accumulated before the update: counted where the particle is compressed or
+    accumulated (mass-weighted: err_sum = (sum m_i err_i, sum m_i)) before the update: counted where the particle is compressed or
     carries pressure (a free-surface particle below rest density with p = 0 is not an error).
     """
     i = wp.tid()
@@ -282,7 +282,10 @@ def pressure_update(
         err = wp.max(err, 0.0)
     else:
         err = wp.abs(err)
-    wp.atomic_add(err_sum, 0, wp.float64(err))
+    # mass-weighted (= volume-weighted) average: with adaptive sizes a per-particle average
+    # would let the many fine particles hide an unconverged coarse interior
+    wp.atomic_add(err_sum, 0, wp.float64(m[i] * err))
+    wp.atomic_add(err_sum, 1, wp.float64(m[i]))
     wp.atomic_max(err_max, 0, err)
     diag = a_ii[i]
     if wp.abs(diag) > 1.0e-20:

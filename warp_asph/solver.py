@@ -84,7 +84,7 @@ class Solver:
         self.model = model
         dev = model.device
         self.dt = wp.zeros(1, dtype=float, device=dev)
-        self.err_sum = wp.zeros(1, dtype=wp.float64, device=dev)
+        self.err_sum = wp.zeros(2, dtype=wp.float64, device=dev)
         self.err_max = wp.zeros(1, dtype=float, device=dev)
         dims = (256, 256, 1) if model.dim == 2 else (128, 128, 128)
         self.grid = wp.HashGrid(*dims, device=dev)
@@ -171,7 +171,8 @@ class Solver:
             )
             it += 1
             # host read of the convergence measure (CUDA: to become wp.capture_while, issue 4)
-            avg = float(self.err_sum.numpy()[0]) / max(n, 1)
+            es = self.err_sum.numpy()
+            avg = float(es[0] / es[1]) if es[1] > 0 else 0.0
             mx = float(self.err_max.numpy()[0])
             if it >= cfg.min_iterations and avg <= cfg.tolerance:
                 break
