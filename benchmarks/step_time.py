@@ -67,7 +67,7 @@ def main():
     ap.add_argument("--warmup", type=int, default=10)
     ap.add_argument("--steps", type=int, default=30)
     args = ap.parse_args()
-    wp.config.quiet = True
+    wp.config.log_level = 30  # warnings only: no banner, no per-module load lines
     wp.init()
     for n in args.particles:
         print(json.dumps(measure(dam_break_3d(n), args.device, args.warmup, args.steps)), flush=True)

@@ -13,7 +13,7 @@ os.environ.setdefault("WARP_ASPH_QUIET", "1")
 def _warp():
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = 30  # warnings only: no banner, no per-module load lines
     wp.init()
     yield
 

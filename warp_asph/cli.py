@@ -61,7 +61,7 @@ def _run(args) -> int:
         _bad(e.key, e.problem)
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = 30  # warnings only: no banner, no per-module load lines
     wp.init()
     device = args.device
     if device is not None:
