@@ -42,9 +42,11 @@ def base_masses(scene, lattice_factor: float) -> tuple[float, float, float]:
     s = s_fine (1 + phi / (alpha phi_max))^(1/d) grows fastest at the surface, at
     ds/dphi = s_fine / (d alpha phi_max).  Neighbours of very different size make the
     symmetric-h density estimate inconsistent, so the default keeps that growth at
-    SPACING_GRADIENT: phi_max = ratio * s_fine / (d * 0.3), i.e. ratio^(1 - 1/d) / (0.3 d)
-    base spacings (2-D, 1:100: 16.7 base spacings; three base spacings, a first guess,
-    made the spacing grow by 1.7 spacings per spacing of depth and the tank boiled).
+    SPACING_GRADIENT: phi_max = ratio * s_fine / (d * SPACING_GRADIENT), i.e.
+    ratio^(1 - 1/d) / (d SPACING_GRADIENT) base spacings (2-D, 1:100: 50 base spacings;
+    three base spacings, a first guess, made the spacing grow by 1.7 spacings per spacing
+    of depth and the tank boiled; 0.3 still left a 1:100 tank's coarse particles at 2-3 x
+    hydrostatic pressure before the mass-weighted stop criterion, docs/validation.md).
     """
     dim = scene.dimension
     dx = scene.fluid.spacing
