@@ -159,11 +159,12 @@ def iisph_setup(
     gw: wp.array(dtype=wp.vec3),
     fp: FluidParams,
     dt: wp.array(dtype=float),
+    warm_start: float,
     rho_adv: wp.array(dtype=float),
     a_ii: wp.array(dtype=float),
     p: wp.array(dtype=float),
 ):
-    """Source term rho_adv, diagonal a_ii, warm start p = p_prev / 2.
+    """Source term rho_adv, diagonal a_ii, warm start p = warm_start * p_prev (SPEC 5: 1/2).
 
     (A p)_i depends on p_i through a_i^p (coefficient D_i = -(sum_j m_j grad W_ij + 2 gw_i) / (rho_i^2 Omega_i))
     and through every a_j^p (coefficient +m_i grad W_ij / (rho_i^2 Omega_i)), so
@@ -198,7 +199,7 @@ def iisph_setup(
     c = 1.0 / (rho_i * rho_i * om)
     d_i = -c * (sum_grad + 2.0 * gwi)
     a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + gwi) - c * m[i] * sum_grad2)
-    p[i] = 0.5 * p[i]
+    p[i] = warm_start * p[i]
 
 
 @wp.kernel

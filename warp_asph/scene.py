@@ -82,6 +82,10 @@ class SolverConfig:
     """lower bound on pressure iterations per step"""
     relaxation: float = 0.5
     """Jacobi relaxation omega"""
+    warm_start: float = 0.5
+    """initial pressure of a step as a fraction of the previous step's (SPEC 5, Ihmsen et al.).
+    1.0 takes 31 % fewer iterations on the dam break but the hydrostatic tanks no longer
+    come to rest (docs/performance.md)"""
     cfl: float = 0.4
     """CFL factor lambda: dt = lambda min_i h_i / |v_i|"""
     dt_min: float = 1.0e-6
@@ -336,12 +340,13 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         )
 
     sv = _table(doc, "solver")
-    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h"})
+    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h"})
     solver = SolverConfig(
         tolerance=_number(sv, "tolerance", "solver", 0.001, positive=True),
         max_iterations=_number(sv, "max_iterations", "solver", 100, positive=True, integer=True),
         min_iterations=_number(sv, "min_iterations", "solver", 2, positive=True, integer=True),
         relaxation=_number(sv, "relaxation", "solver", 0.5, positive=True),
+        warm_start=_number(sv, "warm_start", "solver", 0.5, nonneg=True),
         cfl=_number(sv, "cfl", "solver", 0.4, positive=True),
         dt_min=_number(sv, "dt_min", "solver", 1.0e-6, positive=True),
         dt_max=_number(sv, "dt_max", "solver", 0.005, positive=True),
@@ -352,6 +357,8 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         raise SceneError("solver.min_iterations", f"must not exceed max_iterations ({solver.max_iterations})")
     if solver.dt_min > solver.dt_max:
         raise SceneError("solver.dt_min", f"must not exceed dt_max ({solver.dt_max})")
+    if solver.warm_start > 1.0:
+        raise SceneError("solver.warm_start", f"must be in [0, 1], got {solver.warm_start}")
     if solver.relaxation > 1.0:
         raise SceneError("solver.relaxation", f"must be in (0, 1], got {solver.relaxation}")
 

@@ -146,7 +146,7 @@ class Solver:
         wp.launch(
             iisph.iisph_setup,
             dim=n,
-            inputs=[gid, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt],
+            inputs=[gid, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
             outputs=[state.rho_adv, state.a_ii, state.p],
             device=dev,
         )
