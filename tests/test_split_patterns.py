@@ -108,3 +108,11 @@ def test_energy_definition(d):
         xm[idx] -= eps
         num[idx] = (sum(m(xp, grad=False)) - sum(m(xm, grad=False)))[0] / (2 * eps)
     assert np.allclose(g, num, rtol=1e-5, atol=1e-7 * np.abs(g).max())
+
+
+def test_packaged_copy_matches_assets():
+    """assets/ holds the table the script writes; warp_asph/data/ the copy a wheel installs."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    assert (root / "assets" / "split_patterns.json").read_bytes() == (root / "warp_asph" / "data" / "split_patterns.json").read_bytes()
