@@ -15,11 +15,10 @@ orthant integrals
 
 (in units of h, a_k clamped to [-1, 1]), tabulated once on a grid.  A box of
 fluid walls (the domain) contributes 1 - fraction(inside the domain box); a box
-obstacle contributes fraction(inside the obstacle).  The gradient comes from a
-second table G(a; b, ...) = integral over the face {y_1 = a, y_k > b_k} of W,
-since dF/da_1 = -G(a_1; a_2, ...), and W's symmetry gives the other partials
-by permuting arguments.  This replaces the 1-D half-space table of SPEC 6 with
-its exact multi-wall form: a 1-D table double-counts the corner of a box
+obstacle contributes fraction(inside the obstacle).  A second table H = dG/da of
+the face integral G(a; b, ...) = -dF/da gives the lattice (midpoint-rule) term of
+box_value; the gradient is the central difference of the tabulated value.
+This replaces the 1-D half-space table of SPEC 6 with its exact multi-wall form: a 1-D table double-counts the corner of a box
 (VALIDATION.md reports 1.89 rho_0 in a corner for a tool that does that).
 
 Positions are also enforced geometrically after every step: a particle that
@@ -87,10 +86,8 @@ class BoundaryTables:
     """Orthant tables on the device; the unused dimension's tables are 1-element placeholders."""
 
     f2: wp.array2d(dtype=float)
-    g2: wp.array2d(dtype=float)
     h2: wp.array2d(dtype=float)
     f3: wp.array3d(dtype=float)
-    g3: wp.array3d(dtype=float)
     h3: wp.array3d(dtype=float)
     n2: int
     n3: int
@@ -101,17 +98,17 @@ class BoundaryTables:
 def make_tables(dim: int, device, spacing_over_h: float) -> BoundaryTables:
     """Device tables for dimension dim; spacing_over_h = dx / h of the particles (1/eta up to the lattice factor)."""
     t = BoundaryTables()
-    F, G, H = orthant_tables(dim)
+    F, _, H = orthant_tables(dim)  # G only serves to build H: the gradient is taken from F and H
     put = lambda a: wp.array(a.astype(np.float32), dtype=float, device=device)  # noqa: E731
     z2 = lambda: wp.zeros((1, 1), dtype=float, device=device)  # noqa: E731
     z3 = lambda: wp.zeros((1, 1, 1), dtype=float, device=device)  # noqa: E731
     if dim == 2:
-        t.f2, t.g2, t.h2 = put(F), put(G), put(H)
-        t.f3, t.g3, t.h3 = z3(), z3(), z3()
+        t.f2, t.h2 = put(F), put(H)
+        t.f3, t.h3 = z3(), z3()
         t.n2, t.n3 = F.shape[0] - 1, 0
     else:
-        t.f2, t.g2, t.h2 = z2(), z2(), z2()
-        t.f3, t.g3, t.h3 = put(F), put(G), put(H)
+        t.f2, t.h2 = z2(), z2()
+        t.f3, t.h3 = put(F), put(H)
         t.n2, t.n3 = 0, F.shape[0] - 1
     t.em = float(spacing_over_h) ** 2 / 24.0
     return t
@@ -259,8 +256,7 @@ def box_fraction(x: wp.vec3, h: float, lo: wp.vec3, hi: wp.vec3, dim: int, tab: 
 def box_fraction_dh(x: wp.vec3, h: float, lo: wp.vec3, hi: wp.vec3, dim: int, tab: BoundaryTables) -> float:
     """d/dh of the integral of W(|x - y|, h) over [lo, hi] (for Omega, SPEC 7).
 
-    With a_k = (c_k - x_k) / h, da_k/dh = -a_k / h and dF/da_k = -G(a_k; others).
-    Equivalently d/dh = -(1/h) (y - x) . grad_y; computed from the same tables.
+    Central difference in h of the tabulated value.
     """
     if box_influence(x, h * 1.01, lo, hi, dim) == 0:
         return 0.0
@@ -339,7 +335,9 @@ def segment_box_entry(x0: wp.vec3, x1: wp.vec3, lo: wp.vec3, hi: wp.vec3, dim: i
 @wp.kernel
 def enforce_walls(
     x_old: wp.array(dtype=wp.vec3),
-    margin: wp.array(dtype=float),
+    m: wp.array(dtype=float),
+    rest_density: float,
+    margin_fraction: float,
     dim: int,
     domain_lo: wp.vec3,
     domain_hi: wp.vec3,
@@ -350,13 +348,13 @@ def enforce_walls(
 ):
     """Stop particles at walls: clamp into the domain, stop at an obstacle's entry point.
 
-    margin_i (a fraction of the particle spacing) keeps particles off the wall so
-    that the wall integral stays well defined.  Normal velocity into a wall is removed.
+    The margin, margin_fraction of the particle's own spacing (m / rho_0)^(1/d), keeps
+    particles off the wall so that the wall integral stays well defined.  Normal velocity into a wall is removed.
     """
     i = wp.tid()
     xi = x[i]
     vi = v[i]
-    e = margin[i]
+    e = margin_fraction * wp.pow(m[i] / rest_density, 1.0 / float(dim))
     # obstacles, expanded by the margin: segment test from the previous position
     for k in range(obstacles_lo.shape[0]):
         lo = obstacles_lo[k] - wp.vec3(e)

@@ -342,10 +342,3 @@ def cfl_kernel(
 @wp.kernel
 def clamp_dt_kernel(dt_min: float, dt_max: float, dt: wp.array(dtype=float)):
     dt[0] = wp.clamp(dt[0], dt_min, dt_max)
-
-
-@wp.kernel
-def wall_margin_kernel(m: wp.array(dtype=float), rest_density: float, dim: int, fraction: float, margin: wp.array(dtype=float)):
-    """Wall clearance: a fraction of the particle's own spacing (m / rho_0)^(1/d)."""
-    i = wp.tid()
-    margin[i] = fraction * wp.pow(m[i] / rest_density, 1.0 / float(dim))

@@ -46,7 +46,6 @@ FIELDS: tuple[Field, ...] = (
     Field("lam", float, "lambda_i: the walls' share of the kernel (boundary.py)", persistent=False),
     Field("rho_adv", float, "density predicted from v_adv (IISPH source term)", persistent=False),
     Field("a_ii", float, "IISPH diagonal", persistent=False),
-    Field("margin", float, "wall clearance [m]", persistent=False),
     Field("m_opt", float, "optimal mass of SPEC (2)", persistent=False),
     Field("n_split", wp.int32, "children requested by a split", persistent=False),
     Field("claim", wp.int32, "one-operation-per-step claim word (0 = free)", persistent=False),

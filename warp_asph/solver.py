@@ -184,11 +184,10 @@ class Solver:
             device=dev,
         )
         wp.launch(iisph.integrate_kernel, dim=n, inputs=[state.v_adv, state.a_p, self.dt, state.v_o], outputs=[state.beta, state.x, state.v, state.x_old], device=dev)
-        wp.launch(iisph.wall_margin_kernel, dim=n, inputs=[state.m, fp.rest_density, m.dim, WALL_MARGIN], outputs=[state.margin], device=dev)
         wp.launch(
             enforce_walls,
             dim=n,
-            inputs=[state.x_old, state.margin, m.dim, fp.domain_lo, fp.domain_hi, m.obstacles_lo, m.obstacles_hi],
+            inputs=[state.x_old, state.m, fp.rest_density, WALL_MARGIN, m.dim, fp.domain_lo, fp.domain_hi, m.obstacles_lo, m.obstacles_hi],
             outputs=[state.x, state.v],
             device=dev,
         )
