@@ -29,14 +29,21 @@ def settled_tank():
     sim = Simulation(scene, device=DEVICE)
     m0 = sim.total_mass()
     sim.advance(2.0)
-    steps = sim.advance(0.1)
-    return scene, sim, steps, m0
+    # the last 0.1 s step by step: an IISPH pressure iterate at one step carries the
+    # solver's tolerance-level noise in its long-wavelength modes (+-30 % at single steps,
+    # the same in the uniform tank), so pressure is checked on its average over these steps
+    steps, snapshots = [], []
+    t_end = sim.time + 0.1
+    while sim.time < t_end - 1e-9:
+        steps.append(sim.step(dt_limit=t_end - sim.time))
+        snapshots.append(sim.particles())
+    return scene, sim, steps, m0, snapshots
 
 
 def test_adaptive_tank_density_pressure_mass(settled_tank):
-    scene, sim, steps, m0 = settled_tank
+    scene, sim, steps, m0, snapshots = settled_tank
     p = sim.particles()
-    x, m, pr = p["position"], p["mass"].astype(np.float64), p["pressure"]
+    x, m = p["position"], p["mass"].astype(np.float64)
     # fewer particles than the uniform fine tank (7,200) and a real spread of sizes
     assert sim.particle_count < 7200 / 3
     assert m.max() / m.min() > 6
@@ -44,24 +51,33 @@ def test_adaptive_tank_density_pressure_mass(settled_tank):
     assert abs(sim.total_mass() - m0) / m0 < 1e-6
     # density error within the tolerance, every step
     assert max(s.avg_density_error for s in steps) <= scene.solver.tolerance * 1.0001
-    # no particle outside the domain
+    # no particle outside the domain, at any of the last steps
     lo, hi = np.array(scene.simulation.domain_min), np.array(scene.simulation.domain_max)
-    assert np.all((x >= lo) & (x <= hi))
+    for snap in snapshots:
+        assert np.all((snap["position"] >= lo) & (snap["position"] <= hi))
     # pressure continuous across sizes: every size class deeper than 0.1 m is hydrostatic
-    # within 5 % (depth = mass above / (rho_0 width), as in the uniform tank test)
-    order = np.argsort(-x[:, 1])
-    above = np.empty(len(m))
-    above[order] = np.cumsum(m[order]) - 0.5 * m[order]
-    depth = above / (1000.0 * 1.2)
-    ratio = pr / (1000.0 * G * np.maximum(depth, 1e-9))
-    size_class = np.round(np.log2(m / m.min()))
+    # within 5 % (depth = mass above / (rho_0 width), as in the uniform tank test), on the
+    # class median of p / (rho_0 g d) averaged over the last 0.1 s
+    m_min = m.min()
+    per_class: dict[int, list] = {}
+    for snap in snapshots:
+        xs, ms, pr = snap["position"], snap["mass"].astype(np.float64), snap["pressure"]
+        order = np.argsort(-xs[:, 1])
+        above = np.empty(len(ms))
+        above[order] = np.cumsum(ms[order]) - 0.5 * ms[order]
+        depth = above / (1000.0 * 1.2)
+        ratio = pr / (1000.0 * G * np.maximum(depth, 1e-9))
+        size_class = np.round(np.log2(ms / m_min)).astype(int)
+        for q in np.unique(size_class):
+            sel = (size_class == q) & (depth > 0.1)
+            if sel.sum() >= 20:
+                per_class.setdefault(int(q), []).append(np.median(ratio[sel]))
     checked = 0
-    for q in np.unique(size_class):
-        sel = (size_class == q) & (depth > 0.1)
-        if sel.sum() < 20:
+    for q, rs in sorted(per_class.items()):
+        if len(rs) < len(snapshots) // 2:
             continue
-        r = np.median(ratio[sel])
-        print(f"mass class 2^{int(q)}: {sel.sum()} particles, median p / (rho g d) = {r:.3f}")
+        r = float(np.mean(rs))
+        print(f"mass class 2^{q}: median p / (rho g d) = {r:.3f} (mean of {len(rs)} steps; single steps {min(rs):.3f}-{max(rs):.3f})")
         assert abs(r - 1) < 0.05
         checked += 1
     assert checked >= 2
@@ -69,7 +85,7 @@ def test_adaptive_tank_density_pressure_mass(settled_tank):
 
 def test_adaptive_tank_mass_follows_depth(settled_tank):
     """SPEC (2) once settled: m / m_opt(phi) stays in the 'fine' band [0.5, 2] and is ~1 on the median."""
-    scene, sim, _, _ = settled_tank
+    scene, sim, _, _, _ = settled_tank
     st = sim.state
     m = st.numpy("m").astype(np.float64)
     m_opt = st.numpy("m_opt").astype(np.float64)
@@ -84,9 +100,8 @@ def test_adaptive_tank_mass_follows_depth(settled_tank):
     assert all(b >= a for a, b in zip(med, med[1:])) and med[-1] > 3 * med[0], med
 
 
-@pytest.mark.xfail(strict=True, reason="adaptive tank at 1:100 still moves (p99 ~10 cm/s after 2 s); see docs/validation.md")
 def test_adaptive_tank_at_rest(settled_tank):
-    scene, sim, _, _ = settled_tank
+    scene, sim, _, _, _ = settled_tank
     v = np.linalg.norm(sim.particles()["velocity"], axis=1)
     c = np.sqrt(G * 0.6)
     print(f"speed mean {v.mean():.4f} p99 {np.percentile(v, 99):.4f} max {v.max():.4f} m/s")

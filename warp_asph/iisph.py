@@ -46,6 +46,47 @@ class FluidParams:
     omega_max: float
 
 
+@wp.func
+def wall_size_gradient_term(
+    xi: wp.vec3,
+    hi: float,
+    grad_lam: wp.vec3,
+    grad_h: wp.vec3,
+    dim: int,
+    fp: FluidParams,
+    obstacles_lo: wp.array(dtype=wp.vec3),
+    obstacles_hi: wp.array(dtype=wp.vec3),
+    tab: BoundaryTables,
+):
+    """First-order wall term of a varying support field (added to grad lambda_i).
+
+    The fluid sum uses h_ij = (h_i + h_j)/2, which varies with the neighbour's size;
+    the wall integral uses h_i.  Where the support field varies, the fluid sum
+    sum_j m_j grad W_ij then differs at first order from minus the wall term, and a
+    uniform pressure pushes particles along the wall (measured: fine particles slid
+    down the side walls of a 1:100 tank at 5-8 cm/s and kept it circulating).
+    Continuing the fluid's size field into the wall, h_w(y) = h_i + grad h . (y - x_i),
+    adds  C = -d/dh T . b,  b = grad h / 2,  T_kl = int_wall d_k W(u) u_l du.
+    For a plane wall with unit normal n (integration by parts; Euler's relation of
+    W(u, h) = h^-d w(u / h) gives the face term), T = -lambda I - h dlambda/dh n n^T, so
+        C = dlambda/dh b + d/dh (h dlambda/dh) (b . n) n,
+    with n along grad lambda (the nearest wall; approximate in corners) and the second
+    derivative by a central difference in h.
+    """
+    b = 0.5 * grad_h
+    dl = wall_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+    c = dl * b
+    ln = wp.length(grad_lam)
+    if ln > 1.0e-12:
+        nrm = grad_lam / ln
+        e = 0.05 * hi
+        dlp = wall_density_dh(xi, hi + e, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+        dlm = wall_density_dh(xi, hi - e, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+        face = dl + hi * (dlp - dlm) / (2.0 * e)
+        c += face * wp.dot(b, nrm) * nrm
+    return c
+
+
 @wp.kernel
 def density_kernel(
     grid: wp.uint64,
@@ -74,6 +115,13 @@ def density_kernel(
     # (as the SPEC writes it; halving the j != i terms by the chain rule of h_ij = (h_i + h_j)/2
     # would leave Omega ~ 0.87 inside a uniform fluid, where the continuum gives exactly 1)
     drho_dh = float(0.0)
+    rho0 = fp.rest_density
+    lamv = wall_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+    near_wall = lamv[0] > 0.0
+    # near a wall: the SPH gradient of the support field, sum_j V_j (h_j - h_i) grad W_ij
+    # normalised by tr(sum_j V_j grad W_ij (x_j - x_i)) / d (the kernel is cut by the wall)
+    gh = wp.vec3(0.0)
+    tr = float(0.0)
     query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
     j = int(0)
     while wp.hash_grid_query_next(query, j):
@@ -83,10 +131,16 @@ def density_kernel(
         if r < hij:
             rho_i += m[j] * kernel_w(r, hij, dim)
             drho_dh += m[j] * kernel_dw_dh(r, hij, dim)
-    lamv = wall_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
-    rho0 = fp.rest_density
+            if near_wall and j != i:
+                g = kernel_grad_w(xij, r, hij, dim)
+                vj = m[j] / rho0
+                gh += vj * (h[j] - hi) * g
+                tr -= vj * wp.dot(g, xij)
     rho_i += rho0 * lamv[0]
-    gw[i] = rho0 * wp.vec3(lamv[1], lamv[2], lamv[3])
+    gwi = wp.vec3(lamv[1], lamv[2], lamv[3])
+    if near_wall and tr > 0.0:
+        gwi += wall_size_gradient_term(xi, hi, gwi, gh * (float(dim) / tr), dim, fp, obstacles_lo, obstacles_hi, tab)
+    gw[i] = rho0 * gwi
     lam[i] = lamv[0]
     om = float(1.0)
     if fp.grad_h == 1:

@@ -139,6 +139,7 @@ class Simulation:
         self.solver.density(self.state)
         if self.adaptive:
             self.solver.adaptivity.surface_distance(self.solver, self.state, initial=True)
+            self.solver.adaptivity.relax_initial_masses(self.solver, self.state)
 
     # ------------------------------------------------------------------
     @property

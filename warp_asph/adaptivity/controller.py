@@ -113,6 +113,20 @@ class Adaptivity:
             self.phi_max, state.phi, sweeps=4, initial=initial,
         )  # fmt: skip
 
+    def relax_initial_masses(self, solver, state: ParticleArrays, sweeps: int = 8) -> None:
+        """Scale the sampled interior masses to rest density (operations.initial_mass_correction_kernel).
+
+        Setup only (before the first step): the total mass is then whatever the corrected
+        sample holds, and it is conserved from there on.
+        """
+        for _ in range(sweeps):
+            solver.neighbours(state)
+            solver.density(state)
+            wp.launch(ops.initial_mass_correction_kernel, dim=state.n, inputs=[state.rho, state.phi, self.params, 0.05], outputs=[state.m, state.h], device=self.device)
+            self.update_h_max(state)
+        solver.neighbours(state)
+        solver.density(state)
+
     def apply(self, solver, state: ParticleArrays) -> AdaptivityCounters:
         """One adaptivity stage on the state after integration; leaves a valid hash grid."""
         solver.neighbours(state)

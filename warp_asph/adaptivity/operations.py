@@ -311,6 +311,33 @@ def merge_redistribute_kernel(
 
 
 @wp.kernel
+def initial_mass_correction_kernel(
+    rho: wp.array(dtype=float),
+    phi: wp.array(dtype=float),
+    ap: AdaptParams,
+    max_change: float,
+    m: wp.array(dtype=float),
+    h: wp.array(dtype=float),
+):
+    """m_i <- m_i rho_0 / rho_i (clamped) for particles whose support lies inside the fluid.
+
+    The adaptive sampling joins sub-lattices of different spacings; at their seams the
+    interior density is off by up to +-2.5 % (measured, 2-D tank 1:100), and IISPH removes
+    such an error within one step (v ~ error h / dt): the first steps kicked the whole
+    tank up at 9 cm/s.  Scaling masses to rest density (a few Jacobi sweeps; h follows
+    from SPEC 1) removes that kick.  Particles within their support of the free surface
+    keep their mass: their deficit is the surface's, not the sampling's.
+    """
+    i = wp.tid()
+    if wp.abs(phi[i]) < h[i]:
+        return
+    f = wp.clamp(ap.rest_density / rho[i], 1.0 - max_change, 1.0 + max_change)
+    mi = m[i] * f
+    m[i] = mi
+    h[i] = support_from_mass(mi, ap)
+
+
+@wp.kernel
 def keep_flags_kernel(deleted: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
     i = wp.tid()
     keep[i] = 1 - deleted[i]
