@@ -1,9 +1,14 @@
-"""Command line: ``warp-asph run SCENE.toml [--out DIR] [--device cpu|cuda:0] [--end-time SECONDS]``.
+"""Command line.
 
-Bad input exits with code 2 and one line naming the key and the problem; no
-traceback, and no output folder is created before the scene has been validated.
-A simulation that fails (NaN, escaped particles) exits with code 3 and keeps
-every frame already written.
+``warp-asph run SCENE.toml [--out DIR] [--device cpu|cuda:0] [--end-time SECONDS] [--quiet] [--progress]``
+``warp-asph resume DIR [--device cpu|cuda:0] [--quiet] [--progress]``
+
+Exit codes: 0 done; 2 bad input (one line naming the key and the problem; no
+traceback, and no output folder is created before the scene has been validated);
+3 the simulation failed (NaN / inf, a particle outside the domain: one line naming
+frame, time and particle count; every frame already written is kept); 130
+interrupted by Ctrl-C (the current frame is finished and written, then a
+checkpoint: ``warp-asph resume DIR`` continues).
 """
 
 from __future__ import annotations
@@ -33,7 +38,12 @@ def _parse(argv):
     run.add_argument("--out", help="output folder (default: a folder named after the scene beside it)")
     run.add_argument("--device", default=None, help="cpu or cuda:N (default: Warp's preferred device)")
     run.add_argument("--end-time", type=str, default=None, help="simulated seconds (default: the scene's end_time)")
-    run.add_argument("--quiet", action="store_true", help="no per-frame log")
+    res = sub.add_parser("resume", help="continue a run from the checkpoint in its output folder")
+    res.add_argument("dir", help="output folder of the run (holds checkpoint.npz)")
+    res.add_argument("--device", default=None, help="cpu or cuda:N (default: the device the run used)")
+    for p in (run, res):
+        p.add_argument("--quiet", action="store_true", help="no progress bar and no per-frame log")
+        p.add_argument("--progress", action="store_true", help="show the progress bar even when stderr is not a terminal")
     return ap.parse_args(argv)
 
 
@@ -41,7 +51,70 @@ def main(argv=None) -> int:
     args = _parse(sys.argv[1:] if argv is None else argv)
     if args.command == "run":
         return _run(args)
+    if args.command == "resume":
+        return _resume(args)
     return 2
+
+
+def _init_warp(device):
+    """Initialise Warp quietly and check ``device`` (exit 2 if it is not here)."""
+    import warp as wp
+
+    wp.config.log_level = 30  # warnings only: no banner, no per-module load lines
+    wp.init()
+    if device is not None:
+        names = [str(d) for d in wp.get_devices()] + ["cuda"] * wp.is_cuda_available()
+        if device not in names:
+            _bad("--device", f"{device!r} is not available here (available: {', '.join(str(d) for d in wp.get_devices())})")
+
+
+def _progress(args):
+    return False if args.quiet else (True if args.progress else None)
+
+
+def _finish(call, out) -> int:
+    """Run ``call()`` (run_scene / resume_run); map its outcome to the exit code and one line."""
+    from .runner import EXIT_INTERRUPTED, SimulationFailure
+
+    try:
+        summary = call()
+    except SimulationFailure as e:
+        print(f"error: simulation failed: {e}; the frames before it are kept in {out}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print(f"aborted; the frames written so far are kept in {out}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    if summary["status"] == "interrupted":
+        print(
+            f"interrupted after frame {summary['last_frame']} of {summary['frames']}; continue with: warp-asph resume {out}",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
+    print(
+        f"done: {summary['frames']} frames, {summary['particles']} particles, {summary['steps']} steps, "
+        f"{summary['ms_per_step']:.1f} ms/step, avg density error {summary['avg_density_error']:.2e} -> {out}"
+    )
+    return 0
+
+
+def _resume(args) -> int:
+    from .checkpoint import CheckpointError, read_checkpoint
+    from .scene import SceneError
+
+    out = Path(args.dir)
+    try:
+        ckpt = read_checkpoint(out)
+        ckpt.scene()
+    except CheckpointError as e:
+        _bad(e.key, e.problem)
+    except SceneError as e:
+        _bad(f"{out}: checkpoint scene: {e.key}", e.problem)
+    device = args.device if args.device is not None else ckpt.device
+    _init_warp(device)
+    from .runner import resume_run
+
+    log = None if args.quiet else print
+    return _finish(lambda: resume_run(out, device=device, log=log, progress=_progress(args), checkpoint=ckpt), out)
 
 
 def _run(args) -> int:
@@ -59,33 +132,15 @@ def _run(args) -> int:
         scene = load_scene(args.scene)
     except SceneError as e:
         _bad(e.key, e.problem)
-    import warp as wp
-
-    wp.config.log_level = 30  # warnings only: no banner, no per-module load lines
-    wp.init()
     device = args.device
-    if device is not None:
-        names = [str(d) for d in wp.get_devices()] + ["cuda"] * wp.is_cuda_available()
-        if device not in names:
-            _bad("--device", f"{device!r} is not available here (available: {', '.join(str(d) for d in wp.get_devices())})")
+    _init_warp(device)
     out = Path(args.out) if args.out else Path(args.scene).with_suffix("")
     if out.exists() and not out.is_dir():
         _bad("--out", f"{out} exists and is not a folder")
-    from .runner import SimulationFailure, run_scene
+    from .runner import run_scene
 
-    try:
-        summary = run_scene(scene, out, device=device, end_time=end_time, log=None if args.quiet else print)
-    except SimulationFailure as e:
-        print(f"error: simulation failed: {e}; frames written so far are kept in {out}", file=sys.stderr)
-        return 3
-    except KeyboardInterrupt:
-        print(f"interrupted; frames written so far are kept in {out}", file=sys.stderr)
-        return 130
-    print(
-        f"done: {summary['frames']} frames, {summary['particles']} particles, {summary['steps']} steps, "
-        f"{summary['ms_per_step']:.1f} ms/step, avg density error {summary['avg_density_error']:.2e} -> {out}"
-    )
-    return 0
+    log = None if args.quiet else print
+    return _finish(lambda: run_scene(scene, out, device=device, end_time=end_time, log=log, progress=_progress(args)), out)
 
 
 if __name__ == "__main__":

@@ -1,24 +1,160 @@
-"""Run a scene to disk: frames to a writer (USD), metrics.jsonl, a preview PNG.
+"""Run a scene to disk: frames to a writer (USD), metrics.jsonl, checkpoints, a preview PNG.
 
 The solver never sees files; this module owns the frame loop and I/O.
+
+Long runs (SPEC-independent, issue 5):
+
+- a progress bar on stderr (frame, simulated time, particles, ms per step, ETA)
+  when stderr is a terminal, or per-frame log lines otherwise;
+- Ctrl-C (SIGINT) stops after the current frame: the frame is written, then a
+  checkpoint, then summary.json with ``"status": "interrupted"``
+  (``EXIT_INTERRUPTED``); a second Ctrl-C aborts at once;
+- NaN / inf or a particle outside the domain stops the run with
+  ``SimulationFailure`` naming frame, time and particle count; the frames already
+  written stay readable and summary.json says ``"status": "failed"``;
+- a checkpoint (checkpoint.py) at frame 0, every ``output.checkpoint_every``
+  frames, at the last frame and on Ctrl-C; ``resume_run`` continues from it to the
+  same result as a run that was never stopped (bit-identical on the CPU).
+
+Order of the writes of one frame: USD frame, metrics line, checkpoint.  A kill at
+any point loses at most the frame in progress, and a resume re-simulates from the
+checkpoint: metrics.jsonl is rewritten from the checkpoint's rows and the USD
+frames after the checkpoint are dropped before they are written again.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import signal
+import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .checkpoint import CHECKPOINT_NAME, Checkpoint, checked_scene_doc, read_checkpoint, write_checkpoint
 from .scene import Scene
 from .simulation import Simulation
 from .usd import FrameWriter, NullWriter, UsdWriter
 
+#: exit code of a run stopped by Ctrl-C (128 + SIGINT, the shell's convention)
+EXIT_INTERRUPTED = 130
+
 
 class SimulationFailure(RuntimeError):
     """The run became invalid (NaN / inf, particles outside the domain); frames written so far are kept."""
+
+
+# ---------------------------------------------------------------------------
+class RunControl:
+    """Stop requests for a running ``run_scene``: Ctrl-C, or a caller's ``request_stop``.
+
+    ``stop_after_frame``: stop (as if by Ctrl-C) once this frame is written.
+    """
+
+    def __init__(self, stop_after_frame: int | None = None):
+        self.stop_requested = False
+        self.stop_after_frame = stop_after_frame
+
+    def request_stop(self) -> None:
+        self.stop_requested = True
+
+    def should_stop(self, frame: int) -> bool:
+        return self.stop_requested or (self.stop_after_frame is not None and frame >= self.stop_after_frame)
+
+
+class _SigintStops:
+    """While active, the first SIGINT asks ``control`` to stop after the frame; the second aborts."""
+
+    def __init__(self, control: RunControl, say):
+        self.control = control
+        self.say = say
+        self.previous = None
+
+    def _handler(self, signum, frame):
+        if self.control.stop_requested:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            raise KeyboardInterrupt
+        self.control.request_stop()
+        self.say("interrupt: stopping after the current frame (Ctrl-C again to abort at once)")
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self.previous = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, self.previous)
+
+
+class Progress:
+    """A tqdm bar on stderr (frame, simulated time, particles, ms/step, ETA), or log lines.
+
+    ``bar``: True = always, False = never, None = when stderr is a terminal.
+    Without a bar, ``log`` (if not None) gets one line per frame.
+    """
+
+    def __init__(self, n_frames: int, first_frame: int, *, bar: bool | None, log):
+        self.log = log
+        self.n_frames = n_frames
+        self.bar = None
+        if bar is None:
+            bar = log is not None and sys.stderr.isatty()
+        if bar:
+            try:
+                from tqdm import tqdm
+            except ImportError:  # a declared dependency; a bare environment still runs, with log lines
+                tqdm = None
+            if tqdm is not None:
+                self.bar = tqdm(
+                    total=n_frames,
+                    initial=first_frame,
+                    unit="frame",
+                    file=sys.stderr,
+                    dynamic_ncols=True,
+                    bar_format="frame {n}/{total} {percentage:3.0f}%|{bar}| {desc} [{elapsed}<{remaining}]",
+                )
+
+    def frame(self, frame: int, sim_time: float, row: dict) -> None:
+        ms = 1000.0 * row["wall_seconds"] / max(row["steps"], 1)
+        if self.bar is not None:
+            self.bar.set_description_str(f"t={sim_time:.4f} s, {row['particles']} particles, {ms:.1f} ms/step", refresh=False)
+            self.bar.update(1)
+        elif self.log:
+            self.log(
+                f"frame {frame}/{self.n_frames} t={sim_time:.4f}s particles={row['particles']} steps={row['steps']} "
+                f"iter={row['pressure_iterations']:.1f} err={row['avg_density_error']:.2e} {ms:.1f} ms/step"
+            )
+
+    def say(self, message: str) -> None:
+        """A message that must not garble the bar (stderr)."""
+        if self.bar is not None:
+            self.bar.write(message, file=sys.stderr)
+        else:
+            print(message, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+# ---------------------------------------------------------------------------
+def make_frame_writer(scene: Scene, out: Path, *, resume_from_frame: int | None = None) -> FrameWriter:
+    """The frame writer of a run (the one place where it is constructed)."""
+    if not scene.output.usd:
+        return NullWriter()
+    return UsdWriter(
+        out / scene.output.usd,
+        fps=scene.simulation.fps,
+        dimension=scene.dimension,
+        schema=scene.output.schema,
+        resume_from_frame=resume_from_frame,
+    )
 
 
 def frame_metrics(sim: Simulation, frame: int, steps, wall: float) -> dict:
@@ -42,17 +178,57 @@ def frame_metrics(sim: Simulation, frame: int, steps, wall: float) -> dict:
     }
 
 
-def check_state(sim: Simulation, parts: dict, frame: int) -> None:
+def check_state(sim: Simulation, parts: dict, frame: int, steps=()) -> None:
+    """Raise SimulationFailure naming frame, time and particle count if the state is invalid."""
     sc = sim.scene.simulation
-    pos = parts["position"]
-    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(parts["velocity"]))):
-        raise SimulationFailure(f"NaN or inf in the particle state at frame {frame}, time {sim.time:.6g} s, {len(pos)} particles")
+    pos, vel = parts["position"], parts["velocity"]
+    n = len(pos)
+    where = f"frame {frame}, time {sim.time:.6g} s, {n} particles"
+    bad = ~(np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1))
+    if np.any(bad):
+        first = int(parts["id"][np.argmax(bad)])
+        raise SimulationFailure(f"NaN or inf in the positions or velocities of {int(np.sum(bad))} particles (first id {first}) at {where}")
+    if any(not math.isfinite(s.avg_density_error) for s in steps):
+        raise SimulationFailure(f"NaN or inf in the pressure solve at {where}")
     lo, hi = np.array(sc.domain_min), np.array(sc.domain_max)
-    if len(pos) and (np.any(pos < lo) or np.any(pos > hi)):
-        k = int(np.sum(np.any((pos < lo) | (pos > hi), axis=1)))
-        raise SimulationFailure(f"{k} particles left the domain at frame {frame}, time {sim.time:.6g} s, {len(pos)} particles")
+    out = np.any((pos < lo) | (pos > hi), axis=1)
+    if np.any(out):
+        first = int(parts["id"][np.argmax(out)])
+        raise SimulationFailure(f"{int(np.sum(out))} particles left the domain (first id {first}) at {where}")
 
 
+def _write_lines_atomically(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as fh:
+        fh.writelines(json.dumps(r) + "\n" for r in rows)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _summary(scene, sim, rows, n_frames, wall, status, **extra) -> dict:
+    steps_total = sum(r["steps"] for r in rows)
+    later = rows[1:]
+    return {
+        "status": status,
+        "scene": str(scene.path) if scene.path else None,
+        "device": str(sim.device),
+        "frames": n_frames,
+        "last_frame": rows[-1]["frame"] if rows else None,
+        "end_time": sim.time,
+        "particles": sim.particle_count,
+        "steps": steps_total,
+        "wall_seconds": wall,
+        "ms_per_step": 1000.0 * sum(r["wall_seconds"] for r in rows) / max(steps_total, 1),
+        "avg_density_error": float(np.mean([r["avg_density_error"] for r in later])) if later else 0.0,
+        "max_density_error": float(np.max([r["max_density_error"] for r in later])) if later else 0.0,
+        "pressure_iterations": float(np.mean([r["pressure_iterations"] for r in later])) if later else 0.0,
+        "total_mass_drift": (rows[-1]["total_mass"] - rows[0]["total_mass"]) / rows[0]["total_mass"] if rows and rows[0]["total_mass"] else 0.0,
+        **extra,
+    }
+
+
+# ---------------------------------------------------------------------------
 def run_scene(
     scene: Scene,
     out_dir,
@@ -61,51 +237,122 @@ def run_scene(
     end_time: float | None = None,
     writer: FrameWriter | None = None,
     log=print,
+    progress: bool | None = None,
+    control: RunControl | None = None,
 ) -> dict:
-    """Simulate ``scene`` to ``end_time`` (default: the scene's) and write its outputs into ``out_dir``."""
+    """Simulate ``scene`` to ``end_time`` (default: the scene's) and write its outputs into ``out_dir``.
+
+    Returns the summary (also written to summary.json); ``summary["status"]`` is
+    "completed" or "interrupted" (Ctrl-C / ``control``).  Raises SimulationFailure.
+    """
     out = Path(out_dir)
     end_time = scene.simulation.end_time if end_time is None else float(end_time)
-    fps = scene.simulation.fps
-    n_frames = max(1, int(math.ceil(end_time * fps - 1e-6)))
-    sim = Simulation(scene, device=device)
+    n_frames = max(1, int(math.ceil(end_time * scene.simulation.fps - 1e-6)))
+    scene_doc = checked_scene_doc(scene) if scene.output.checkpoint_every else None
     out.mkdir(parents=True, exist_ok=True)
-    metrics_path = out / "metrics.jsonl"
+    # a stale checkpoint or summary must not make this run resumable as another one, or look finished
+    for stale in (out / "summary.json", out / CHECKPOINT_NAME):
+        if stale.exists():
+            stale.unlink()
+    sim = Simulation(scene, device=device)
+    return _frame_loop(scene, sim, out, n_frames=n_frames, end_time=end_time, scene_doc=scene_doc,
+                       rows=[], start_frame=0, wall_before=0.0, writer=writer, log=log, progress=progress,
+                       control=control, extra={})  # fmt: skip
+
+
+def resume_run(
+    out_dir,
+    *,
+    device=None,
+    writer: FrameWriter | None = None,
+    log=print,
+    progress: bool | None = None,
+    control: RunControl | None = None,
+    checkpoint: Checkpoint | None = None,
+) -> dict:
+    """Continue the run in ``out_dir`` from its checkpoint (device: the checkpoint's unless given).
+
+    Raises checkpoint.CheckpointError (no / unreadable checkpoint), SimulationFailure.
+    """
+    out = Path(out_dir)
+    ckpt = read_checkpoint(out) if checkpoint is None else checkpoint
+    scene = ckpt.scene()
     summary_path = out / "summary.json"
     if summary_path.exists():
-        summary_path.unlink()  # a stale summary must not make an unfinished run look finished
+        summary_path.unlink()
+    sim = Simulation(scene, device=ckpt.device if device is None else device, saved=ckpt.state)
+    rows = list(ckpt.metrics[: ckpt.frame + 1])
+    # metrics.jsonl = the checkpoint's rows: lines of frames re-simulated below (or cut by a kill) go
+    _write_lines_atomically(out / "metrics.jsonl", rows)
+    resumed = list(ckpt.extra.get("resumed_from_frames", [])) + [ckpt.frame]
+    return _frame_loop(scene, sim, out, n_frames=ckpt.n_frames, end_time=ckpt.end_time, scene_doc=ckpt.scene_doc,
+                       rows=rows, start_frame=ckpt.frame + 1, wall_before=ckpt.wall_seconds, writer=writer, log=log,
+                       progress=progress, control=control, extra={"resumed_from_frames": resumed})  # fmt: skip
+
+
+def _frame_loop(scene, sim, out, *, n_frames, end_time, scene_doc, rows, start_frame, wall_before, writer, log,
+                progress, control, extra) -> dict:  # fmt: skip
+    fps = scene.simulation.fps
+    every = scene.output.checkpoint_every
+    control = RunControl() if control is None else control
+    metrics_path = out / "metrics.jsonl"
     if writer is None:
-        if scene.output.usd:
-            writer = UsdWriter(out / scene.output.usd, fps=fps, dimension=scene.dimension, schema=scene.output.schema)
-        else:
-            writer = NullWriter()
+        writer = make_frame_writer(scene, out, resume_from_frame=start_frame - 1 if start_frame > 0 else None)
     t_start = time.perf_counter()
-    rows = []
+    bar = Progress(n_frames, max(start_frame - 1, 0), bar=progress, log=log)
+
+    def checkpoint(frame: int) -> None:
+        writer.flush()  # the checkpoint must not claim frames that are not on disk yet
+        write_checkpoint(out, Checkpoint(
+            frame=frame, n_frames=n_frames, end_time=end_time, scene_doc=scene_doc,
+            scene_path=str(scene.path) if scene.path else None, device=str(sim.device), metrics=rows,
+            state=sim.state_dict(), wall_seconds=wall_before + time.perf_counter() - t_start, extra=extra,
+        ))  # fmt: skip
+
+    status = "completed"
+    parts = sim.particles()
     try:
-        with open(metrics_path, "w") as mf:
-            parts = sim.particles()
-            writer.write_frame(0, 0.0, parts)
-            row = frame_metrics(sim, 0, [], 0.0)
-            mf.write(json.dumps(row) + "\n")
-            mf.flush()
-            rows.append(row)
-            for frame in range(1, n_frames + 1):
+        with _SigintStops(control, bar.say), open(metrics_path, "a" if start_frame > 0 else "w") as mf:
+
+            def emit(row: dict) -> None:
+                mf.write(json.dumps(row) + "\n")
+                mf.flush()
+                rows.append(row)
+
+            last_checkpoint = start_frame - 1
+            if start_frame == 0:
+                writer.write_frame(0, 0.0, parts)
+                emit(frame_metrics(sim, 0, [], 0.0))
+                if every:
+                    checkpoint(0)
+                last_checkpoint, start_frame = 0, 1
+            for frame in range(start_frame, n_frames + 1):
+                if control.should_stop(frame - 1):
+                    break
                 t0 = time.perf_counter()
                 target = min(frame / fps, end_time)
                 steps = sim.advance(target - sim.time)
                 parts = sim.particles()
-                check_state(sim, parts, frame)
+                try:
+                    check_state(sim, parts, frame, steps)
+                except SimulationFailure as e:
+                    wall = wall_before + time.perf_counter() - t_start
+                    summary = _summary(scene, sim, rows, n_frames, wall, "failed", error=str(e), **extra)
+                    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+                    raise
                 writer.write_frame(frame, sim.time, parts)
-                row = frame_metrics(sim, frame, steps, time.perf_counter() - t0)
-                mf.write(json.dumps(row) + "\n")
-                mf.flush()
-                rows.append(row)
-                if log:
-                    log(
-                        f"frame {frame}/{n_frames} t={sim.time:.4f}s particles={row['particles']} steps={row['steps']} "
-                        f"iter={row['pressure_iterations']:.1f} err={row['avg_density_error']:.2e} "
-                        f"{1000 * row['wall_seconds'] / max(row['steps'], 1):.1f} ms/step"
-                    )
+                emit(frame_metrics(sim, frame, steps, time.perf_counter() - t0))
+                if every and (frame % every == 0 or frame == n_frames):
+                    checkpoint(frame)
+                    last_checkpoint = frame
+                bar.frame(frame, sim.time, rows[-1])
+            last = rows[-1]["frame"]
+            if last < n_frames:  # stopped: Ctrl-C or control
+                status = "interrupted"
+                if every and last_checkpoint != last:
+                    checkpoint(last)
     finally:
+        bar.close()
         writer.close()
     if scene.output.preview:
         from .preview import write_preview_png
@@ -117,21 +364,7 @@ def run_scene(
             domain_min=scene.simulation.domain_min,
             domain_max=scene.simulation.domain_max,
         )
-    wall = time.perf_counter() - t_start
-    steps_total = sum(r["steps"] for r in rows)
-    summary = {
-        "scene": str(scene.path) if scene.path else None,
-        "device": str(sim.device),
-        "frames": n_frames,
-        "end_time": sim.time,
-        "particles": sim.particle_count,
-        "steps": steps_total,
-        "wall_seconds": wall,
-        "ms_per_step": 1000.0 * sum(r["wall_seconds"] for r in rows) / max(steps_total, 1),
-        "avg_density_error": float(np.mean([r["avg_density_error"] for r in rows[1:]])) if len(rows) > 1 else 0.0,
-        "max_density_error": float(np.max([r["max_density_error"] for r in rows[1:]])) if len(rows) > 1 else 0.0,
-        "pressure_iterations": float(np.mean([r["pressure_iterations"] for r in rows[1:]])) if len(rows) > 1 else 0.0,
-        "total_mass_drift": (rows[-1]["total_mass"] - rows[0]["total_mass"]) / rows[0]["total_mass"] if rows[0]["total_mass"] else 0.0,
-    }
-    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+    wall = wall_before + time.perf_counter() - t_start
+    summary = _summary(scene, sim, rows, n_frames, wall, status, **extra)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

@@ -118,6 +118,9 @@ class OutputConfig:
     """"instancer" | "points" | "both\""""
     preview: bool = True
     """write preview.png of the last frame"""
+    checkpoint_every: int = 10
+    """write the whole state to checkpoint.npz every this many frames (and at frame 0, at the
+    last frame and on Ctrl-C) so that ``warp-asph resume DIR`` can continue; 0 = off"""
 
 
 @dataclass
@@ -375,11 +378,12 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         raise SceneError("adaptivity.phi_max", f"must be > 0, got {adapt.phi_max}")
 
     ou = _table(doc, "output")
-    _no_unknown(ou, "output", {"usd", "schema", "preview"})
+    _no_unknown(ou, "output", {"usd", "schema", "preview", "checkpoint_every"})
     output = OutputConfig(
         usd=_string(ou, "usd", "output", "fluid.usdc"),
         schema=_string(ou, "schema", "output", "both", choices=("instancer", "points", "both")),
         preview=_bool(ou, "preview", "output", True),
+        checkpoint_every=_number(ou, "checkpoint_every", "output", 10, nonneg=True, integer=True),
     )
     if output.usd and not output.usd.endswith((".usd", ".usdc", ".usda")):
         raise SceneError("output.usd", f"must end in .usd, .usdc or .usda, got {output.usd!r}")

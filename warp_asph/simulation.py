@@ -100,6 +100,16 @@ def seed_fluid(scene: Scene) -> dict[str, np.ndarray]:
     }
 
 
+def _saved_particles(saved: dict) -> dict[str, np.ndarray]:
+    """The particle fields of a ``Simulation.state_dict()``; every persistent field must be there."""
+    from .particles import FIELDS
+
+    missing = [f.name for f in FIELDS if f.persistent and f"particle.{f.name}" not in saved]
+    if missing:
+        raise ValueError(f"saved state lacks the particle fields {', '.join(missing)}")
+    return {f.name: np.asarray(saved[f"particle.{f.name}"]) for f in FIELDS if f.persistent}
+
+
 class Simulation:
     """An incompressible SPH simulation of one scene on one Warp device.
 
@@ -107,14 +117,17 @@ class Simulation:
     >>> sim.advance(0.1); sim.particles()["position"].shape
     """
 
-    def __init__(self, scene: Scene, device=None):
+    def __init__(self, scene: Scene, device=None, *, saved: dict | None = None):
+        """``saved``: a ``state_dict()`` to continue from (checkpoint.py) instead of seeding the fluid."""
         wp.init()
         self.scene = scene
         self.device = wp.get_device(device)
         self.dim = scene.simulation.dimension
         self.model = Model(scene, self.device)
         self.adaptive = bool(scene.adaptivity.enabled)
-        if self.adaptive:
+        if saved is not None:
+            data = _saved_particles(saved)
+        elif self.adaptive:
             from .adaptivity.controller import base_masses
             from .adaptivity.sampling import seed_adaptive
 
@@ -134,11 +147,61 @@ class Simulation:
         self.time = 0.0
         self.step_count = 0
         self.history: list[StepStats] = []
+        if saved is not None:
+            self._restore_solver_state(saved)
+            return
         # density and Omega of the initial state, so that particles() is meaningful before the first step
         self.solver.neighbours(self.state)
         self.solver.density(self.state)
         if self.adaptive:
             self.solver.adaptivity.surface_distance(self.solver, self.state, initial=True)
+
+    # ------------------------------------------------------------------
+    # save / restore (checkpoint.py writes these dicts to disk)
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Everything the next step depends on, as host arrays (capacity-independent).
+
+        Every persistent field of the ``particles.FIELDS`` registry (n rows each),
+        the id counter, time and step count, the hash-grid cell size h_max, whether
+        the hash grid is current (the adaptivity stage leaves it so) and the
+        adaptivity controller's counters (the split rotations are seeded from
+        ``seed`` and ``step_index``).  ``Simulation(scene, device, saved=d)``
+        continues from it as if never interrupted.
+        """
+        out = {f"particle.{k}": v.copy() for k, v in self.state.state_dict().items()}
+        out["next_id"] = np.array(int(self.state.next_id.numpy()[0]), dtype=np.int64)
+        out["time"] = np.array(self.time, dtype=np.float64)
+        out["step_count"] = np.array(self.step_count, dtype=np.int64)
+        out["model.h_max"] = np.array(self.model.params.h_max, dtype=np.float32)
+        out["solver.grid_valid"] = np.array(bool(self.solver.grid_valid))
+        out["dimension"] = np.array(self.dim, dtype=np.int64)
+        out["adaptive"] = np.array(self.adaptive)
+        ad = self.solver.adaptivity
+        if ad is not None:
+            out["adaptivity.seed"] = np.array(ad.seed, dtype=np.int64)
+            out["adaptivity.step_index"] = np.array(ad.step_index, dtype=np.int64)
+            out["adaptivity.h_max"] = np.array(ad.params.h_max, dtype=np.float32)
+        return out
+
+    def _restore_solver_state(self, saved: dict) -> None:
+        if int(saved["dimension"]) != self.dim or bool(saved["adaptive"]) != self.adaptive:
+            raise ValueError(
+                f"saved state is {int(saved['dimension'])}-D, adaptive={bool(saved['adaptive'])}; "
+                f"the scene is {self.dim}-D, adaptive={self.adaptive}"
+            )
+        self.state.next_id.assign(np.array([int(saved["next_id"])], dtype=np.int32))
+        self.time = float(saved["time"])
+        self.step_count = int(saved["step_count"])
+        self.model.set_h_max(float(saved["model.h_max"]))
+        ad = self.solver.adaptivity
+        if ad is not None:
+            ad.seed = int(saved["adaptivity.seed"])
+            ad.step_index = int(saved["adaptivity.step_index"])
+            ad.params.h_max = float(saved["adaptivity.h_max"])
+        if bool(saved["solver.grid_valid"]):
+            # the same build on the same positions and cell size as at the end of the saved step
+            self.solver.neighbours(self.state)
+            self.solver.grid_valid = True
 
     # ------------------------------------------------------------------
     @property

@@ -69,6 +69,9 @@ class FrameWriter:
     def write_frame(self, frame: int, time: float, particles: dict) -> None:
         raise NotImplementedError
 
+    def flush(self) -> None:
+        """Return once every frame given so far is on disk (the runner calls it before a checkpoint)."""
+
     def close(self) -> None:
         pass
 
@@ -150,10 +153,15 @@ class UsdWriter(FrameWriter):
         Stage linear unit.
     start_frame : int
         Stage startTimeCode (lowered if an earlier frame is written).
+    resume_from_frame : int or None
+        Continue an existing file (``warp-asph resume``): keep its frames up to and
+        including this one and drop the later ones, which the resumed run writes
+        again.  None (default): the file is replaced.
     """
 
     def __init__(self, path, *, fps: float, dimension: int, schema: str = "both",
-                 up_axis: str = "Y", meters_per_unit: float = 1.0, start_frame: int = 0):
+                 up_axis: str = "Y", meters_per_unit: float = 1.0, start_frame: int = 0,
+                 resume_from_frame: int | None = None):
         if schema not in SCHEMAS:
             raise ValueError(f"schema must be one of {SCHEMAS}, got {schema!r}")
         if dimension not in (2, 3):
@@ -185,7 +193,12 @@ class UsdWriter(FrameWriter):
         parent = os.path.dirname(os.path.abspath(path))
         os.makedirs(parent, exist_ok=True)
         layer = Sdf.Layer.Find(path)
-        if layer is not None:  # already open in this process: reuse and wipe
+        resume = resume_from_frame is not None and (layer is not None or os.path.isfile(path))
+        if resume:  # keep the contents; the prims and attributes below are found, not re-created
+            layer = layer if layer is not None else Sdf.Layer.FindOrOpen(path)
+            if layer is None:
+                raise RuntimeError(f"could not open USD layer {path!r} to resume it")
+        elif layer is not None:  # already open in this process: reuse and wipe
             layer.Clear()
         else:
             layer = Sdf.Layer.CreateNew(path)
@@ -245,7 +258,24 @@ class UsdWriter(FrameWriter):
                 "extent": inst.CreateExtentAttr(),
                 "primvars": self._make_primvars(inst.GetPrim()),
             }
+        if resume:
+            self._drop_frames_after(int(resume_from_frame))
         self._save()
+
+    def _drop_frames_after(self, frame: int) -> None:
+        """Resume: remove every time sample after ``frame`` (written after the checkpoint)."""
+        kept = []
+        for prim in self._stage.TraverseAll():
+            for attr in prim.GetAttributes():
+                for t in attr.GetTimeSamples():
+                    if t > frame:
+                        attr.ClearAtTime(t)
+                    else:
+                        kept.append(t)
+        if kept:
+            self._first, self._last = int(min(kept)), int(max(kept))
+        self._stage.SetStartTimeCode(min(self.start_frame, self._first if self._first is not None else self.start_frame))
+        self._stage.SetEndTimeCode(max(self._last if self._last is not None else self.start_frame, self.start_frame))
 
     # ------------------------------------------------------------------ helpers
     def _make_primvars(self, prim):
