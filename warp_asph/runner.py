@@ -144,17 +144,32 @@ class Progress:
 
 
 # ---------------------------------------------------------------------------
-def make_frame_writer(scene: Scene, out: Path, *, resume_from_frame: int | None = None) -> FrameWriter:
-    """The frame writer of a run (the one place where it is constructed)."""
+def make_frame_writer(scene: Scene, out: Path, *, resume_from_frame: int | None = None, say=None) -> FrameWriter:
+    """The frame writer of a run (the one place where it is constructed).
+
+    ``resume_from_frame``: continue the existing file after that frame.  A file that no
+    longer opens (a kill during its save) is moved aside to ``NAME.broken`` and a new
+    one started, so the run still completes; ``say`` reports it.
+    """
     if not scene.output.usd:
         return NullWriter()
-    return UsdWriter(
-        out / scene.output.usd,
-        fps=scene.simulation.fps,
-        dimension=scene.dimension,
-        schema=scene.output.schema,
-        resume_from_frame=resume_from_frame,
-    )
+    path = out / scene.output.usd
+
+    def writer(resume):
+        return UsdWriter(path, fps=scene.simulation.fps, dimension=scene.dimension, schema=scene.output.schema, resume_from_frame=resume)
+
+    if resume_from_frame is None:
+        return writer(None)
+    try:
+        return writer(resume_from_frame)
+    except Exception as e:  # pxr raises Tf.ErrorException for a damaged layer
+        broken = path.with_name(path.name + ".broken")
+        os.replace(path, broken)
+        (say or print)(
+            f"warning: {path} does not open ({str(e).strip().splitlines()[-1][:200]}); moved to {broken.name}, "
+            f"the new file holds the frames after {resume_from_frame} only"
+        )
+        return writer(None)
 
 
 def frame_metrics(sim: Simulation, frame: int, steps, wall: float) -> dict:
@@ -296,10 +311,14 @@ def _frame_loop(scene, sim, out, *, n_frames, end_time, scene_doc, rows, start_f
     every = scene.output.checkpoint_every
     control = RunControl() if control is None else control
     metrics_path = out / "metrics.jsonl"
-    if writer is None:
-        writer = make_frame_writer(scene, out, resume_from_frame=start_frame - 1 if start_frame > 0 else None)
     t_start = time.perf_counter()
     bar = Progress(n_frames, max(start_frame - 1, 0), bar=progress, log=log)
+    if writer is None:
+        try:
+            writer = make_frame_writer(scene, out, resume_from_frame=start_frame - 1 if start_frame > 0 else None, say=bar.say)
+        except BaseException:
+            bar.close()
+            raise
 
     def checkpoint(frame: int) -> None:
         writer.flush()  # the checkpoint must not claim frames that are not on disk yet

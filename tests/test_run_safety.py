@@ -1,0 +1,153 @@
+"""Long-run safety through the command line: NaN / escape stop the run with one clear line and keep
+every frame; Ctrl-C stops after the frame (exit 130) and resumes; SIGKILL loses at most the frame in
+progress and resumes to the uninterrupted result; the progress bar."""
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from _rundir import ROOT, UNIFORM, assert_same_run, cli, metrics, run_cli, usd_frames
+from warp_asph.checkpoint import read_checkpoint
+from warp_asph.cli import main
+from warp_asph.runner import run_scene
+from warp_asph.scene import load_scene
+from warp_asph.simulation import Simulation
+
+N_PARTICLES = 200  # of UNIFORM
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    d = tmp_path_factory.mktemp("full")
+    (d / "s.toml").write_text(UNIFORM)
+    run_scene(load_scene(d / "s.toml"), d / "full", device="cpu", log=None)
+    return d / "full"
+
+
+def _corrupt_after(monkeypatch, at_time, corrupt):
+    real = Simulation.advance
+
+    def advance(self, seconds):
+        out = real(self, seconds)
+        if self.time >= at_time - 1e-9:
+            corrupt(self)
+        return out
+
+    monkeypatch.setattr(Simulation, "advance", advance)
+
+
+def _nan_velocity(sim):
+    v = sim.state.v.numpy()
+    v[7] = np.nan
+    sim.state.v.assign(v)
+
+
+def _escape(sim):
+    x = sim.state.x.numpy()
+    x[7, 1] = sim.scene.simulation.domain_max[1] + 0.1
+    sim.state.x.assign(x)
+
+
+@pytest.mark.parametrize("corrupt,words", [(_nan_velocity, "NaN or inf"), (_escape, "left the domain")], ids=["nan", "escape"])
+def test_invalid_state_stops_with_one_line_and_keeps_the_frames(tmp_path, capsys, monkeypatch, corrupt, words):
+    scene = tmp_path / "s.toml"
+    scene.write_text(UNIFORM)
+    _corrupt_after(monkeypatch, 0.06, corrupt)  # frame 3 at 50 fps
+    rc = main(["run", str(scene), "--device", "cpu", "--quiet"])
+    assert rc == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    err = [line for line in err if not line.startswith("Warp")]
+    assert len(err) == 1, err
+    assert words in err[0] and "frame 3," in err[0] and "time 0.06 s" in err[0] and f"{N_PARTICLES} particles" in err[0], err[0]
+    assert "first id" in err[0]
+    out = tmp_path / "s"
+    frames = usd_frames(out / "fluid.usdc")
+    assert sorted(frames) == [0, 1, 2]  # every frame before the failure, readable
+    assert all(len(f["position"]) == N_PARTICLES and np.all(np.isfinite(f["position"])) for f in frames.values())
+    assert [r["frame"] for r in metrics(out)] == [0, 1, 2]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and "frame 3," in summary["error"] and summary["last_frame"] == 2
+
+
+def _start(scene_dir, out):
+    return subprocess.Popen(cli("run", scene_dir / "s.toml", "--out", out, "--device", "cpu", "--quiet"),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+
+
+def _wait_for_lines(proc, path, n, timeout=120):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if path.is_file() and path.read_text().count("\n") >= n:
+            return
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.005)
+    raise AssertionError(f"{path} did not reach {n} lines")
+
+
+def test_ctrl_c_stops_after_the_frame_and_resumes(tmp_path, uninterrupted):
+    (tmp_path / "s.toml").write_text(UNIFORM)
+    out = tmp_path / "run"
+    proc = _start(tmp_path, out)
+    _wait_for_lines(proc, out / "metrics.jsonl", 3)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "warp-asph resume" in err and "Traceback" not in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+    last = summary["last_frame"]
+    assert 2 <= last < 30
+    # the frame in progress was finished: USD, metrics and checkpoint all end at the same frame
+    assert sorted(usd_frames(out / "fluid.usdc")) == list(range(last + 1))
+    assert [r["frame"] for r in metrics(out)] == list(range(last + 1))
+    assert read_checkpoint(out).frame == last
+    r = run_cli("resume", out, "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "summary.json").read_text())["status"] == "completed"
+    assert_same_run(uninterrupted, out)
+
+
+def test_sigkill_loses_at_most_the_frame_in_progress(tmp_path, uninterrupted):
+    (tmp_path / "s.toml").write_text(UNIFORM)
+    out = tmp_path / "run"
+    proc = _start(tmp_path, out)
+    _wait_for_lines(proc, out / "metrics.jsonl", 8)
+    time.sleep(0.013)  # somewhere inside a later frame
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    rows = metrics(out)  # every line whole JSON
+    done = [r["frame"] for r in rows]
+    assert done == list(range(len(done)))
+    usd = sorted(usd_frames(out / "fluid.usdc"))  # the file opens
+    assert usd == list(range(len(usd)))
+    # the USD frame is written before its metrics line: the USD file holds every completed frame
+    assert usd[-1] >= done[-1] and usd[-1] <= done[-1] + 1
+    ckpt = read_checkpoint(out).frame
+    assert ckpt <= done[-1] and ckpt % 5 == 0
+    r = run_cli("resume", out, "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert_same_run(uninterrupted, out)
+
+
+def test_progress_bar(tmp_path, capsys):
+    scene = tmp_path / "s.toml"
+    scene.write_text(UNIFORM.replace("end_time = 0.6", "end_time = 0.06"))
+    assert main(["run", str(scene), "--device", "cpu", "--progress"]) == 0
+    cap = capsys.readouterr()
+    bar = cap.err.replace("\r", "\n")
+    assert "frame 3/3 100%" in bar and f"{N_PARTICLES} particles" in bar and "ms/step" in bar and "t=0.0600 s" in bar
+    assert "<00:00]" in bar  # elapsed < ETA
+    assert "frame 1/3 t=" not in cap.out  # the bar replaces the per-frame lines
+    # stderr is not a terminal here: no bar unless forced; per-frame lines on stdout instead
+    assert main(["run", str(scene), "--device", "cpu"]) == 0
+    cap = capsys.readouterr()
+    assert "%|" not in cap.err and "frame 3/3 t=0.0600s" in cap.out
+    assert main(["run", str(scene), "--device", "cpu", "--quiet"]) == 0
+    cap = capsys.readouterr()
+    assert "%|" not in cap.err and cap.out.splitlines() == [cap.out.splitlines()[0]] and cap.out.startswith("done:")
