@@ -2,7 +2,7 @@
 
 The solver never sees files; this module owns the frame loop and I/O.
 
-Long runs (SPEC-independent, issue 5):
+Long runs (issue 5):
 
 - a progress bar on stderr (frame, simulated time, particles, ms per step, ETA)
   when stderr is a terminal, or per-frame log lines otherwise;
