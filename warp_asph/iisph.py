@@ -396,3 +396,117 @@ def cfl_kernel(
 @wp.kernel
 def clamp_dt_kernel(dt_min: float, dt_max: float, dt: wp.array(dtype=float)):
     dt[0] = wp.clamp(dt[0], dt_min, dt_max)
+
+
+# ----------------------------------------------------------------------------
+# device-side control of the step loop and of the pressure iteration (no host reads:
+# the loops run as wp.capture_while, CUDA graph conditional nodes when captured)
+
+
+@wp.kernel
+def pressure_loop_start_kernel(it: wp.array(dtype=wp.int32), flag: wp.array(dtype=wp.int32)):
+    it[0] = 0
+    flag[0] = 1
+
+
+@wp.kernel
+def pressure_convergence_kernel(
+    err_sum: wp.array(dtype=wp.float64),
+    err_max: wp.array(dtype=float),
+    min_iterations: int,
+    max_iterations: int,
+    tolerance: float,
+    it: wp.array(dtype=wp.int32),
+    avg_out: wp.array(dtype=float),
+    max_out: wp.array(dtype=float),
+    flag: wp.array(dtype=wp.int32),
+):
+    """After a Jacobi sweep: count it, record the mass-weighted average error, decide whether to go on.
+
+    SPEC 5: at least min_iterations, at most max_iterations, until the average density
+    error is at most the tolerance.
+    """
+    n = it[0] + 1
+    it[0] = n
+    avg = float(0.0)
+    if err_sum[1] > wp.float64(0.0):
+        avg = float(err_sum[0] / err_sum[1])
+    avg_out[0] = avg
+    max_out[0] = err_max[0]
+    go = 1
+    if n >= max_iterations:
+        go = 0
+    elif n >= min_iterations and avg <= tolerance:
+        go = 0
+    flag[0] = go
+
+
+@wp.kernel
+def dt_start_kernel(dt: wp.array(dtype=float)):
+    dt[0] = 1.0e30
+
+
+@wp.kernel
+def fit_dt_kernel(
+    t: wp.array(dtype=wp.float64),
+    t_end: wp.array(dtype=wp.float64),
+    dt_min: float,
+    dt_max: float,
+    dt: wp.array(dtype=float),
+    last: wp.array(dtype=wp.int32),
+):
+    """Clamp the CFL step to [dt_min, dt_max], then fit it to the frame end (as Solver.compute_dt).
+
+    Near the end the remaining time is split rather than clipped: a sliver of a step is
+    dangerous in IISPH, whose pressure corrects the remaining density error within one
+    step (velocity ~ error / dt).  ``last`` = 1 when this step lands on t_end.
+    """
+    d = wp.clamp(dt[0], dt_min, dt_max)
+    rem = float(t_end[0] - t[0])
+    lst = 0
+    if rem <= d * 1.0001:
+        d = rem
+        lst = 1
+    elif rem < 2.0 * d:
+        d = 0.5 * rem
+    dt[0] = d
+    last[0] = lst
+
+
+@wp.kernel
+def end_step_kernel(
+    dt: wp.array(dtype=float),
+    last: wp.array(dtype=wp.int32),
+    t_end: wp.array(dtype=wp.float64),
+    eps: wp.float64,
+    it: wp.array(dtype=wp.int32),
+    avg: wp.array(dtype=float),
+    mx: wp.array(dtype=float),
+    record_capacity: int,
+    t: wp.array(dtype=wp.float64),
+    rec_count: wp.array(dtype=wp.int32),
+    rec_dt: wp.array(dtype=float),
+    rec_it: wp.array(dtype=wp.int32),
+    rec_avg: wp.array(dtype=float),
+    rec_max: wp.array(dtype=float),
+    flag: wp.array(dtype=wp.int32),
+):
+    """t += dt (exactly t_end on the last step), record the step's statistics, continue while t < t_end."""
+    tn = t[0] + wp.float64(dt[0])
+    if last[0] == 1:
+        tn = t_end[0]
+    t[0] = tn
+    k = rec_count[0]
+    if k < record_capacity:
+        rec_dt[k] = dt[0]
+        rec_it[k] = it[0]
+        rec_avg[k] = avg[0]
+        rec_max[k] = mx[0]
+    rec_count[0] = k + 1
+    go = 0
+    if tn < t_end[0] - eps and k + 1 < record_capacity:
+        go = 1
+    a = avg[0]
+    if not wp.isfinite(a):
+        go = 0
+    flag[0] = go

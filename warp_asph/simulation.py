@@ -146,6 +146,8 @@ class Simulation:
             self.solver.adaptivity.update_h_max(self.state)
         self.time = 0.0
         self.step_count = 0
+        #: advance() through the solver's device loop when it can (False: step by step from the host)
+        self.device_loop = True
         self.history: list[StepStats] = []
         if saved is not None:
             self._restore_solver_state(saved)
@@ -217,10 +219,20 @@ class Simulation:
         return stats
 
     def advance(self, seconds: float) -> list[StepStats]:
-        """Advance by ``seconds`` of simulated time, landing exactly on the end."""
+        """Advance by ``seconds`` of simulated time, landing exactly on the end.
+
+        Without host-side stages (no adaptivity) the steps run as one device loop
+        (Solver.advance_to: a CUDA graph on the GPU, no host synchronisation per step).
+        """
         t_end = self.time + float(seconds)
-        out = []
         eps = 1e-9 * max(1.0, abs(t_end))
+        if self.solver.supports_device_loop and self.device_loop:
+            t, out = self.solver.advance_to(self.state, self.time, t_end)
+            self.time = t_end if abs(t - t_end) < eps else t
+            self.step_count += len(out)
+            self.history.extend(out)
+            return out
+        out = []
         while self.time < t_end - eps:
             st = self.step(dt_limit=t_end - self.time)
             out.append(st)

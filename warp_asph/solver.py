@@ -22,6 +22,9 @@ from .kernels import ETA
 #: wall clearance as a fraction of a particle's spacing (a safety net; the wall pressure keeps them further off)
 WALL_MARGIN = 0.2
 
+#: steps recorded per advance_to call (the loop returns to the host when full and is relaunched)
+RECORD_CAPACITY = 4096
+
 
 def vec3(v, dim: int) -> wp.vec3:
     v = list(v) + [0.0] * (3 - dim)
@@ -86,6 +89,26 @@ class Solver:
         self.dt = wp.zeros(1, dtype=float, device=dev)
         self.err_sum = wp.zeros(2, dtype=wp.float64, device=dev)
         self.err_max = wp.zeros(1, dtype=float, device=dev)
+        # device-side loop control (capture_while): pressure iteration count and flag,
+        # the last sweep's errors, time, frame end, per-step records of the device loop
+        self.it = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.loop_flag = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.err_avg = wp.zeros(1, dtype=float, device=dev)
+        self.err_last_max = wp.zeros(1, dtype=float, device=dev)
+        self.t = wp.zeros(1, dtype=wp.float64, device=dev)
+        self.t_end = wp.zeros(1, dtype=wp.float64, device=dev)
+        self.dt_last = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.step_flag = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.rec_count = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.rec_dt = wp.zeros(RECORD_CAPACITY, dtype=float, device=dev)
+        self.rec_it = wp.zeros(RECORD_CAPACITY, dtype=wp.int32, device=dev)
+        self.rec_avg = wp.zeros(RECORD_CAPACITY, dtype=float, device=dev)
+        self.rec_max = wp.zeros(RECORD_CAPACITY, dtype=float, device=dev)
+        #: CUDA graph of advance_to's step loop, and what it was captured for
+        self._graph = None
+        self._graph_key = None
+        #: capture the device loop in a CUDA graph (False: run it eagerly, e.g. for debugging)
+        self.use_graph = True
         dims = (256, 256, 1) if model.dim == 2 else (128, 128, 128)
         self.grid = wp.HashGrid(*dims, device=dev)
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
@@ -150,32 +173,67 @@ class Solver:
             outputs=[state.rho_adv, state.a_ii, state.p],
             device=dev,
         )
-        it = 0
-        avg = mx = 0.0
-        while it < cfg.max_iterations:
-            wp.launch(
-                iisph.pressure_accel,
-                dim=n,
-                inputs=[gid, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
-                outputs=[state.a_p],
-                device=dev,
-            )
-            self.err_sum.zero_()
-            self.err_max.zero_()
-            wp.launch(
-                iisph.pressure_update,
-                dim=n,
-                inputs=[gid, state.x, state.m, state.h, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation],
-                outputs=[state.p, self.err_sum, self.err_max],
-                device=dev,
-            )
-            it += 1
-            # host read of the convergence measure (CUDA: to become wp.capture_while, issue 4)
-            es = self.err_sum.numpy()
-            avg = float(es[0] / es[1]) if es[1] > 0 else 0.0
-            mx = float(self.err_max.numpy()[0])
-            if it >= cfg.min_iterations and avg <= cfg.tolerance:
-                break
+        self.pressure_solve(state)
+        es = self.err_avg.numpy()
+        avg = float(es[0])
+        mx = float(self.err_last_max.numpy()[0])
+        it = int(self.it.numpy()[0])
+        self._finish_step(state)
+        stats = StepStats(dt_host, it, avg, mx)
+        if self.adaptivity is not None:
+            c = self.adaptivity.apply(self, state)
+            self.grid_valid = True
+            stats.splits, stats.merges, stats.redistributions = c.splits, c.merges, c.redistributions
+        return stats
+
+    # ------------------------------------------------------------------
+    def _pressure_sweep(self, state: ParticleArrays) -> None:
+        m = self.model
+        cfg = m.scene.solver
+        dev = m.device
+        n = state.n
+        fp = m.params
+        gid = self.grid.id
+        wp.launch(
+            iisph.pressure_accel,
+            dim=n,
+            inputs=[gid, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
+            outputs=[state.a_p],
+            device=dev,
+        )
+        self.err_sum.zero_()
+        self.err_max.zero_()
+        wp.launch(
+            iisph.pressure_update,
+            dim=n,
+            inputs=[gid, state.x, state.m, state.h, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation],
+            outputs=[state.p, self.err_sum, self.err_max],
+            device=dev,
+        )
+        wp.launch(
+            iisph.pressure_convergence_kernel,
+            dim=1,
+            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance],
+            outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag],
+            device=dev,
+        )
+
+    def pressure_solve(self, state: ParticleArrays) -> None:
+        """Relaxed Jacobi until converged (SPEC 5), as a device-controlled loop.
+
+        wp.capture_while: on CUDA inside a captured graph a conditional node, no host
+        read at all; run eagerly it reads the one-int flag per sweep.
+        """
+        wp.launch(iisph.pressure_loop_start_kernel, dim=1, outputs=[self.it, self.loop_flag], device=self.model.device)
+        wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
+
+    def _finish_step(self, state: ParticleArrays) -> None:
+        """Final pressure acceleration, integration, walls."""
+        m = self.model
+        dev = m.device
+        n = state.n
+        fp = m.params
+        gid = self.grid.id
         wp.launch(
             iisph.pressure_accel,
             dim=n,
@@ -191,9 +249,79 @@ class Solver:
             outputs=[state.x, state.v],
             device=dev,
         )
-        stats = StepStats(dt_host, it, avg, mx)
-        if self.adaptivity is not None:
-            c = self.adaptivity.apply(self, state)
-            self.grid_valid = True
-            stats.splits, stats.merges, stats.redistributions = c.splits, c.merges, c.redistributions
-        return stats
+
+
+    # ------------------------------------------------------------------
+    # the device loop: whole steps without host synchronisation
+    @property
+    def supports_device_loop(self) -> bool:
+        """True while no stage needs the host between steps (no adaptivity: its capacity and counts are host-side)."""
+        return self.adaptivity is None
+
+    def _device_step(self, state: ParticleArrays) -> None:
+        """One step with dt, time and statistics on the device (SPEC 7 order)."""
+        m = self.model
+        cfg = m.scene.solver
+        dev = m.device
+        n = state.n
+        fp = m.params
+        wp.launch(iisph.dt_start_kernel, dim=1, outputs=[self.dt], device=dev)
+        wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt], device=dev)
+        wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.t, self.t_end, cfg.dt_min, cfg.dt_max], outputs=[self.dt, self.dt_last], device=dev)
+        self.neighbours(state)
+        gid = self.grid.id
+        self.density(state)
+        wp.launch(iisph.advect_kernel, dim=n, inputs=[gid, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
+        wp.launch(
+            iisph.iisph_setup,
+            dim=n,
+            inputs=[gid, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
+            outputs=[state.rho_adv, state.a_ii, state.p],
+            device=dev,
+        )
+        self.pressure_solve(state)
+        self._finish_step(state)
+        wp.launch(
+            iisph.end_step_kernel,
+            dim=1,
+            inputs=[self.dt, self.dt_last, self.t_end, self._eps, self.it, self.err_avg, self.err_last_max, RECORD_CAPACITY],
+            outputs=[self.t, self.rec_count, self.rec_dt, self.rec_it, self.rec_avg, self.rec_max, self.step_flag],
+            device=dev,
+        )
+
+    def advance_to(self, state: ParticleArrays, time: float, t_end: float) -> tuple[float, list[StepStats]]:
+        """Steps from ``time`` to ``t_end`` with the loop on the device; returns (new time, per-step stats).
+
+        On CUDA the loop (steps, each with its pressure iteration) is captured once as a
+        graph of conditional nodes and replayed: one launch and one read-back per call.
+        Elsewhere it runs eagerly through the same code.
+        """
+        if not self.supports_device_loop:
+            raise RuntimeError("advance_to needs a solver without host-side stages (adaptivity)")
+        dev = self.model.device
+        self._eps = wp.float64(1e-9 * max(1.0, abs(t_end)))
+        out: list[StepStats] = []
+        self.grid_valid = False
+        while time < t_end - float(self._eps):
+            self.t.assign(np.array([time], dtype=np.float64))
+            self.t_end.assign(np.array([t_end], dtype=np.float64))
+            self.rec_count.zero_()
+            self.step_flag.fill_(1)
+            if dev.is_cuda and self.use_graph:
+                key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), float(self._eps))
+                if self._graph is None or self._graph_key != key:
+                    self.grid.reserve(state.capacity)
+                    with wp.ScopedCapture(device=dev, force_module_load=True) as cap:
+                        wp.capture_while(self.step_flag, self._device_step, state=state)
+                    self._graph, self._graph_key = cap.graph, key
+                wp.capture_launch(self._graph)
+            else:
+                wp.capture_while(self.step_flag, self._device_step, state=state)
+            k = min(int(self.rec_count.numpy()[0]), RECORD_CAPACITY)
+            dts, its = self.rec_dt.numpy()[:k], self.rec_it.numpy()[:k]
+            avgs, mxs = self.rec_avg.numpy()[:k], self.rec_max.numpy()[:k]
+            out.extend(StepStats(float(a), int(b), float(c), float(d)) for a, b, c, d in zip(dts, its, avgs, mxs))
+            time = float(self.t.numpy()[0])
+            if k == 0 or (k and not np.isfinite(avgs[-1])):
+                break
+        return time, out
