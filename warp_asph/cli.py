@@ -1,4 +1,5 @@
-"""Command line: ``warp-asph run SCENE.toml [--out DIR] [--device cpu|cuda:0] [--end-time SECONDS]``.
+"""Command line: ``warp-asph run SCENE.toml [--out DIR] [--device cpu|cuda:0] [--end-time SECONDS]``,
+``warp-asph preview DIR [--frames all|N..M] [--size WxH] [--fps FPS] [--device D] [--no-video]``.
 
 Bad input exits with code 2 and one line naming the key and the problem; no
 traceback, and no output folder is created before the scene has been validated.
@@ -34,6 +35,13 @@ def _parse(argv):
     run.add_argument("--device", default=None, help="cpu or cuda:N (default: Warp's preferred device)")
     run.add_argument("--end-time", type=str, default=None, help="simulated seconds (default: the scene's end_time)")
     run.add_argument("--quiet", action="store_true", help="no per-frame log")
+    pv = sub.add_parser("preview", help="render a run folder's frames to DIR/preview/frame.NNNN.png and DIR/preview.mp4")
+    pv.add_argument("dir", help="run folder (what `warp-asph run` wrote)")
+    pv.add_argument("--frames", default="all", help="all (default), N or N..M (frame numbers, inclusive)")
+    pv.add_argument("--size", default=None, help="WIDTHxHEIGHT in pixels (default 1280 wide; 2-D: height from the domain, 3-D: 720)")
+    pv.add_argument("--fps", default=None, help="video frames per second (default: the run's)")
+    pv.add_argument("--device", default=None, help="cpu or cuda:N (default: Warp's preferred device)")
+    pv.add_argument("--no-video", action="store_true", help="PNGs only, no MP4")
     return ap.parse_args(argv)
 
 
@@ -41,6 +49,8 @@ def main(argv=None) -> int:
     args = _parse(sys.argv[1:] if argv is None else argv)
     if args.command == "run":
         return _run(args)
+    if args.command == "preview":
+        return _preview(args)
     return 2
 
 
@@ -85,6 +95,19 @@ def _run(args) -> int:
         f"done: {summary['frames']} frames, {summary['particles']} particles, {summary['steps']} steps, "
         f"{summary['ms_per_step']:.1f} ms/step, avg density error {summary['avg_density_error']:.2e} -> {out}"
     )
+    return 0
+
+
+def _preview(args) -> int:
+    from .preview import PreviewError, preview_run
+
+    try:
+        preview_run(args.dir, frames=args.frames, size=args.size, fps=args.fps, device=args.device, video=not args.no_video)
+    except PreviewError as e:
+        _bad(e.key, e.problem)
+    except RuntimeError as e:  # ffmpeg failed; the PNGs are kept
+        print(f"error: {e}; the PNGs are kept in {Path(args.dir) / 'preview'}", file=sys.stderr)
+        return 3
     return 0
 
 
