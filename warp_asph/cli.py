@@ -55,7 +55,7 @@ def main(argv=None) -> int:
 
 
 def _run(args) -> int:
-    from .scene import SceneError, load_scene
+    from .scene import SceneError, check_memory, load_scene
 
     end_time = None
     if args.end_time is not None:
@@ -78,6 +78,10 @@ def _run(args) -> int:
         names = [str(d) for d in wp.get_devices()] + ["cuda"] * wp.is_cuda_available()
         if device not in names:
             _bad("--device", f"{device!r} is not available here (available: {', '.join(str(d) for d in wp.get_devices())})")
+    try:
+        check_memory(scene, device)  # before anything is allocated or written
+    except SceneError as e:
+        _bad(e.key, e.problem)
     out = Path(args.out) if args.out else Path(args.scene).with_suffix("")
     if out.exists() and not out.is_dir():
         _bad("--out", f"{out} exists and is not a folder")

@@ -8,9 +8,14 @@ keys are errors (a typo must not silently fall back to a default).
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+
+
+#: more output frames than this (end_time x fps) is taken for a typo, not a run
+MAX_FRAMES = 1_000_000
 
 
 class SceneError(ValueError):
@@ -144,6 +149,20 @@ class Scene:
 # ---------------------------------------------------------------------------
 
 
+def _show(v) -> str:
+    """repr of a value for a message, cut to a readable length (a 400-digit integer, a 1000-entry list)."""
+    r = repr(v)
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+def _finite(v) -> bool:
+    """True for a number that is finite as a float (an integer beyond float range is not)."""
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
+
+
 def _number(tab: dict, key: str, where: str, default=None, *, positive=False, nonneg=False, integer=False):
     full = f"{where}.{key}"
     if key not in tab:
@@ -152,15 +171,15 @@ def _number(tab: dict, key: str, where: str, default=None, *, positive=False, no
         return default
     v = tab[key]
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise SceneError(full, f"must be a number, got {type(v).__name__} {v!r}")
+        raise SceneError(full, f"must be a number, got {type(v).__name__} {_show(v)}")
+    if not _finite(v):
+        raise SceneError(full, f"must be finite, got {_show(v)}")
     if integer and not (isinstance(v, int) or float(v).is_integer()):
-        raise SceneError(full, f"must be an integer, got {v!r}")
-    if not math.isfinite(v):
-        raise SceneError(full, f"must be finite, got {v!r}")
+        raise SceneError(full, f"must be an integer, got {_show(v)}")
     if positive and v <= 0:
-        raise SceneError(full, f"must be > 0, got {v!r}")
+        raise SceneError(full, f"must be > 0, got {_show(v)}")
     if nonneg and v < 0:
-        raise SceneError(full, f"must be >= 0, got {v!r}")
+        raise SceneError(full, f"must be >= 0, got {_show(v)}")
     return int(v) if integer else float(v)
 
 
@@ -172,15 +191,15 @@ def _vector(tab: dict, key: str, where: str, dim: int, default=None) -> tuple[fl
         return tuple(default)
     v = tab[key]
     if not isinstance(v, list):
-        raise SceneError(full, f"must be a list of {dim} numbers, got {v!r}")
+        raise SceneError(full, f"must be a list of {dim} numbers, got {_show(v)}")
     if len(v) != dim:
         raise SceneError(full, f"must have {dim} entries (dimension = {dim}), got {len(v)}")
     out = []
     for k, c in enumerate(v):
         if isinstance(c, bool) or not isinstance(c, (int, float)):
-            raise SceneError(f"{full}[{k}]", f"must be a number, got {c!r}")
-        if not math.isfinite(c):
-            raise SceneError(f"{full}[{k}]", f"must be finite, got {c!r}")
+            raise SceneError(f"{full}[{k}]", f"must be a number, got {_show(c)}")
+        if not _finite(c):
+            raise SceneError(f"{full}[{k}]", f"must be finite, got {_show(c)}")
         out.append(float(c))
     return tuple(out)
 
@@ -190,7 +209,7 @@ def _bool(tab: dict, key: str, where: str, default: bool) -> bool:
         return default
     v = tab[key]
     if not isinstance(v, bool):
-        raise SceneError(f"{where}.{key}", f"must be true or false, got {v!r}")
+        raise SceneError(f"{where}.{key}", f"must be true or false, got {_show(v)}")
     return v
 
 
@@ -199,9 +218,11 @@ def _string(tab: dict, key: str, where: str, default: str, choices=None) -> str:
         return default
     v = tab[key]
     if not isinstance(v, str):
-        raise SceneError(f"{where}.{key}", f"must be a string, got {v!r}")
+        raise SceneError(f"{where}.{key}", f"must be a string, got {_show(v)}")
+    if any(ord(c) < 32 or ord(c) == 127 for c in v):
+        raise SceneError(f"{where}.{key}", f"must not contain control characters, got {_show(v)}")
     if choices and v not in choices:
-        raise SceneError(f"{where}.{key}", f"must be one of {', '.join(map(repr, choices))}, got {v!r}")
+        raise SceneError(f"{where}.{key}", f"must be one of {', '.join(map(repr, choices))}, got {_show(v)}")
     return v
 
 
@@ -254,13 +275,15 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
     if "dimension" not in s:
         raise SceneError("simulation.dimension", "missing (required)")
     dim = s["dimension"]
-    if isinstance(dim, bool) or dim not in (2, 3):
-        raise SceneError("simulation.dimension", f"must be 2 or 3, got {dim!r}")
+    if isinstance(dim, bool) or not isinstance(dim, int) or dim not in (2, 3):
+        raise SceneError("simulation.dimension", f"must be 2 or 3, got {_show(dim)}")
     dlo = _vector(s, "domain_min", "simulation", dim)
     dhi = _vector(s, "domain_max", "simulation", dim)
     for k in range(dim):
         if dhi[k] <= dlo[k]:
             raise SceneError("simulation.domain_max", f"must exceed domain_min in every axis (axis {k}): inverted or empty domain")
+        if not math.isfinite(dhi[k] - dlo[k]):
+            raise SceneError("simulation.domain_max", f"the domain's extent overflows (axis {k}: {dhi[k]} - {dlo[k]})")
     grav_default = [0.0, -9.81] if dim == 2 else [0.0, -9.81, 0.0]
     sim = SimulationConfig(
         dimension=dim,
@@ -271,6 +294,12 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         fps=_number(s, "fps", "simulation", 50.0, positive=True),
         max_particles=_number(s, "max_particles", "simulation", 50_000_000, positive=True, integer=True),
     )
+    frames = sim.end_time * sim.fps
+    if frames > MAX_FRAMES:
+        raise SceneError(
+            "simulation.end_time",
+            f"{sim.end_time} s at fps = {sim.fps} would write {frames:.3g} frames, more than {MAX_FRAMES}",
+        )
 
     f = _table(doc, "fluid", required=True)
     _no_unknown(f, "fluid", {"spacing", "rest_density", "viscosity", "block", "sphere"})
@@ -332,13 +361,6 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
     for name, lo, hi in shapes:
         if min(hi[k] - lo[k] for k in range(dim)) < dx:
             raise SceneError(name, f"smaller than one particle spacing ({dx})")
-    estimate = sum(math.prod((hi[k] - lo[k]) / dx for k in range(dim)) for _, lo, hi in shapes)
-    if estimate > sim.max_particles:
-        raise SceneError(
-            "fluid.spacing",
-            f"{dx} would seed about {estimate:.3g} particles, more than simulation.max_particles = {sim.max_particles}",
-        )
-
     sv = _table(doc, "solver")
     _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h"})
     solver = SolverConfig(
@@ -382,10 +404,17 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         preview=_bool(ou, "preview", "output", True),
     )
     if output.usd and not output.usd.endswith((".usd", ".usdc", ".usda")):
-        raise SceneError("output.usd", f"must end in .usd, .usdc or .usda, got {output.usd!r}")
+        raise SceneError("output.usd", f"must end in .usd, .usdc or .usda, got {_show(output.usd)}")
     if output.usd and ("/" in output.usd or "\\" in output.usd):
         raise SceneError("output.usd", "must be a file name inside the output folder, not a path")
-    return Scene(sim, fluid, solver, adapt, output, obstacles, path)
+    scene = Scene(sim, fluid, solver, adapt, output, obstacles, path)
+    estimate = estimate_particles(scene)
+    if not estimate <= sim.max_particles:
+        raise SceneError(
+            "fluid.spacing",
+            f"{dx} would seed about {_count(estimate)} particles, more than simulation.max_particles = {sim.max_particles}",
+        )
+    return scene
 
 
 def load_scene(path) -> Scene:
@@ -403,3 +432,146 @@ def load_scene(path) -> Scene:
     except (OSError, UnicodeDecodeError) as e:
         raise SceneError(str(path), f"unreadable: {e}") from None
     return parse_scene(doc, path)
+
+
+# ---------------------------------------------------------------------------
+# particle count and memory estimates (checked before anything is allocated)
+# ---------------------------------------------------------------------------
+
+#: Warp HashGrid: bytes per point (point ids and cell keys, doubled for the radix sort)
+GRID_BYTES_PER_PARTICLE = 16
+#: Warp HashGrid: bytes per cell (cell start and end)
+GRID_BYTES_PER_CELL = 8
+#: host memory of the seeding (float64 numpy arrays and their sort / sampling), measured on the CPU
+#: as peak RSS per particle less the device arrays: about 200 B uniform, 350 B adaptive (docs in check_memory)
+SEED_BYTES_PER_PARTICLE = {False: 256, True: 512}
+#: adaptive runs grow their capacity as splits ask (controller: max(1.5 (n + need), 2 capacity))
+ADAPTIVE_CAPACITY_HEADROOM = 2.0
+#: allocator slack, transient copies (permute, grow) and Warp's own buffers
+MEMORY_SLACK = 1.1
+_DEPTH_SAMPLES = 256
+
+
+def _shapes(scene) -> list[tuple[float, float]]:
+    """(volume, surface area) of every fluid shape ([m^d], [m^(d-1)])."""
+    d = scene.dimension
+    out = []
+    for b in scene.fluid.blocks:
+        e = [b.max[k] - b.min[k] for k in range(d)]
+        area = 2.0 * (e[0] + e[1]) if d == 2 else 2.0 * (e[0] * e[1] + e[1] * e[2] + e[2] * e[0])
+        out.append((math.prod(e), area))
+    for sp in scene.fluid.spheres:
+        r = sp.radius
+        out.append((math.pi * r * r, 2.0 * math.pi * r) if d == 2 else (4.0 / 3.0 * math.pi * r**3, 4.0 * math.pi * r * r))
+    return out
+
+
+def _per_cell(volume: float, dx: float, d: int) -> float:
+    """volume / dx^d, inf where dx^d underflows (a spacing of 1e-300)."""
+    try:
+        cell = dx**d
+    except OverflowError:
+        return 0.0
+    return volume / cell if cell > 0.0 else math.inf
+
+
+def estimate_particles(scene) -> float:
+    """Particles the scene will seed (fluid volume / spacing^d, overlaps counted twice).
+
+    With adaptivity the mass grows linearly with the depth phi below the surface up to
+    phi_max (SPEC 2), so a volume element at depth phi holds 1 / (1 + (ratio - 1) min(phi, phi_max) / phi_max)
+    of the finest count.  Assumption: every face of every fluid shape is free surface (walls
+    are not, so this is an upper bound), and the depth below the surface is distributed as in a
+    ball or cube, volume fraction d (1 - s)^(d-1) ds at depth s R with R = d V / A.
+    """
+    d = scene.dimension
+    dx = scene.fluid.spacing
+    fine = [(_per_cell(v, dx, d), v, a) for v, a in _shapes(scene)]
+    ad = scene.adaptivity
+    if not ad.enabled or ad.ratio <= 1.0:
+        return sum(n for n, _, _ in fine)
+    phi_max = ad.phi_max
+    if phi_max is None:
+        from .adaptivity.controller import SPACING_GRADIENT
+
+        phi_max = ad.ratio * dx / (d * SPACING_GRADIENT)
+    total = 0.0
+    for n, v, a in fine:
+        depth = d * v / a
+        acc = 0.0
+        for k in range(_DEPTH_SAMPLES):
+            s = (k + 0.5) / _DEPTH_SAMPLES
+            acc += d * (1.0 - s) ** (d - 1) / (1.0 + (ad.ratio - 1.0) * min(s * depth, phi_max) / phi_max)
+        total += n * acc / _DEPTH_SAMPLES
+    return total
+
+
+def estimate_memory(scene, device="cpu") -> tuple[float, float]:
+    """(bytes, particles) the scene needs on ``device``: every per-particle field of particles.FIELDS
+    at the initial capacity (doubled with adaptivity), the neighbour hash grid, and on the CPU the
+    host memory of the seeding too (device and host are the same memory there)."""
+    from .particles import FIELDS
+
+    import warp as wp
+
+    n = estimate_particles(scene)
+    per_particle = sum(12 if f.dtype is wp.vec3 else 4 for f in FIELDS) + GRID_BYTES_PER_PARTICLE
+    adaptive = bool(scene.adaptivity.enabled and scene.adaptivity.ratio > 1.0)
+    capacity = n * (ADAPTIVE_CAPACITY_HEADROOM if adaptive else 1.0)
+    cells = 256 * 256 if scene.dimension == 2 else 128**3  # solver.Solver's hash grid
+    total = capacity * per_particle + cells * GRID_BYTES_PER_CELL
+    if str(device).startswith("cpu"):
+        total += n * SEED_BYTES_PER_PARTICLE[adaptive]
+    return total * MEMORY_SLACK, n
+
+
+def available_memory(device) -> tuple[float | None, str]:
+    """(free bytes or None if unknown, device name): CUDA from Warp, the CPU from /proc/meminfo (MemAvailable)."""
+    import warp as wp
+
+    dev = wp.get_device(device)
+    if dev.is_cuda:
+        free = dev.free_memory or dev.total_memory
+        return (float(free) if free else None), str(dev)
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0, str(dev)
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")), str(dev)
+    except (ValueError, OSError, AttributeError):
+        return None, str(dev)
+
+
+def _bytes(b: float) -> str:
+    for unit, size in (("TiB", 2.0**40), ("GiB", 2.0**30), ("MiB", 2.0**20)):
+        if b >= size:
+            return f"{b / size:.3g} {unit}"
+    return f"{b / 1024.0:.3g} KiB"
+
+
+def _count(n: float) -> str:
+    return f"{n:.3g}" if math.isfinite(n) else "more than 1e308"
+
+
+def check_memory(scene, device=None) -> None:
+    """Refuse (SceneError on fluid.spacing) a scene that needs more memory than ``device`` has free."""
+    need, n = estimate_memory(scene, device if device is not None else _default_device())
+    free, name = available_memory(device)
+    if free is None:
+        return
+    if not need <= free:
+        raise SceneError(
+            "fluid.spacing",
+            f"the scene needs about {_bytes(need) if math.isfinite(need) else 'more than 1e308 bytes'} for "
+            f"{_count(n)} particles, device {name} has {_bytes(free)} free",
+        )
+
+
+def _default_device():
+    import warp as wp
+
+    return str(wp.get_device())
