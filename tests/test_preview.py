@@ -331,6 +331,25 @@ def test_preview_reads_3d_runs_and_value_clips(tmp_path, capsys):
     assert purple[2] > purple[1] and yellow[0] > yellow[2]
 
 
+def test_preview_of_an_instancer_only_stage_without_a_scene(tmp_path, capsys):
+    """schema = "instancer": radii from primvars:radius; no scene: the domain is the particles' extent."""
+    from warp_asph.usd import UsdWriter
+
+    d = tmp_path / "inst"
+    w = UsdWriter(d / "fluid.usdc", fps=30, dimension=2, schema="instancer", start_frame=5)
+    for f in (5, 6, 7):
+        w.write_frame(f, f / 30, {"position": [[0.1 * f, 0.2], [0.1 * f, 0.4]], "radius": [0.05, 0.1]})
+    w.close()
+    run = pv.RunFrames(d)
+    assert run.frames == [5, 6, 7] and run.dimension == 2 and run.scene is None
+    lo, hi, obstacles = run.domain()
+    np.testing.assert_allclose(lo, [0.4, 0.15], atol=1e-6)  # x - r and y - r over all frames
+    np.testing.assert_allclose(hi, [0.8, 0.5], atol=1e-6)
+    assert main(["preview", str(d), "--frames", "6..", "--size", "200x160", "--no-video", "--device", "cpu"]) == 0
+    assert sorted(p.name for p in (d / "preview").iterdir()) == ["frame.0006.png", "frame.0007.png"]
+    assert "2 frames 200x160" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize(
     "args,key",
     [

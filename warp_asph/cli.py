@@ -109,7 +109,7 @@ def _preview(args) -> int:
         preview_run(args.dir, frames=args.frames, size=args.size, fps=args.fps, device=args.device, video=not args.no_video)
     except PreviewError as e:
         _bad(e.key, e.problem)
-    except RuntimeError as e:  # ffmpeg failed; the PNGs are kept
+    except (RuntimeError, OSError) as e:  # ffmpeg failed, or a file could not be written; the PNGs are kept
         print(f"error: {e}; the PNGs are kept in {Path(args.dir) / 'preview'}", file=sys.stderr)
         return 3
     return 0

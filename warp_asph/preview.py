@@ -293,8 +293,8 @@ class RunFrames:
         if summary.is_file():
             try:
                 s = json.loads(summary.read_text()).get("scene")
-                if s:
-                    candidates.append(Path(s))
+                if s:  # as given to `warp-asph run` (maybe relative to another folder), or beside the run
+                    candidates += [Path(s), self.dir.parent / Path(s).name]
             except (ValueError, OSError, AttributeError):
                 pass
         for c in candidates:
@@ -513,21 +513,26 @@ def preview_run(run_dir, *, frames="all", size=None, fps=None, device=None, vide
     dmin, dmax, obstacles = run.domain()
     dim = run.dimension
 
+    # images too small for the legend band get none (and a one-pixel pad)
+    small = size_wh is not None and min(size_wh) < 4 * LEGEND_BAND
+    band, pad = (0, 1) if small else (LEGEND_BAND, PAD + 4)
     if dim == 2:
         w = size_wh[0] if size_wh else DEFAULT_WIDTH
         h = size_wh[1] if size_wh else None
         diag = float(np.linalg.norm(dmax[:2] - dmin[:2]))
-        cam = camera_2d(dmin, dmax, width=w, height=h, pad=PAD + 4, top=LEGEND_BAND, z_eye=diag + max(r_hi, 0.0))
+        cam = camera_2d(dmin, dmax, width=w, height=h, pad=pad, top=band, z_eye=diag + max(r_hi, 0.0))
         decor = _decor(2, dmin, dmax, obstacles, cam)
     else:
         w, h = size_wh if size_wh else (DEFAULT_WIDTH, DEFAULT_HEIGHT_3D)
-        cam = camera_perspective(dmin, dmax, width=w, height=h - LEGEND_BAND)
+        cam = camera_perspective(dmin, dmax, width=w, height=h - band)
         cam.height = h
-        cam.cy += LEGEND_BAND
+        cam.cy += band
         decor = _decor(3, dmin, dmax, obstacles, cam)
     renderer = SplatRenderer(cam.width, cam.height, dev)
 
     png_dir = run_dir / "preview"
+    if png_dir.exists() and not png_dir.is_dir():
+        raise PreviewError(str(png_dir), "exists and is not a folder")
     png_dir.mkdir(exist_ok=True)
     t0 = time.perf_counter()
     t_render = 0.0
@@ -536,13 +541,14 @@ def preview_run(run_dir, *, frames="all", size=None, fps=None, device=None, vide
         t1 = time.perf_counter()
         img = renderer.render(pos, rad, cam, radius_range=(r_lo, r_hi), flat=dim == 2, decor=decor)
         t_render += time.perf_counter() - t1
-        draw_legend(img, (r_lo, r_hi), f"FRAME {f}  T={run.times.get(f, f / run.fps):.3f} S")
+        if band:
+            draw_legend(img, (r_lo, r_hi), f"FRAME {f}  T={run.times.get(f, f / run.fps):.3f} S")
         write_png(png_dir / FRAME_NAME.format(f), img)
     wall = time.perf_counter() - t0
     out = {"frames": len(selected), "width": cam.width, "height": cam.height, "seconds": wall,
            "render_seconds": t_render, "png_dir": str(png_dir), "mp4": None, "device": str(dev)}
     span = f"{FRAME_NAME.format(selected[0])}" + (f" .. {FRAME_NAME.format(selected[-1])}" if len(selected) > 1 else "")
-    msg = (f"preview: {len(selected)} frames {cam.width}x{cam.height} on {dev} in {wall:.1f} s "
+    msg = (f"preview: {len(selected)} frame{'s' * (len(selected) != 1)} {cam.width}x{cam.height} on {dev} in {wall:.1f} s "
            f"({1000 * t_render / len(selected):.0f} ms/frame rendering) -> {png_dir}/{span}")
     if video:
         contiguous = selected == list(range(selected[0], selected[-1] + 1))
