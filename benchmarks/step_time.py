@@ -32,30 +32,48 @@ def dam_break_3d(n_target: int):
     )
 
 
-def measure(scene, device, warmup: int, steps: int) -> dict:
+def measure(scene, device, warmup: int, steps: int, host_loop: bool = False, frame: float = 0.01) -> dict:
+    """Median ms per step over advance() calls of ``frame`` simulated seconds each.
+
+    The device loop (default) runs a whole advance() as one CUDA graph, so single steps
+    cannot be timed on their own: each call's wall time (synchronised) over its step
+    count is one sample.  ``host_loop``: the step-by-step host path instead.
+    """
     sim = Simulation(scene, device=device)
+    sim.device_loop = not host_loop
     m0 = sim.total_mass()
-    for _ in range(warmup):
-        sim.step()
+    done = 0
+    while done < warmup:
+        done += len(sim.advance(frame))
     wp.synchronize_device(sim.device)
-    times, its, errs = [], [], []
-    for _ in range(steps):
+    per_step, per_it, its, errs = [], [], [], []
+    done = 0
+    while done < steps:
         t0 = time.perf_counter()
-        st = sim.step()
+        st = sim.advance(frame)
         wp.synchronize_device(sim.device)
-        times.append(time.perf_counter() - t0)
-        its.append(st.iterations)
-        errs.append(st.avg_density_error)
+        wall = time.perf_counter() - t0
+        k = max(len(st), 1)
+        n_it = sum(s.iterations for s in st)
+        per_step.append(wall / k)
+        per_it.append(wall / max(n_it, 1))
+        its.extend(s.iterations for s in st)
+        errs.extend(s.avg_density_error for s in st)
+        done += len(st)
+    dev = wp.get_device(sim.device)
+    mem = (dev.total_memory - dev.free_memory) if dev.is_cuda else None
     return {
         "device": str(sim.device),
+        "loop": "host" if host_loop else "device",
         "particles": sim.particle_count,
         "spacing": scene.fluid.spacing,
-        "ms_per_step_median": 1000 * float(np.median(times)),
-        "ms_per_step_p90": 1000 * float(np.percentile(times, 90)),
-        "ms_per_iteration": 1000 * float(np.median(np.array(times) / np.maximum(its, 1))),
+        "steps": len(its),
+        "ms_per_step_median": 1000 * float(np.median(per_step)),
+        "ms_per_iteration": 1000 * float(np.median(per_it)),
         "iterations_mean": float(np.mean(its)),
         "avg_density_error": float(np.mean(errs)),
         "mass_drift": (sim.total_mass() - m0) / m0,
+        "gpu_memory_bytes": mem,
         "sim_time": sim.time,
     }
 
@@ -66,11 +84,14 @@ def main():
     ap.add_argument("--particles", type=int, nargs="+", default=[100_000])
     ap.add_argument("--warmup", type=int, default=10)
     ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--host-loop", action="store_true", help="also time the step-by-step host path")
     args = ap.parse_args()
     wp.config.log_level = 30  # warnings only: no banner, no per-module load lines
     wp.init()
     for n in args.particles:
         print(json.dumps(measure(dam_break_3d(n), args.device, args.warmup, args.steps)), flush=True)
+        if args.host_loop:
+            print(json.dumps(measure(dam_break_3d(n), args.device, args.warmup, args.steps, host_loop=True)), flush=True)
 
 
 if __name__ == "__main__":

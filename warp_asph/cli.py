@@ -2,6 +2,7 @@
 
 ``warp-asph run SCENE.toml [--out DIR] [--device cpu|cuda:0] [--end-time SECONDS] [--quiet] [--progress]``
 ``warp-asph resume DIR [--device cpu|cuda:0] [--quiet] [--progress]``
+``warp-asph preview DIR [--frames all|N..M] [--size WxH] [--fps FPS] [--device D] [--no-video]``
 
 Exit codes: 0 done; 2 bad input (one line naming the key and the problem; no
 traceback, and no output folder is created before the scene has been validated);
@@ -44,6 +45,13 @@ def _parse(argv):
     for p in (run, res):
         p.add_argument("--quiet", action="store_true", help="no progress bar and no per-frame log")
         p.add_argument("--progress", action="store_true", help="show the progress bar even when stderr is not a terminal")
+    pv = sub.add_parser("preview", help="render a run folder's frames to DIR/preview/frame.NNNN.png and DIR/preview.mp4")
+    pv.add_argument("dir", help="run folder (what `warp-asph run` wrote)")
+    pv.add_argument("--frames", default="all", help="all (default), N or N..M (frame numbers, inclusive)")
+    pv.add_argument("--size", default=None, help="WIDTHxHEIGHT in pixels (default 1280 wide; 2-D: height from the domain, 3-D: 720)")
+    pv.add_argument("--fps", default=None, help="video frames per second (default: the run's)")
+    pv.add_argument("--device", default=None, help="cpu or cuda:N (default: Warp's preferred device)")
+    pv.add_argument("--no-video", action="store_true", help="PNGs only, no MP4")
     return ap.parse_args(argv)
 
 
@@ -53,6 +61,8 @@ def main(argv=None) -> int:
         return _run(args)
     if args.command == "resume":
         return _resume(args)
+    if args.command == "preview":
+        return _preview(args)
     return 2
 
 
@@ -118,7 +128,7 @@ def _resume(args) -> int:
 
 
 def _run(args) -> int:
-    from .scene import SceneError, load_scene
+    from .scene import SceneError, check_memory, load_scene
 
     end_time = None
     if args.end_time is not None:
@@ -134,6 +144,10 @@ def _run(args) -> int:
         _bad(e.key, e.problem)
     device = args.device
     _init_warp(device)
+    try:
+        check_memory(scene, device)  # before anything is allocated or written
+    except SceneError as e:
+        _bad(e.key, e.problem)
     out = Path(args.out) if args.out else Path(args.scene).with_suffix("")
     if out.exists() and not out.is_dir():
         _bad("--out", f"{out} exists and is not a folder")
@@ -141,6 +155,19 @@ def _run(args) -> int:
 
     log = None if args.quiet else print
     return _finish(lambda: run_scene(scene, out, device=device, end_time=end_time, log=log, progress=_progress(args)), out)
+
+
+def _preview(args) -> int:
+    from .preview import PreviewError, preview_run
+
+    try:
+        preview_run(args.dir, frames=args.frames, size=args.size, fps=args.fps, device=args.device, video=not args.no_video)
+    except PreviewError as e:
+        _bad(e.key, e.problem)
+    except (RuntimeError, OSError) as e:  # ffmpeg failed, or a file could not be written; the PNGs are kept
+        print(f"error: {e}; the PNGs are kept in {Path(args.dir) / 'preview'}", file=sys.stderr)
+        return 3
+    return 0
 
 
 if __name__ == "__main__":
