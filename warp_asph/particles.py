@@ -134,6 +134,26 @@ class ParticleArrays:
         self.n = n
         self.count.fill_(n)
 
+    def permute_in_place(self, perm: wp.array) -> None:
+        """Reorder every persistent field by ``perm`` (n entries) keeping each array's memory.
+
+        Gather into one scratch array per dtype, then copy back: captured CUDA graphs
+        keep pointing at the same buffers (Solver.advance_to reorders between replays).
+        """
+        n = self.n
+        if not hasattr(self, "_scratch"):
+            self._scratch = {}
+        for f in FIELDS:
+            if not f.persistent:
+                continue
+            src = getattr(self, f.name)
+            tmp = self._scratch.get(f.dtype)
+            if tmp is None or tmp.shape[0] < src.shape[0]:
+                tmp = wp.empty(src.shape[0], dtype=f.dtype, device=self.device)
+                self._scratch[f.dtype] = tmp
+            wp.launch(_gather_kernel(f.dtype), dim=n, inputs=[src, perm], outputs=[tmp], device=self.device)
+            wp.copy(src, tmp, count=n)
+
     def state_dict(self) -> dict[str, np.ndarray]:
         return {f.name: self.numpy(f.name) for f in FIELDS if f.persistent}
 

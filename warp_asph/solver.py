@@ -109,6 +109,11 @@ class Solver:
         self._graph_key = None
         #: capture the device loop in a CUDA graph (False: run it eagerly, e.g. for debugging)
         self.use_graph = True
+        #: sort the particles by grid cell at the start of every advance_to (memory locality
+        #: of neighbour reads; the fluid mixes, the seed order decays)
+        self.reorder = True
+        self._sort_keys = None
+        self._sort_values = None
         dims = (256, 256, 1) if model.dim == 2 else (128, 128, 128)
         self.grid = wp.HashGrid(*dims, device=dev)
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
@@ -300,6 +305,8 @@ class Solver:
             raise RuntimeError("advance_to needs a solver without host-side stages (adaptivity)")
         dev = self.model.device
         self._eps = wp.float64(1e-9 * max(1.0, abs(t_end)))
+        if self.reorder and state.n > 1:
+            self.reorder_particles(state)
         out: list[StepStats] = []
         self.grid_valid = False
         while time < t_end - float(self._eps):
@@ -325,3 +332,32 @@ class Solver:
             if k == 0 or (k and not np.isfinite(avgs[-1])):
                 break
         return time, out
+
+    def reorder_particles(self, state: ParticleArrays) -> None:
+        """Spatial reordering of every particle array: sort by cell (size h_max) of the domain box."""
+        dev = self.model.device
+        n = state.n
+        if self._sort_keys is None or self._sort_keys.shape[0] < 2 * state.capacity:
+            self._sort_keys = wp.empty(2 * state.capacity, dtype=wp.int32, device=dev)
+            self._sort_values = wp.empty(2 * state.capacity, dtype=wp.int32, device=dev)
+        fp = self.model.params
+        lo = np.array(fp.domain_lo, dtype=np.float64)
+        hi = np.array(fp.domain_hi, dtype=np.float64)
+        cell = max(float(fp.h_max), 1e-9)
+        dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
+        if self.model.dim == 2:
+            dims[2] = 1
+        while int(np.prod(dims)) >= 2**31 - 1:  # int32 keys: coarser sort cells
+            cell *= 2.0
+            dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
+            if self.model.dim == 2:
+                dims[2] = 1
+        wp.launch(
+            iisph.cell_key_kernel,
+            dim=n,
+            inputs=[state.x, fp.domain_lo, 1.0 / cell, int(dims[0]), int(dims[1]), int(dims[2])],
+            outputs=[self._sort_keys, self._sort_values],
+            device=dev,
+        )
+        wp.utils.radix_sort_pairs(self._sort_keys, self._sort_values, n)
+        state.permute_in_place(self._sort_values)
