@@ -89,7 +89,8 @@ def wall_size_gradient_term(
 
 @wp.kernel
 def density_kernel(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
@@ -122,9 +123,8 @@ def density_kernel(
     # normalised by tr(sum_j V_j grad W_ij (x_j - x_i)) / d (the kernel is cut by the wall)
     gh = wp.vec3(0.0)
     tr = float(0.0)
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
+    for k in range(nbr_start[i], nbr_start[i + 1]):
+        j = nbr[k]
         xij = xi - x[j]
         r = wp.length(xij)
         hij = pair_support(hi, h[j])
@@ -161,7 +161,8 @@ def density_kernel(
 
 @wp.kernel
 def advect_kernel(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
@@ -188,9 +189,8 @@ def advect_kernel(
     hi = h[i]
     vi = v[i]
     dv = wp.vec3(0.0)
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
+    for k in range(nbr_start[i], nbr_start[i + 1]):
+        j = nbr[k]
         if j != i:
             xij = xi - x[j]
             r = wp.length(xij)
@@ -203,7 +203,8 @@ def advect_kernel(
 
 @wp.kernel
 def iisph_setup(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     v_adv: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
@@ -232,9 +233,8 @@ def iisph_setup(
     sum_grad = wp.vec3(0.0)
     sum_grad2 = float(0.0)
     div = float(0.0)
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
+    for k in range(nbr_start[i], nbr_start[i + 1]):
+        j = nbr[k]
         if j != i:
             xij = xi - x[j]
             r = wp.length(xij)
@@ -258,7 +258,8 @@ def iisph_setup(
 
 @wp.kernel
 def pressure_accel(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
@@ -275,9 +276,8 @@ def pressure_accel(
     hi = h[i]
     Pi = p[i] / (rho[i] * rho[i] * omega[i])
     acc = -2.0 * Pi * gw[i]
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
+    for k in range(nbr_start[i], nbr_start[i + 1]):
+        j = nbr[k]
         if j != i:
             xij = xi - x[j]
             r = wp.length(xij)
@@ -290,7 +290,8 @@ def pressure_accel(
 
 @wp.kernel
 def pressure_update(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
@@ -317,9 +318,8 @@ def pressure_update(
     hi = h[i]
     ai = a_p[i]
     acc = float(0.0)
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
+    for k in range(nbr_start[i], nbr_start[i + 1]):
+        j = nbr[k]
         if j != i:
             xij = xi - x[j]
             r = wp.length(xij)

@@ -15,6 +15,7 @@ import warp as wp
 
 from . import iisph
 from .boundary import enforce_walls, make_tables
+from .neighbors import NeighbourLists
 from .particles import ParticleArrays
 from .scene import Scene
 from .kernels import ETA
@@ -116,6 +117,14 @@ class Solver:
         self._sort_values = None
         dims = (256, 256, 1) if model.dim == 2 else (128, 128, 128)
         self.grid = wp.HashGrid(*dims, device=dev)
+        #: CSR neighbour lists of the current positions (neighbors.py), rebuilt with the grid;
+        #: pair capacity from the rest-state neighbour count (SPEC 1: (pi eta^2) 2-D,
+        #: (4/3 pi eta^3) 3-D, plus the particle itself) with 2x headroom
+        eta = ETA[model.dim]
+        per = (np.pi * eta**2 if model.dim == 2 else 4.0 / 3.0 * np.pi * eta**3) + 1.0
+        self.nl = NeighbourLists(dev, 1, int(2 * per) + 1)
+        #: neighbour lists cut in the device loop since the last read (must stay 0)
+        self.lists_overflowed = 0
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
@@ -144,15 +153,23 @@ class Solver:
         self.dt.fill_(dt_new)
         return dt_new
 
-    def neighbours(self, state: ParticleArrays) -> None:
+    def neighbours(self, state: ParticleArrays, check: bool = True) -> None:
+        """Hash grid (cell h_max) and the CSR neighbour lists of the current positions.
+
+        ``check``: size the pair capacity from the count on the host (one integer read);
+        the captured device loop passes False and relies on the overflow counter.
+        """
         self.grid.build(state.x[: state.n], self.model.params.h_max)
+        if state.capacity > self.nl.capacity:
+            self.nl.reserve(state.capacity, state.capacity * self.nl.pairs_per_particle)
+        self.nl.build(self.grid, state.x, state.h, state.n, self.model.params.h_max, check)
 
     def density(self, state: ParticleArrays) -> None:
         m = self.model
         wp.launch(
             iisph.density_kernel,
             dim=state.n,
-            inputs=[self.grid.id, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
+            inputs=[self.nl.start, self.nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
             outputs=[state.rho, state.omega, state.gw, state.lam],
             device=m.device,
         )
@@ -168,13 +185,12 @@ class Solver:
         if not self.grid_valid:
             self.neighbours(state)
         self.grid_valid = False
-        gid = self.grid.id
         self.density(state)
-        wp.launch(iisph.advect_kernel, dim=n, inputs=[gid, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
+        wp.launch(iisph.advect_kernel, dim=n, inputs=[self.nl.start, self.nl.index, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
         wp.launch(
             iisph.iisph_setup,
             dim=n,
-            inputs=[gid, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
+            inputs=[self.nl.start, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
             outputs=[state.rho_adv, state.a_ii, state.p],
             device=dev,
         )
@@ -198,11 +214,10 @@ class Solver:
         dev = m.device
         n = state.n
         fp = m.params
-        gid = self.grid.id
         wp.launch(
             iisph.pressure_accel,
             dim=n,
-            inputs=[gid, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
+            inputs=[self.nl.start, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
             outputs=[state.a_p],
             device=dev,
         )
@@ -211,7 +226,7 @@ class Solver:
         wp.launch(
             iisph.pressure_update,
             dim=n,
-            inputs=[gid, state.x, state.m, state.h, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation],
+            inputs=[self.nl.start, self.nl.index, state.x, state.m, state.h, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation],
             outputs=[state.p, self.err_sum, self.err_max],
             device=dev,
         )
@@ -238,11 +253,10 @@ class Solver:
         dev = m.device
         n = state.n
         fp = m.params
-        gid = self.grid.id
         wp.launch(
             iisph.pressure_accel,
             dim=n,
-            inputs=[gid, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
+            inputs=[self.nl.start, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
             outputs=[state.a_p],
             device=dev,
         )
@@ -273,14 +287,13 @@ class Solver:
         wp.launch(iisph.dt_start_kernel, dim=1, outputs=[self.dt], device=dev)
         wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt], device=dev)
         wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.t, self.t_end, cfg.dt_min, cfg.dt_max], outputs=[self.dt, self.dt_last], device=dev)
-        self.neighbours(state)
-        gid = self.grid.id
+        self.neighbours(state, check=False)
         self.density(state)
-        wp.launch(iisph.advect_kernel, dim=n, inputs=[gid, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
+        wp.launch(iisph.advect_kernel, dim=n, inputs=[self.nl.start, self.nl.index, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
         wp.launch(
             iisph.iisph_setup,
             dim=n,
-            inputs=[gid, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
+            inputs=[self.nl.start, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
             outputs=[state.rho_adv, state.a_ii, state.p],
             device=dev,
         )
@@ -307,6 +320,12 @@ class Solver:
         self._eps = wp.float64(1e-9 * max(1.0, abs(t_end)))
         if self.reorder and state.n > 1:
             self.reorder_particles(state)
+        # size the neighbour lists on the current state (host-checked build), with
+        # headroom for the frame: the loop below cannot grow them
+        self.neighbours(state, check=True)
+        need = int(self.nl.start[state.n : state.n + 1].numpy()[0])
+        if 1.5 * need > self.nl.pair_capacity:
+            self.nl.reserve(self.nl.capacity, int(1.5 * need) + 1)
         out: list[StepStats] = []
         self.grid_valid = False
         while time < t_end - float(self._eps):
@@ -315,7 +334,8 @@ class Solver:
             self.rec_count.zero_()
             self.step_flag.fill_(1)
             if dev.is_cuda and self.use_graph:
-                key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), float(self._eps))
+                key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), float(self._eps),
+                       self.nl.index.ptr, self.nl.pair_capacity, self.nl.start.ptr)
                 if self._graph is None or self._graph_key != key:
                     self.grid.reserve(state.capacity)
                     with wp.ScopedCapture(device=dev, force_module_load=True) as cap:
@@ -329,6 +349,15 @@ class Solver:
             avgs, mxs = self.rec_avg.numpy()[:k], self.rec_max.numpy()[:k]
             out.extend(StepStats(float(a), int(b), float(c), float(d)) for a, b, c, d in zip(dts, its, avgs, mxs))
             time = float(self.t.numpy()[0])
+            cut = int(self.nl.overflow.numpy()[0])
+            if cut:
+                # lists were cut in this loop (compression beyond the 1.5 x headroom): grow, count, warn
+                self.lists_overflowed += cut
+                self.nl.overflow.zero_()
+                self.nl.reserve(self.nl.capacity, 2 * self.nl.pair_capacity)
+                import warnings
+
+                warnings.warn(f"neighbour lists overflowed by {cut} pairs before t = {time:.6g} s; capacity doubled", RuntimeWarning)
             if k == 0 or (k and not np.isfinite(avgs[-1])):
                 break
         return time, out
