@@ -7,10 +7,18 @@ import pytest
 from test_pressure_forces import _random_state
 
 
+@pytest.mark.parametrize("levels", [False, True], ids=["one-grid", "level-grids"])
 @pytest.mark.parametrize("dim", [2, 3])
-def test_lists_equal_brute_force_and_are_symmetric(dim):
+def test_lists_equal_brute_force_and_are_symmetric(dim, levels):
     model, solver, st, rng = _random_state(dim, 700, seed=20 + dim)
     n = st.n
+    h_all = st.numpy("h")
+    if levels:  # sizes over 1:100 in mass: several factor-2 levels of h
+        model.set_h_max(float(h_all.max()), float(h_all.min()))
+        solver.neighbours(st)
+        assert solver.levels.n_levels >= 3
+    cpn = solver.nl.candidates_per_neighbour(n)
+    print(f"{dim}-D, {'level grids' if levels else 'one grid'}: {cpn:.2f} candidates per neighbour")
     x = st.numpy("x").astype(np.float64)
     h = st.numpy("h").astype(np.float64)
     start = solver.nl.start.numpy()[: n + 1]

@@ -176,6 +176,7 @@ class Simulation:
         out["time"] = np.array(self.time, dtype=np.float64)
         out["step_count"] = np.array(self.step_count, dtype=np.int64)
         out["model.h_max"] = np.array(self.model.params.h_max, dtype=np.float32)
+        out["model.h_min"] = np.array(self.model.h_min, dtype=np.float64)
         out["solver.grid_valid"] = np.array(bool(self.solver.grid_valid))
         out["dimension"] = np.array(self.dim, dtype=np.int64)
         out["adaptive"] = np.array(self.adaptive)
@@ -195,7 +196,7 @@ class Simulation:
         self.state.next_id.assign(np.array([int(saved["next_id"])], dtype=np.int32))
         self.time = float(saved["time"])
         self.step_count = int(saved["step_count"])
-        self.model.set_h_max(float(saved["model.h_max"]))
+        self.model.set_h_max(float(saved["model.h_max"]), float(saved["model.h_min"]) if "model.h_min" in saved else None)
         ad = self.solver.adaptivity
         if ad is not None:
             ad.seed = int(saved["adaptivity.seed"])

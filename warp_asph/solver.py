@@ -15,7 +15,7 @@ import warp as wp
 
 from . import iisph
 from .boundary import enforce_walls, make_tables
-from .neighbors import NeighbourLists
+from .neighbors import LevelGrids, NeighbourLists
 from .particles import ParticleArrays
 from .scene import Scene
 from .kernels import ETA
@@ -65,9 +65,14 @@ class Model:
         fp.omega_min = 0.5
         fp.omega_max = 2.0
         self.params = fp
+        #: smallest support radius of any particle (0: unknown, one grid level)
+        self.h_min = 0.0
 
-    def set_h_max(self, h_max: float) -> None:
+    def set_h_max(self, h_max: float, h_min: float | None = None) -> None:
+        """Largest support radius (hash-grid cell) and the smallest (size levels of the list build)."""
         self.params.h_max = float(h_max)
+        if h_min is not None:
+            self.h_min = float(h_min)
 
 
 @dataclass
@@ -123,6 +128,8 @@ class Solver:
         eta = ETA[model.dim]
         per = (np.pi * eta**2 if model.dim == 2 else 4.0 / 3.0 * np.pi * eta**3) + 1.0
         self.nl = NeighbourLists(dev, 1, int(2 * per) + 1)
+        #: per-size-level grids for the list build when sizes vary by more than 2 (neighbors.py)
+        self.levels = LevelGrids(dev, dims)
         #: neighbour lists cut in the device loop since the last read (must stay 0)
         self.lists_overflowed = 0
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
@@ -162,7 +169,12 @@ class Solver:
         self.grid.build(state.x[: state.n], self.model.params.h_max)
         if state.capacity > self.nl.capacity:
             self.nl.reserve(state.capacity, state.capacity * self.nl.pairs_per_particle)
-        self.nl.build(self.grid, state.x, state.h, state.n, self.model.params.h_max, check)
+        h_min, h_max = self.model.h_min, self.model.params.h_max
+        lv = None
+        if 0.0 < h_min < 0.5 * h_max:
+            self.levels.build(state.x, state.h, state.n, h_min, h_max)
+            lv = self.levels
+        self.nl.build(self.grid, state.x, state.h, state.n, h_max, check, levels=lv)
 
     def density(self, state: ParticleArrays) -> None:
         m = self.model

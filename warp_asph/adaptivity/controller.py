@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from ..kernels import ETA
+from ..kernels import ETA, support_radius
 from ..particles import ParticleArrays
 from . import operations as ops
 
@@ -101,7 +101,7 @@ class Adaptivity:
         self.extrema.assign(np.array([1e30, 0.0, 0.0], dtype=np.float32))
         wp.launch(ops.mass_extrema_kernel, dim=state.n, inputs=[state.m, state.h], outputs=[self.extrema], device=self.device)
         mn, mx, hmax = (float(v) for v in self.extrema.numpy())
-        self.model.set_h_max(hmax)
+        self.model.set_h_max(hmax, float(support_radius(mn, self.model.rest_density, self.model.dim)))
         self.params.h_max = hmax
         return mn, mx, hmax
 
