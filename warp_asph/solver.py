@@ -350,10 +350,17 @@ class Solver:
                        self.nl.index.ptr, self.nl.pair_capacity, self.nl.start.ptr)
                 if self._graph is None or self._graph_key != key:
                     self.grid.reserve(state.capacity)
+                    # one step per graph: the hash-grid sort and the list scan allocate scratch
+                    # memory, which a conditional body (capture_while) may not contain, so the
+                    # step loop stays on the host (one flag read per step); the pressure
+                    # iteration inside the step is a conditional node
                     with wp.ScopedCapture(device=dev, force_module_load=True) as cap:
-                        wp.capture_while(self.step_flag, self._device_step, state=state)
+                        self._device_step(state)
                     self._graph, self._graph_key = cap.graph, key
-                wp.capture_launch(self._graph)
+                while True:
+                    wp.capture_launch(self._graph)
+                    if not int(self.step_flag.numpy()[0]):
+                        break
             else:
                 wp.capture_while(self.step_flag, self._device_step, state=state)
             k = min(int(self.rec_count.numpy()[0]), RECORD_CAPACITY)
