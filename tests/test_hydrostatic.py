@@ -32,8 +32,15 @@ def test_hydrostatic_tank(dim):
     scene = parse_scene(doc)
     sim = Simulation(scene, device=DEVICE)
     sim.advance(t_settle)
-    steps = sim.advance(0.1)
-    p = sim.particles()
+    # the last 0.1 s in frames of 0.01 s: pressure is checked on its average over these
+    # snapshots (one IISPH iterate carries tolerance-level noise in its long-wavelength
+    # modes: single snapshots of a layer scatter by a few %, and a GPU run's different
+    # summation order lands on other samples of that noise)
+    steps, snaps = [], []
+    for _ in range(10):
+        steps += sim.advance(0.01)
+        snaps.append(sim.particles())
+    p = snaps[-1]
     x, v, pr = p["position"], p["velocity"], p["pressure"]
     dx = scene.fluid.spacing
     tol = scene.solver.tolerance
@@ -59,17 +66,25 @@ def test_hydrostatic_tank(dim):
     m = p["mass"].astype(np.float64)
     lo, hi = np.array(scene.simulation.domain_min), np.array(scene.simulation.domain_max)
     area = np.prod(np.delete(hi - lo, 1))
-    order = np.argsort(-x[:, 1])
-    above = np.empty(len(m))
-    above[order] = np.cumsum(m[order]) - 0.5 * m[order]
-    depth = above / (1000.0 * area)
+    def layer_ratios(snap):
+        xs, ps = snap["position"], snap["pressure"]
+        order = np.argsort(-xs[:, 1])
+        above = np.empty(len(m))
+        above[order] = np.cumsum(m[order]) - 0.5 * m[order]
+        depth = above / (1000.0 * area)
+        out = {}
+        for d in np.arange(0.5 * dx, H, dx):
+            layer = np.abs(depth - d) < 0.5 * dx
+            if layer.sum() >= 3:
+                out[round(d, 6)] = ps[layer].mean() / (1000.0 * G * depth[layer].mean())
+        return out
+
+    per_snap = [layer_ratios(sn) for sn in snaps]
     bad = []
-    for d in np.arange(0.5 * dx, H, dx):
-        layer = np.abs(depth - d) < 0.5 * dx
-        if layer.sum() < 3:
-            continue
-        ratio = pr[layer].mean() / (1000.0 * G * depth[layer].mean())
-        print(f"depth {d:.3f}: p / (rho g d) = {ratio:.3f}")
+    for d in sorted(per_snap[-1]):
+        rs = [r[d] for r in per_snap if d in r]
+        ratio = float(np.mean(rs))
+        print(f"depth {d:.3f}: p / (rho g d) = {ratio:.3f} (mean of {len(rs)} snapshots, {min(rs):.3f}-{max(rs):.3f})")
         if d > h:
             bad.append((d, ratio)) if abs(ratio - 1.0) >= 0.05 else None
     top = np.percentile(x[:, 1], 99.5)

@@ -21,9 +21,10 @@ def test_lists_equal_brute_force_and_are_symmetric(dim, levels):
     print(f"{dim}-D, {'level grids' if levels else 'one grid'}: {cpn:.2f} candidates per neighbour")
     x = st.numpy("x").astype(np.float64)
     h = st.numpy("h").astype(np.float64)
-    start = solver.nl.start.numpy()[: n + 1]
+    start = solver.nl.start.numpy()[:n]
+    end = solver.nl.end.numpy()[:n]
     index = solver.nl.index.numpy()
-    lists = [set(index[start[i] : start[i + 1]].tolist()) for i in range(n)]
+    lists = [set(index[start[i] : end[i]].tolist()) for i in range(n)]
     r = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)
     hij = 0.5 * (h[:, None] + h[None, :])
     inside = r < hij
@@ -34,11 +35,14 @@ def test_lists_equal_brute_force_and_are_symmetric(dim, levels):
         unsure = set(np.nonzero(~sure[i])[0].tolist())
         assert expect <= lists[i] <= expect | unsure, f"particle {i}"
         assert i in lists[i]  # the density's self term
-        assert len(lists[i]) == start[i + 1] - start[i]  # no duplicates
+        assert len(lists[i]) == end[i] - start[i]  # no duplicates
     for i in range(n):
         for j in lists[i]:
             assert i in lists[j] or j in set(np.nonzero(~sure[i])[0].tolist())
     assert int(solver.nl.overflow.numpy()[0]) == 0
     # mixed sizes: the list lengths spread widely (masses over 1:100)
-    lengths = np.diff(start)
+    lengths = end - start
+    # segments tile [0, total) without overlap
+    order = np.argsort(start)
+    assert start[order[0]] == 0 and np.all(start[order[1:]] == end[order[:-1]])
     assert lengths.max() > 3 * lengths.min()

@@ -41,7 +41,7 @@ def test_pressure_forces_sum_to_zero(dim):
     wp.launch(
         iisph.pressure_accel,
         dim=st.n,
-        inputs=[solver.nl.start, solver.nl.index, st.x, st.m, st.h, st.rho, st.omega, st.p, st.gw, model.params],
+        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.m, st.h, st.rho, st.omega, st.p, st.gw, model.params],
         outputs=[st.a_p],
         device=DEVICE,
     )
@@ -69,7 +69,7 @@ def test_xsph_viscosity_conserves_momentum(dim):
     wp.launch(
         iisph.advect_kernel,
         dim=st.n,
-        inputs=[solver.nl.start, solver.nl.index, st.x, st.v, st.m, st.h, st.rho, st.lam, model.params, dt],
+        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.v, st.m, st.h, st.rho, st.lam, model.params, dt],
         outputs=[st.v_adv],
         device=DEVICE,
     )

@@ -90,6 +90,7 @@ def wall_size_gradient_term(
 @wp.kernel
 def density_kernel(
     nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
@@ -123,7 +124,7 @@ def density_kernel(
     # normalised by tr(sum_j V_j grad W_ij (x_j - x_i)) / d (the kernel is cut by the wall)
     gh = wp.vec3(0.0)
     tr = float(0.0)
-    for k in range(nbr_start[i], nbr_start[i + 1]):
+    for k in range(nbr_start[i], nbr_end[i]):
         j = nbr[k]
         xij = xi - x[j]
         r = wp.length(xij)
@@ -162,6 +163,7 @@ def density_kernel(
 @wp.kernel
 def advect_kernel(
     nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -189,7 +191,7 @@ def advect_kernel(
     hi = h[i]
     vi = v[i]
     dv = wp.vec3(0.0)
-    for k in range(nbr_start[i], nbr_start[i + 1]):
+    for k in range(nbr_start[i], nbr_end[i]):
         j = nbr[k]
         if j != i:
             xij = xi - x[j]
@@ -204,6 +206,7 @@ def advect_kernel(
 @wp.kernel
 def iisph_setup(
     nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     v_adv: wp.array(dtype=wp.vec3),
@@ -233,7 +236,7 @@ def iisph_setup(
     sum_grad = wp.vec3(0.0)
     sum_grad2 = float(0.0)
     div = float(0.0)
-    for k in range(nbr_start[i], nbr_start[i + 1]):
+    for k in range(nbr_start[i], nbr_end[i]):
         j = nbr[k]
         if j != i:
             xij = xi - x[j]
@@ -259,6 +262,7 @@ def iisph_setup(
 @wp.kernel
 def pressure_accel(
     nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
@@ -276,7 +280,7 @@ def pressure_accel(
     hi = h[i]
     Pi = p[i] / (rho[i] * rho[i] * omega[i])
     acc = -2.0 * Pi * gw[i]
-    for k in range(nbr_start[i], nbr_start[i + 1]):
+    for k in range(nbr_start[i], nbr_end[i]):
         j = nbr[k]
         if j != i:
             xij = xi - x[j]
@@ -291,6 +295,7 @@ def pressure_accel(
 @wp.kernel
 def pressure_update(
     nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
@@ -318,7 +323,7 @@ def pressure_update(
     hi = h[i]
     ai = a_p[i]
     acc = float(0.0)
-    for k in range(nbr_start[i], nbr_start[i + 1]):
+    for k in range(nbr_start[i], nbr_end[i]):
         j = nbr[k]
         if j != i:
             xij = xi - x[j]

@@ -6,9 +6,9 @@ hash grid in each of them tests every candidate of 27 cells against the pair sup
 each time; with the lists the candidates are tested once per step and every later loop
 reads exactly its neighbours (mixed sizes: pair support h_ij = (h_i + h_j) / 2, SPEC 1).
 
-Layout: ``start[i] .. start[i + 1]`` indexes ``index``; particle i's own index is in its
-list (the density's self term), the other kernels skip it.  Built by count -> exclusive
-scan -> fill on the device.  The pair capacity is sized on the host; in the host step it
+Layout: ``start[i] .. end[i]`` indexes ``index``; particle i's own index is in its
+list (the density's self term), the other kernels skip it.  Built by count -> segment
+allocation (atomic) -> fill on the device.  The pair capacity is sized on the host; in the host step it
 is checked every step (one integer read), in the captured device loop a fill past the
 capacity is cut and counted in ``overflow``, which the solver reads once per frame and
 answers by growing the capacity (warning printed: a frame with cut lists).
@@ -49,8 +49,17 @@ def count_neighbours_kernel(
 
 
 @wp.kernel
-def terminate_counts_kernel(n: int, counts: wp.array(dtype=wp.int32)):
-    counts[n] = 0
+def allocate_segments_kernel(
+    counts: wp.array(dtype=wp.int32),
+    start: wp.array(dtype=wp.int32),
+    end: wp.array(dtype=wp.int32),
+    total: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    c = counts[i]
+    s = wp.atomic_add(total, 0, c)
+    start[i] = s
+    end[i] = s + c
 
 
 @wp.kernel
@@ -189,6 +198,7 @@ class NeighbourLists:
         self.pair_capacity = 0
         self.pairs_per_particle = int(pairs_per_particle)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=device)
+        self.total = wp.zeros(1, dtype=wp.int32, device=device)
         self.reserve(capacity, capacity * self.pairs_per_particle)
 
     def reserve(self, capacity: int, pair_capacity: int) -> None:
@@ -196,6 +206,7 @@ class NeighbourLists:
             self.capacity = int(capacity)
             self.counts = wp.zeros(self.capacity + 1, dtype=wp.int32, device=self.device)
             self.start = wp.zeros(self.capacity + 1, dtype=wp.int32, device=self.device)
+            self.end = wp.zeros(self.capacity + 1, dtype=wp.int32, device=self.device)
             self.candidates = wp.zeros(self.capacity, dtype=wp.int32, device=self.device)
         if pair_capacity > self.pair_capacity:
             self.pair_capacity = int(pair_capacity)
@@ -219,10 +230,13 @@ class NeighbourLists:
             )
         else:
             wp.launch(count_neighbours_kernel, dim=n, inputs=[grid.id, x, h, float(h_max)], outputs=[self.counts, self.candidates], device=dev)
-        wp.launch(terminate_counts_kernel, dim=1, inputs=[n], outputs=[self.counts], device=dev)
-        wp.utils.array_scan(self.counts[: n + 1], self.start[: n + 1], inclusive=False)
+        # segments by atomic allocation, not a prefix scan: the scan's scratch memory is not
+        # graph-safe (an illegal access on replay at 1 M particles, H100); the segments'
+        # order then varies on the GPU, each particle's own list does not
+        self.total.zero_()
+        wp.launch(allocate_segments_kernel, dim=n, inputs=[self.counts], outputs=[self.start, self.end, self.total], device=dev)
         if check:
-            total = int(self.start[n : n + 1].numpy()[0])
+            total = int(self.total.numpy()[0])
             if total > self.pair_capacity:
                 self.reserve(self.capacity, int(1.25 * total) + 1)
         if levels is not None:
@@ -245,5 +259,5 @@ class NeighbourLists:
     def candidates_per_neighbour(self, n: int) -> float:
         """Candidates the last build tested per neighbour found (diagnostic; reads two sums)."""
         c = self.candidates.numpy()[:n].astype("int64").sum()
-        k = int(self.start[n : n + 1].numpy()[0])
+        k = int(self.total.numpy()[0])
         return float(c) / max(k, 1)

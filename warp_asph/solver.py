@@ -181,7 +181,7 @@ class Solver:
         wp.launch(
             iisph.density_kernel,
             dim=state.n,
-            inputs=[self.nl.start, self.nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
             outputs=[state.rho, state.omega, state.gw, state.lam],
             device=m.device,
         )
@@ -198,11 +198,11 @@ class Solver:
             self.neighbours(state)
         self.grid_valid = False
         self.density(state)
-        wp.launch(iisph.advect_kernel, dim=n, inputs=[self.nl.start, self.nl.index, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
+        wp.launch(iisph.advect_kernel, dim=n, inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
         wp.launch(
             iisph.iisph_setup,
             dim=n,
-            inputs=[self.nl.start, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
             outputs=[state.rho_adv, state.a_ii, state.p],
             device=dev,
         )
@@ -229,7 +229,7 @@ class Solver:
         wp.launch(
             iisph.pressure_accel,
             dim=n,
-            inputs=[self.nl.start, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
             outputs=[state.a_p],
             device=dev,
         )
@@ -238,7 +238,7 @@ class Solver:
         wp.launch(
             iisph.pressure_update,
             dim=n,
-            inputs=[self.nl.start, self.nl.index, state.x, state.m, state.h, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation],
             outputs=[state.p, self.err_sum, self.err_max],
             device=dev,
         )
@@ -268,7 +268,7 @@ class Solver:
         wp.launch(
             iisph.pressure_accel,
             dim=n,
-            inputs=[self.nl.start, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
             outputs=[state.a_p],
             device=dev,
         )
@@ -301,11 +301,11 @@ class Solver:
         wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.t, self.t_end, cfg.dt_min, cfg.dt_max], outputs=[self.dt, self.dt_last], device=dev)
         self.neighbours(state, check=False)
         self.density(state)
-        wp.launch(iisph.advect_kernel, dim=n, inputs=[self.nl.start, self.nl.index, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
+        wp.launch(iisph.advect_kernel, dim=n, inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
         wp.launch(
             iisph.iisph_setup,
             dim=n,
-            inputs=[self.nl.start, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
             outputs=[state.rho_adv, state.a_ii, state.p],
             device=dev,
         )
@@ -335,7 +335,7 @@ class Solver:
         # size the neighbour lists on the current state (host-checked build), with
         # headroom for the frame: the loop below cannot grow them
         self.neighbours(state, check=True)
-        need = int(self.nl.start[state.n : state.n + 1].numpy()[0])
+        need = int(self.nl.total.numpy()[0])
         if 1.5 * need > self.nl.pair_capacity:
             self.nl.reserve(self.nl.capacity, int(1.5 * need) + 1)
         out: list[StepStats] = []
@@ -347,7 +347,7 @@ class Solver:
             self.step_flag.fill_(1)
             if dev.is_cuda and self.use_graph:
                 key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), float(self._eps),
-                       self.nl.index.ptr, self.nl.pair_capacity, self.nl.start.ptr)
+                       self.nl.index.ptr, self.nl.pair_capacity, self.nl.start.ptr, self.nl.end.ptr)
                 if self._graph is None or self._graph_key != key:
                     self.grid.reserve(state.capacity)
                     # one step per graph: the hash-grid sort and the list scan allocate scratch
