@@ -27,25 +27,10 @@ DEVICE = os.environ.get("WARP_ASPH_TEST_DEVICE", "cpu")
 
 
 def run_dam_break_front(scene, t_end_T=2.6, shift=0.2):
-    """Run a 2-D dam break scene and return (front_errors(...), sim, mean particle count)."""
-    import numpy as np
+    """Run a 2-D dam break scene on DEVICE and return (front_errors(...), sim, mean particle count)."""
+    from warp_asph.validation import run_dam_break_front as run
 
-    from warp_asph import Simulation
-    from warp_asph.validation import front_errors, surge_front
-
-    a = scene.fluid.blocks[0].max[0] - scene.fluid.blocks[0].min[0]
-    g = -scene.simulation.gravity[1]
-    sim = Simulation(scene, device=DEVICE)
-    p = sim.particles()
-    ts, fs, ns = [0.0], [surge_front(p["position"][:, 0], 2 * p["radius"])], []
-    t_end = t_end_T / np.sqrt(2 * g / a)
-    while sim.time < t_end - 1e-9:
-        sim.advance(0.01)
-        p = sim.particles()
-        ts.append(sim.time)
-        fs.append(surge_front(p["position"][:, 0], 2 * p["radius"]))
-        ns.append(sim.particle_count)
-    return front_errors(ts, fs, a, g=g, shift=shift), sim, float(np.mean(ns))
+    return run(scene, DEVICE, t_end_T, shift)
 
 
 @pytest.fixture(scope="session")

@@ -44,3 +44,32 @@ def front_errors(times, fronts, a: float, g: float = 9.81, shift: float = 0.0):
     Zr = MARTIN_MOYCE_FRONT_Z[inside]
     Zs = np.interp(Tr, T, Z)
     return Tr, Zr, Zs, (Zs - Zr) / Zr
+
+
+def run_dam_break_front(scene, device=None, t_end_T: float = 2.6, shift: float = 0.2, frame: float = 0.01, sim=None):
+    """Run a 2-D dam break scene, measuring the surge front every ``frame`` seconds.
+
+    The column is the scene's first fluid block, standing against the wall x = 0.
+    Runs until T = t_end_T (Martin & Moyce's T = t sqrt(2 g / a), before the shift)
+    or until the solver reports a non-finite density error.  ``sim``: a fresh
+    Simulation of ``scene`` to run instead of making one (to time the run apart from the seeding).
+    Returns (front_errors(...), sim, mean particle count over the frames).
+    """
+    from .simulation import Simulation
+
+    a = scene.fluid.blocks[0].max[0] - scene.fluid.blocks[0].min[0]
+    g = -scene.simulation.gravity[1]
+    if sim is None:
+        sim = Simulation(scene, device=device)
+    p = sim.particles()
+    ts, fs, ns = [0.0], [surge_front(p["position"][:, 0], 2 * p["radius"])], []
+    t_end = t_end_T / np.sqrt(2 * g / a)
+    while sim.time < t_end - 1e-9:
+        steps = sim.advance(frame)
+        p = sim.particles()
+        if (steps and not np.isfinite(steps[-1].avg_density_error)) or not np.all(np.isfinite(p["position"])):
+            break
+        ts.append(sim.time)
+        fs.append(surge_front(p["position"][:, 0], 2 * p["radius"]))
+        ns.append(sim.particle_count)
+    return front_errors(ts, fs, a, g=g, shift=shift), sim, float(np.mean(ns)) if ns else float(sim.particle_count)
