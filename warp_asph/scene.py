@@ -108,6 +108,12 @@ class AdaptivityConfig:
     """m_base / m_fine (1/alpha of SPEC 2)"""
     phi_max: float | None = None
     """depth [m] from which particles have the base mass; default: a multiple of the base spacing"""
+    blending: bool = True
+    """SPEC 4-5 blending after a split or merge (density and velocity towards the
+    pre-operation values); false leaves beta = 0, for comparisons only (benchmarks/stability_map.py)"""
+    split_patterns: str = "optimised"
+    """"optimised" (the table of Winchenbach & Kolb 2021, SPEC 3.1) | "naive": children on a
+    ring / child lattice (adaptivity/patterns.naive_pattern), for comparisons only"""
 
 
 @dataclass
@@ -363,11 +369,13 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         raise SceneError("solver.relaxation", f"must be in (0, 1], got {solver.relaxation}")
 
     ad = _table(doc, "adaptivity")
-    _no_unknown(ad, "adaptivity", {"enabled", "ratio", "phi_max"})
+    _no_unknown(ad, "adaptivity", {"enabled", "ratio", "phi_max", "blending", "split_patterns"})
     adapt = AdaptivityConfig(
         enabled=_bool(ad, "enabled", "adaptivity", False),
         ratio=_number(ad, "ratio", "adaptivity", 100.0, positive=True),
         phi_max=_number(ad, "phi_max", "adaptivity", -1.0) if "phi_max" in ad else None,
+        blending=_bool(ad, "blending", "adaptivity", True),
+        split_patterns=_string(ad, "split_patterns", "adaptivity", "optimised", choices=("optimised", "naive")),
     )
     if adapt.ratio < 1.0:
         raise SceneError("adaptivity.ratio", f"must be >= 1 (m_base / m_fine), got {adapt.ratio}")

@@ -85,8 +85,11 @@ class Adaptivity:
         ap.domain_lo = model.params.domain_lo
         ap.domain_hi = model.params.domain_hi
         ap.wall_margin = 0.5
+        blend = scene.adaptivity.blending
+        ap.beta_split = ops.BETA_SPLIT if blend else 0.0
+        ap.beta_merge = ops.BETA_MERGE if blend else 0.0
         self.params = ap
-        self.pat_offsets, self.pat_start, nmax = ops.pattern_arrays(dim, self.device)
+        self.pat_offsets, self.pat_start, nmax = ops.pattern_arrays(dim, self.device, scene.adaptivity.split_patterns)
         self.children_total = wp.zeros(1, dtype=wp.int32, device=self.device)
         #: splits, merges, redistributions, refused (must stay 0)
         self.counters = wp.zeros(4, dtype=wp.int32, device=self.device)

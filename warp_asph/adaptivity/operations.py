@@ -63,6 +63,9 @@ class AdaptParams:
     domain_hi: wp.vec3
     #: keep children this fraction of their spacing off the walls
     wall_margin: float
+    #: beta given to split children and merge receivers (BETA_SPLIT, BETA_MERGE; 0 = blending off)
+    beta_split: float
+    beta_merge: float
 
 
 @wp.func
@@ -216,7 +219,7 @@ def split_kernel(
         rho[j] = rho[i]
         rho_o[j] = rho[i]
         v_o[j] = vo
-        beta[j] = BETA_SPLIT
+        beta[j] = ap.beta_split
         split_wait[j] = 0
         claim[j] = 1
 
@@ -299,7 +302,7 @@ def merge_redistribute_kernel(
         if mode == 0:
             rho_o[jj] = rho[jj]
             v_o[jj] = vn
-            beta[jj] = BETA_MERGE
+            beta[jj] = ap.beta_merge
     if mode == 0:
         m[i] = 0.0
         deleted[i] = 1
@@ -335,10 +338,15 @@ def mass_extrema_kernel(m: wp.array(dtype=float), h: wp.array(dtype=float), out:
     wp.atomic_max(out, 2, h[i])
 
 
-def pattern_arrays(dim: int, device):
-    from .patterns import load_split_patterns
+def pattern_arrays(dim: int, device, kind: str = "optimised"):
+    """The split-pattern table on the device: "optimised" (assets/split_patterns.json) or "naive"."""
+    from .patterns import load_split_patterns, naive_table
 
     t = load_split_patterns()[dim]
+    if kind == "naive":
+        t = naive_table(dim, t.nmax)
+    elif kind != "optimised":
+        raise ValueError(f"unknown split-pattern kind {kind!r}")
     return (
         wp.array(t.offsets.astype(np.float32), dtype=wp.vec3, device=device),
         wp.array(t.start.astype(np.int32), dtype=wp.int32, device=device),

@@ -277,6 +277,18 @@ class PatternTable:
         return self.offsets[self.start[n] : self.start[n + 1]]
 
 
+def naive_table(d: int, nmax: int) -> PatternTable:
+    """The naive patterns (naive_choice: ring or child lattice, whichever has the lower E) for
+    n = 2..nmax, laid out as the optimised table (for comparisons: [adaptivity] split_patterns)."""
+    start = np.zeros(nmax + 2, dtype=np.int32)
+    rows = []
+    for n in range(2, nmax + 1):
+        start[n] = sum(len(r) for r in rows)
+        rows.append(naive_choice(d, n)[1].astype(np.float32))
+    start[nmax + 1] = start[nmax] + nmax
+    return PatternTable(dim=d, nmax=nmax, offsets=np.ascontiguousarray(np.concatenate(rows, axis=0)), start=start)
+
+
 def find_patterns_file() -> Path:
     for p in SEARCH_PATHS:
         if p.is_file():
