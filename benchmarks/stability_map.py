@@ -261,7 +261,7 @@ def plot(doc: dict, png: Path) -> None:
     cfls = sorted({c["cfl"] for c in cells})
     ratios = sorted({c["ratio"] for c in cells})
     variants = [v for v in VARIANTS if any(c["variant"] == v for c in cells if c["ratio"] > 1)]
-    fig, axes = plt.subplots(1, len(variants), figsize=(4.6 * len(variants), 0.75 * len(ratios) + 2.2), squeeze=False)
+    fig, axes = plt.subplots(1, len(variants), figsize=(5.4 * len(variants), 0.95 * len(ratios) + 2.2), squeeze=False)
     for ax, var in zip(axes[0], variants):
         for iy, r in enumerate(ratios):
             for ix, cfl in enumerate(cfls):
@@ -271,12 +271,12 @@ def plot(doc: dict, png: Path) -> None:
                     continue
                 ax.add_patch(plt.Rectangle((ix, iy), 1, 1, facecolor=COLOURS[c["outcome"]], edgecolor="white", lw=2))
                 if c["outcome"] == "held":
-                    txt = f"held\nit {c['iterations_mean']:.0f}"
+                    txt = f"held\nit {c['iterations_mean']:.0f}\nerr {100 * c['avg_density_error_max']:.1f}%"
                 else:
                     txt = f"{c['outcome']}\nt={c['t_fail']:.2f}s" if c.get("t_fail") is not None else c["outcome"]
                 if r > 1 and c.get("mass_ratio_final"):
                     txt += f"\nm {c['mass_ratio_final']:.0f}x"
-                ax.text(ix + 0.5, iy + 0.5, txt, ha="center", va="center", fontsize=6.5, color="white" if c["outcome"] not in ("timeout",) else "black")
+                ax.text(ix + 0.5, iy + 0.5, txt, ha="center", va="center", fontsize=6, color="white" if c["outcome"] not in ("timeout",) else "black")
         ax.set_xlim(0, len(cfls))
         ax.set_ylim(0, len(ratios))
         ax.set_xticks(np.arange(len(cfls)) + 0.5, [f"{c:g}" for c in cfls])
@@ -290,10 +290,10 @@ def plot(doc: dict, png: Path) -> None:
     meta = doc["meta"]
     fig.suptitle(
         f"Stability map: 2-D geyser (pool, column launched at {meta['jet_speed']:g} m/s), finest spacing {meta['spacing']:g} m, {meta['t_end']:g} s simulated "
-        f"({meta['device_label']}); 'it' = mean pressure iterations, 'm' = mass ratio reached",
+        f"({meta['device_label']})\n'it' = mean pressure iterations, 'err' = peak average density error (tolerance {100 * meta['tolerance']:g} %), 'm' = mass ratio reached",
         fontsize=9,
     )
-    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.tight_layout(rect=(0, 0.06, 1, 0.93))
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=130)
     plt.close(fig)
