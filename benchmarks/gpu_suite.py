@@ -157,7 +157,7 @@ def kernel_profile(sim, steps: int) -> dict:
     if steps <= 0 or not sim.device.is_cuda:
         return {}
     try:
-        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
+        wp.timing_begin()  # every activity: kernels, copies, and graph launches (a captured step times as one)
         its = 0
         t0 = time.perf_counter()
         for _ in range(steps):
@@ -299,11 +299,11 @@ def run_2d(cfg: dict, device, t_end_T: float) -> dict:
     return rec
 
 
-def compile_pass(device) -> float:
+def compile_pass(device, adaptive: bool = True, dims=(2, 3)) -> float:
     """Step tiny 2-D and 3-D scenes, uniform and adaptive, so that every kernel module is loaded."""
     t0 = time.perf_counter()
-    for dim, dx in ((2, 0.05), (3, 0.08)):
-        for ratio in (1, 10):
+    for dim, dx in ((d, {2: 0.05, 3: 0.08}[d]) for d in dims):
+        for ratio in (1, 10) if adaptive else (1,):
             sim = Simulation(parse_scene(scene_dict(dim, dx, ratio)), device=device)
             for _ in range(3):
                 sim.step()

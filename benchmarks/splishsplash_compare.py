@@ -226,7 +226,7 @@ def worker_warp(args, device: str) -> dict:
 
     dev = wp.get_device(device)
     t0 = time.perf_counter()
-    compile_pass(dev)
+    compile_pass(dev, adaptive=False, dims=(3,))  # the kernels of a uniform 3-D run (Warp CPU compiles slowly)
     compile_s = time.perf_counter() - t0
     warmup, steps = (args.warmup, args.steps) if dev.is_cuda else (args.cpu_warmup, args.cpu_steps)
     cfg = {"name": f"warp_{device}", "dim": 3, "spacing": spacing_for(args.particles), "ratio": 1}
