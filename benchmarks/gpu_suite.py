@@ -52,6 +52,7 @@ import numpy as np
 import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from warp_asph import Simulation  # noqa: E402
 from warp_asph.diagnostics import device_memory, neighbour_statistics  # noqa: E402
@@ -59,31 +60,7 @@ from warp_asph.particles import FIELDS  # noqa: E402
 from warp_asph.scene import parse_scene  # noqa: E402
 from warp_asph.validation import run_dam_break_front  # noqa: E402
 
-#: the 3-D column and tank (as benchmarks/step_time.py and examples/dam_break_3d_adaptive.toml)
-COLUMN_3D = ([0.0, 0.0, 0.0], [0.4, 0.8, 0.6])
-TANK_3D = ([0.0, 0.0, 0.0], [1.6, 1.0, 0.6])
-COLUMN_2D = ([0.0, 0.0], [0.4, 0.8])
-TANK_2D = ([0.0, 0.0], [1.6, 1.0])
-TOLERANCE = 0.001
-
-
-def spacing_for(n_target: int, dim: int = 3) -> float:
-    lo, hi = COLUMN_3D if dim == 3 else COLUMN_2D
-    return float((np.prod(np.subtract(hi, lo)) / n_target) ** (1.0 / dim))
-
-
-def scene_dict(dim: int, spacing: float, ratio: float | None = None, cfl: float | None = None) -> dict:
-    col, tank = (COLUMN_3D, TANK_3D) if dim == 3 else (COLUMN_2D, TANK_2D)
-    doc = {
-        "simulation": {"dimension": dim, "domain_min": tank[0], "domain_max": tank[1], "max_particles": 100_000_000},
-        "fluid": {"spacing": float(spacing), "viscosity": 0.01, "block": [{"min": col[0], "max": col[1]}]},
-        "solver": {"tolerance": TOLERANCE},
-    }
-    if cfl is not None:
-        doc["solver"]["cfl"] = cfl
-    if ratio is not None and ratio > 1:
-        doc["adaptivity"] = {"enabled": True, "ratio": float(ratio)}
-    return doc
+from dam_break_scenes import COLUMN_2D, COLUMN_3D, TANK_2D, TANK_3D, TOLERANCE, scene_dict, spacing_for  # noqa: E402,F401
 
 
 def plan(quick: bool) -> list[dict]:

@@ -87,18 +87,25 @@ f 2 7 6
 """
 
 
+#: warp_asph's lattice_density_factor(3, 2.2) (simulation.py), for a machine without Warp
+LATTICE_FACTOR_3D = 1.0043027928946409
+
+
 def scene_geometry(n_target: int) -> dict:
     """dx, the lattice counts per axis and warp_asph's h / dx for the 3-D dam break of gpu_suite."""
-    from gpu_suite import COLUMN_3D, TANK_3D, spacing_for
+    from dam_break_scenes import COLUMN_3D, TANK_3D, spacing_for
 
     dx = spacing_for(n_target, 3)
     lo, hi = COLUMN_3D
     # seed_fluid: points (k + 1/2) dx from the domain's corner, inside the block
     counts = [int(math.floor((hi[a] - lo[a] - 0.5 * dx) / dx + 1e-9)) + 1 for a in range(3)]
-    from warp_asph.kernels import ETA
-    from warp_asph.simulation import lattice_density_factor
+    try:
+        from warp_asph.simulation import lattice_density_factor
 
-    h_over_dx = ETA[3] * lattice_density_factor(3, ETA[3]) ** (-1.0 / 3.0)
+        factor = lattice_density_factor(3, 2.2)
+    except ImportError:  # SPlisHSPlasH alone, where Warp is missing
+        factor = LATTICE_FACTOR_3D
+    h_over_dx = 2.2 * factor ** (-1.0 / 3.0)  # h = eta (m / rho_0)^(1/3), m = rho_0 dx^3 / S, eta = ETA[3] = 2.2
     return {"dx": dx, "counts": counts, "h_over_dx": h_over_dx, "column": COLUMN_3D, "tank": TANK_3D}
 
 
@@ -222,7 +229,8 @@ def worker_warp(args, device: str) -> dict:
     wp.config.log_level = 30
     os.environ.setdefault("WARP_ASPH_QUIET", "1")
     wp.init()
-    from gpu_suite import compile_pass, run_3d, spacing_for
+    from dam_break_scenes import spacing_for
+    from gpu_suite import compile_pass, run_3d
 
     dev = wp.get_device(device)
     t0 = time.perf_counter()

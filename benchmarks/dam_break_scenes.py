@@ -1,0 +1,32 @@
+"""The dam-break scenes of the benchmarks, as scene dicts (numpy only: no Warp import, so that
+benchmarks/splishsplash_compare.py can build SPlisHSPlasH's scene where Warp is missing)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: the 3-D column and tank (as benchmarks/step_time.py and examples/dam_break_3d_adaptive.toml)
+COLUMN_3D = ([0.0, 0.0, 0.0], [0.4, 0.8, 0.6])
+TANK_3D = ([0.0, 0.0, 0.0], [1.6, 1.0, 0.6])
+COLUMN_2D = ([0.0, 0.0], [0.4, 0.8])
+TANK_2D = ([0.0, 0.0], [1.6, 1.0])
+TOLERANCE = 0.001
+
+
+def spacing_for(n_target: int, dim: int = 3) -> float:
+    lo, hi = COLUMN_3D if dim == 3 else COLUMN_2D
+    return float((np.prod(np.subtract(hi, lo)) / n_target) ** (1.0 / dim))
+
+
+def scene_dict(dim: int, spacing: float, ratio: float | None = None, cfl: float | None = None) -> dict:
+    col, tank = (COLUMN_3D, TANK_3D) if dim == 3 else (COLUMN_2D, TANK_2D)
+    doc = {
+        "simulation": {"dimension": dim, "domain_min": tank[0], "domain_max": tank[1], "max_particles": 100_000_000},
+        "fluid": {"spacing": float(spacing), "viscosity": 0.01, "block": [{"min": col[0], "max": col[1]}]},
+        "solver": {"tolerance": TOLERANCE},
+    }
+    if cfl is not None:
+        doc["solver"]["cfl"] = cfl
+    if ratio is not None and ratio > 1:
+        doc["adaptivity"] = {"enabled": True, "ratio": float(ratio)}
+    return doc
