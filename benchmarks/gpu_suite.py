@@ -44,6 +44,7 @@ import json
 import math
 import os
 import platform
+import signal
 import sys
 import time
 from pathlib import Path
@@ -158,6 +159,18 @@ def kernel_profile(sim, steps: int) -> dict:
     }
 
 
+#: 3-D: most untimed steps spent reaching --start-time
+MAX_UNTIMED = 300
+
+
+class RunTimeout(Exception):
+    pass
+
+
+def _alarm(signum, frame):
+    raise RunTimeout()
+
+
 def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, profile_steps: int = 0) -> dict:
     scene = parse_scene(scene_dict(3, cfg["spacing"], cfg["ratio"]))
     pool0 = pool_in_use(device)
@@ -171,7 +184,8 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
     first = sim.step()
     wp.synchronize_device(sim.device)
     first_ms = 1000 * (time.perf_counter() - t0)
-    while sim.time < start_time:
+    # at most MAX_UNTIMED steps to reach start_time: a run whose time step collapses is measured where it is
+    while sim.time < start_time and sim.step_count < MAX_UNTIMED:
         sim.step()
     for _ in range(warmup):
         sim.step()
@@ -201,6 +215,7 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
         "first_step_ms": first_ms,
         "first_step_iterations": first.iterations,
         "untimed_steps": warm_steps,
+        "start_time_reached": bool(sim.history and sum(st.dt for st in sim.history[: warm_steps - warmup]) >= start_time - 1e-9),
         "measured_from_time": float(sum(st.dt for st in sim.history[:warm_steps])),
         "measured_steps": len(times),
         "ms_per_step_median": 1000 * float(np.median(times)),
@@ -328,6 +343,7 @@ def main(argv=None):
     ap.add_argument("--t-end", type=float, default=2.6, help="2-D: end of the run in Martin & Moyce's T (default 2.6)")
     ap.add_argument("--only", nargs="*", default=None, help="run only configurations whose name starts with one of these")
     ap.add_argument("--budget-s", type=float, default=None, help="start no new run after this many seconds (later runs: status 'skipped')")
+    ap.add_argument("--run-timeout", type=int, default=150, help="seconds per run before it is stopped (status 'timeout'), e.g. a collapsing time step")
     args = ap.parse_args(argv)
     warmup = args.warmup if args.warmup is not None else (1 if args.quick else 5)
     steps = args.steps if args.steps is not None else (4 if args.quick else 20)
@@ -369,15 +385,22 @@ def main(argv=None):
             write(out, doc)
             continue
         t0 = time.perf_counter()
+        signal.signal(signal.SIGALRM, _alarm)
+        signal.alarm(args.run_timeout)
         try:
             if cfg["dim"] == 3:
                 rec.update(run_3d(cfg, device, warmup, steps, start_time, args.profile_steps))
             else:
                 rec.update(run_2d(cfg, device, args.t_end))
             rec["status"] = "ok"
+        except RunTimeout:
+            rec["status"] = "timeout"
+            rec["error"] = f"stopped after {args.run_timeout} s"
         except Exception as e:  # a run that fails (out of memory, solver error) must not lose the others
             rec["status"] = "failed"
             rec["error"] = f"{type(e).__name__}: {e}"
+        finally:
+            signal.alarm(0)
         rec["run_wall_s"] = time.perf_counter() - t0
         doc["runs"].append(rec)
         doc["elapsed_s"] = time.perf_counter() - t_start
