@@ -46,9 +46,51 @@ class FluidParams:
     omega_max: float
 
 
+@wp.func
+def wall_size_gradient_term(
+    xi: wp.vec3,
+    hi: float,
+    grad_lam: wp.vec3,
+    grad_h: wp.vec3,
+    dim: int,
+    fp: FluidParams,
+    obstacles_lo: wp.array(dtype=wp.vec3),
+    obstacles_hi: wp.array(dtype=wp.vec3),
+    tab: BoundaryTables,
+):
+    """First-order wall term of a varying support field (added to grad lambda_i).
+
+    The fluid sum uses h_ij = (h_i + h_j)/2, which varies with the neighbour's size;
+    the wall integral uses h_i.  Where the support field varies, the fluid sum
+    sum_j m_j grad W_ij then differs at first order from minus the wall term, and a
+    uniform pressure pushes particles along the wall (measured: fine particles slid
+    down the side walls of a 1:100 tank at 5-8 cm/s and kept it circulating).
+    Continuing the fluid's size field into the wall, h_w(y) = h_i + grad h . (y - x_i),
+    adds  C = -d/dh T . b,  b = grad h / 2,  T_kl = int_wall d_k W(u) u_l du.
+    For a plane wall with unit normal n (integration by parts; Euler's relation of
+    W(u, h) = h^-d w(u / h) gives the face term), T = -lambda I - h dlambda/dh n n^T, so
+        C = dlambda/dh b + d/dh (h dlambda/dh) (b . n) n,
+    with n along grad lambda (the nearest wall; approximate in corners) and the second
+    derivative by a central difference in h.
+    """
+    b = 0.5 * grad_h
+    dl = wall_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+    c = dl * b
+    ln = wp.length(grad_lam)
+    if ln > 1.0e-12:
+        nrm = grad_lam / ln
+        e = 0.05 * hi
+        dlp = wall_density_dh(xi, hi + e, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+        dlm = wall_density_dh(xi, hi - e, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+        face = dl + hi * (dlp - dlm) / (2.0 * e)
+        c += face * wp.dot(b, nrm) * nrm
+    return c
+
+
 @wp.kernel
 def density_kernel(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
@@ -74,19 +116,31 @@ def density_kernel(
     # (as the SPEC writes it; halving the j != i terms by the chain rule of h_ij = (h_i + h_j)/2
     # would leave Omega ~ 0.87 inside a uniform fluid, where the continuum gives exactly 1)
     drho_dh = float(0.0)
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
+    rho0 = fp.rest_density
+    lamv = wall_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+    near_wall = lamv[0] > 0.0
+    # near a wall: the SPH gradient of the support field, sum_j V_j (h_j - h_i) grad W_ij
+    # normalised by tr(sum_j V_j grad W_ij (x_j - x_i)) / d (the kernel is cut by the wall)
+    gh = wp.vec3(0.0)
+    tr = float(0.0)
+    for k in range(nbr_start[i], nbr_start[i + 1]):
+        j = nbr[k]
         xij = xi - x[j]
         r = wp.length(xij)
         hij = pair_support(hi, h[j])
         if r < hij:
             rho_i += m[j] * kernel_w(r, hij, dim)
             drho_dh += m[j] * kernel_dw_dh(r, hij, dim)
-    lamv = wall_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
-    rho0 = fp.rest_density
+            if near_wall and j != i:
+                g = kernel_grad_w(xij, r, hij, dim)
+                vj = m[j] / rho0
+                gh += vj * (h[j] - hi) * g
+                tr -= vj * wp.dot(g, xij)
     rho_i += rho0 * lamv[0]
-    gw[i] = rho0 * wp.vec3(lamv[1], lamv[2], lamv[3])
+    gwi = wp.vec3(lamv[1], lamv[2], lamv[3])
+    if near_wall and tr > 0.0:
+        gwi += wall_size_gradient_term(xi, hi, gwi, gh * (float(dim) / tr), dim, fp, obstacles_lo, obstacles_hi, tab)
+    gw[i] = rho0 * gwi
     lam[i] = lamv[0]
     om = float(1.0)
     if fp.grad_h == 1:
@@ -107,7 +161,8 @@ def density_kernel(
 
 @wp.kernel
 def advect_kernel(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
@@ -134,9 +189,8 @@ def advect_kernel(
     hi = h[i]
     vi = v[i]
     dv = wp.vec3(0.0)
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
+    for k in range(nbr_start[i], nbr_start[i + 1]):
+        j = nbr[k]
         if j != i:
             xij = xi - x[j]
             r = wp.length(xij)
@@ -149,7 +203,8 @@ def advect_kernel(
 
 @wp.kernel
 def iisph_setup(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     v_adv: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
@@ -178,9 +233,8 @@ def iisph_setup(
     sum_grad = wp.vec3(0.0)
     sum_grad2 = float(0.0)
     div = float(0.0)
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
+    for k in range(nbr_start[i], nbr_start[i + 1]):
+        j = nbr[k]
         if j != i:
             xij = xi - x[j]
             r = wp.length(xij)
@@ -204,7 +258,8 @@ def iisph_setup(
 
 @wp.kernel
 def pressure_accel(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
@@ -221,9 +276,8 @@ def pressure_accel(
     hi = h[i]
     Pi = p[i] / (rho[i] * rho[i] * omega[i])
     acc = -2.0 * Pi * gw[i]
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
+    for k in range(nbr_start[i], nbr_start[i + 1]):
+        j = nbr[k]
         if j != i:
             xij = xi - x[j]
             r = wp.length(xij)
@@ -236,7 +290,8 @@ def pressure_accel(
 
 @wp.kernel
 def pressure_update(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
@@ -263,9 +318,8 @@ def pressure_update(
     hi = h[i]
     ai = a_p[i]
     acc = float(0.0)
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + fp.h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
+    for k in range(nbr_start[i], nbr_start[i + 1]):
+        j = nbr[k]
         if j != i:
             xij = xi - x[j]
             r = wp.length(xij)
@@ -342,3 +396,138 @@ def cfl_kernel(
 @wp.kernel
 def clamp_dt_kernel(dt_min: float, dt_max: float, dt: wp.array(dtype=float)):
     dt[0] = wp.clamp(dt[0], dt_min, dt_max)
+
+
+# ----------------------------------------------------------------------------
+# device-side control of the step loop and of the pressure iteration (no host reads:
+# the loops run as wp.capture_while, CUDA graph conditional nodes when captured)
+
+
+@wp.kernel
+def pressure_loop_start_kernel(it: wp.array(dtype=wp.int32), flag: wp.array(dtype=wp.int32)):
+    it[0] = 0
+    flag[0] = 1
+
+
+@wp.kernel
+def pressure_convergence_kernel(
+    err_sum: wp.array(dtype=wp.float64),
+    err_max: wp.array(dtype=float),
+    min_iterations: int,
+    max_iterations: int,
+    tolerance: float,
+    it: wp.array(dtype=wp.int32),
+    avg_out: wp.array(dtype=float),
+    max_out: wp.array(dtype=float),
+    flag: wp.array(dtype=wp.int32),
+):
+    """After a Jacobi sweep: count it, record the mass-weighted average error, decide whether to go on.
+
+    SPEC 5: at least min_iterations, at most max_iterations, until the average density
+    error is at most the tolerance.
+    """
+    n = it[0] + 1
+    it[0] = n
+    avg = float(0.0)
+    if err_sum[1] > wp.float64(0.0):
+        avg = float(err_sum[0] / err_sum[1])
+    avg_out[0] = avg
+    max_out[0] = err_max[0]
+    go = 1
+    if n >= max_iterations:
+        go = 0
+    elif n >= min_iterations and avg <= tolerance:
+        go = 0
+    flag[0] = go
+
+
+@wp.kernel
+def dt_start_kernel(dt: wp.array(dtype=float)):
+    dt[0] = 1.0e30
+
+
+@wp.kernel
+def fit_dt_kernel(
+    t: wp.array(dtype=wp.float64),
+    t_end: wp.array(dtype=wp.float64),
+    dt_min: float,
+    dt_max: float,
+    dt: wp.array(dtype=float),
+    last: wp.array(dtype=wp.int32),
+):
+    """Clamp the CFL step to [dt_min, dt_max], then fit it to the frame end (as Solver.compute_dt).
+
+    Near the end the remaining time is split rather than clipped: a sliver of a step is
+    dangerous in IISPH, whose pressure corrects the remaining density error within one
+    step (velocity ~ error / dt).  ``last`` = 1 when this step lands on t_end.
+    """
+    d = wp.clamp(dt[0], dt_min, dt_max)
+    rem = float(t_end[0] - t[0])
+    lst = 0
+    if rem <= d * 1.0001:
+        d = rem
+        lst = 1
+    elif rem < 2.0 * d:
+        d = 0.5 * rem
+    dt[0] = d
+    last[0] = lst
+
+
+@wp.kernel
+def end_step_kernel(
+    dt: wp.array(dtype=float),
+    last: wp.array(dtype=wp.int32),
+    t_end: wp.array(dtype=wp.float64),
+    eps: wp.float64,
+    it: wp.array(dtype=wp.int32),
+    avg: wp.array(dtype=float),
+    mx: wp.array(dtype=float),
+    record_capacity: int,
+    t: wp.array(dtype=wp.float64),
+    rec_count: wp.array(dtype=wp.int32),
+    rec_dt: wp.array(dtype=float),
+    rec_it: wp.array(dtype=wp.int32),
+    rec_avg: wp.array(dtype=float),
+    rec_max: wp.array(dtype=float),
+    flag: wp.array(dtype=wp.int32),
+):
+    """t += dt (exactly t_end on the last step), record the step's statistics, continue while t < t_end."""
+    tn = t[0] + wp.float64(dt[0])
+    if last[0] == 1:
+        tn = t_end[0]
+    t[0] = tn
+    k = rec_count[0]
+    if k < record_capacity:
+        rec_dt[k] = dt[0]
+        rec_it[k] = it[0]
+        rec_avg[k] = avg[0]
+        rec_max[k] = mx[0]
+    rec_count[0] = k + 1
+    go = 0
+    if tn < t_end[0] - eps and k + 1 < record_capacity:
+        go = 1
+    a = avg[0]
+    if not wp.isfinite(a):
+        go = 0
+    flag[0] = go
+
+
+@wp.kernel
+def cell_key_kernel(
+    x: wp.array(dtype=wp.vec3),
+    lo: wp.vec3,
+    inv_cell: float,
+    nx: int,
+    ny: int,
+    nz: int,
+    keys: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.int32),
+):
+    """Linear index of the particle's cell (z-major) for the spatial reordering sort."""
+    i = wp.tid()
+    c = (x[i] - lo) * inv_cell
+    cx = wp.clamp(int(c[0]), 0, nx - 1)
+    cy = wp.clamp(int(c[1]), 0, ny - 1)
+    cz = wp.clamp(int(c[2]), 0, nz - 1)
+    keys[i] = (cz * ny + cy) * nx + cx
+    values[i] = i

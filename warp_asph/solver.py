@@ -15,12 +15,16 @@ import warp as wp
 
 from . import iisph
 from .boundary import enforce_walls, make_tables
+from .neighbors import NeighbourLists
 from .particles import ParticleArrays
 from .scene import Scene
 from .kernels import ETA
 
 #: wall clearance as a fraction of a particle's spacing (a safety net; the wall pressure keeps them further off)
 WALL_MARGIN = 0.2
+
+#: steps recorded per advance_to call (the loop returns to the host when full and is relaunched)
+RECORD_CAPACITY = 4096
 
 
 def vec3(v, dim: int) -> wp.vec3:
@@ -86,8 +90,41 @@ class Solver:
         self.dt = wp.zeros(1, dtype=float, device=dev)
         self.err_sum = wp.zeros(2, dtype=wp.float64, device=dev)
         self.err_max = wp.zeros(1, dtype=float, device=dev)
+        # device-side loop control (capture_while): pressure iteration count and flag,
+        # the last sweep's errors, time, frame end, per-step records of the device loop
+        self.it = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.loop_flag = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.err_avg = wp.zeros(1, dtype=float, device=dev)
+        self.err_last_max = wp.zeros(1, dtype=float, device=dev)
+        self.t = wp.zeros(1, dtype=wp.float64, device=dev)
+        self.t_end = wp.zeros(1, dtype=wp.float64, device=dev)
+        self.dt_last = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.step_flag = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.rec_count = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.rec_dt = wp.zeros(RECORD_CAPACITY, dtype=float, device=dev)
+        self.rec_it = wp.zeros(RECORD_CAPACITY, dtype=wp.int32, device=dev)
+        self.rec_avg = wp.zeros(RECORD_CAPACITY, dtype=float, device=dev)
+        self.rec_max = wp.zeros(RECORD_CAPACITY, dtype=float, device=dev)
+        #: CUDA graph of advance_to's step loop, and what it was captured for
+        self._graph = None
+        self._graph_key = None
+        #: capture the device loop in a CUDA graph (False: run it eagerly, e.g. for debugging)
+        self.use_graph = True
+        #: sort the particles by grid cell at the start of every advance_to (memory locality
+        #: of neighbour reads; the fluid mixes, the seed order decays)
+        self.reorder = True
+        self._sort_keys = None
+        self._sort_values = None
         dims = (256, 256, 1) if model.dim == 2 else (128, 128, 128)
         self.grid = wp.HashGrid(*dims, device=dev)
+        #: CSR neighbour lists of the current positions (neighbors.py), rebuilt with the grid;
+        #: pair capacity from the rest-state neighbour count (SPEC 1: (pi eta^2) 2-D,
+        #: (4/3 pi eta^3) 3-D, plus the particle itself) with 2x headroom
+        eta = ETA[model.dim]
+        per = (np.pi * eta**2 if model.dim == 2 else 4.0 / 3.0 * np.pi * eta**3) + 1.0
+        self.nl = NeighbourLists(dev, 1, int(2 * per) + 1)
+        #: neighbour lists cut in the device loop since the last read (must stay 0)
+        self.lists_overflowed = 0
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
@@ -116,15 +153,23 @@ class Solver:
         self.dt.fill_(dt_new)
         return dt_new
 
-    def neighbours(self, state: ParticleArrays) -> None:
+    def neighbours(self, state: ParticleArrays, check: bool = True) -> None:
+        """Hash grid (cell h_max) and the CSR neighbour lists of the current positions.
+
+        ``check``: size the pair capacity from the count on the host (one integer read);
+        the captured device loop passes False and relies on the overflow counter.
+        """
         self.grid.build(state.x[: state.n], self.model.params.h_max)
+        if state.capacity > self.nl.capacity:
+            self.nl.reserve(state.capacity, state.capacity * self.nl.pairs_per_particle)
+        self.nl.build(self.grid, state.x, state.h, state.n, self.model.params.h_max, check)
 
     def density(self, state: ParticleArrays) -> None:
         m = self.model
         wp.launch(
             iisph.density_kernel,
             dim=state.n,
-            inputs=[self.grid.id, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
+            inputs=[self.nl.start, self.nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
             outputs=[state.rho, state.omega, state.gw, state.lam],
             device=m.device,
         )
@@ -140,46 +185,78 @@ class Solver:
         if not self.grid_valid:
             self.neighbours(state)
         self.grid_valid = False
-        gid = self.grid.id
         self.density(state)
-        wp.launch(iisph.advect_kernel, dim=n, inputs=[gid, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
+        wp.launch(iisph.advect_kernel, dim=n, inputs=[self.nl.start, self.nl.index, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
         wp.launch(
             iisph.iisph_setup,
             dim=n,
-            inputs=[gid, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
+            inputs=[self.nl.start, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
             outputs=[state.rho_adv, state.a_ii, state.p],
             device=dev,
         )
-        it = 0
-        avg = mx = 0.0
-        while it < cfg.max_iterations:
-            wp.launch(
-                iisph.pressure_accel,
-                dim=n,
-                inputs=[gid, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
-                outputs=[state.a_p],
-                device=dev,
-            )
-            self.err_sum.zero_()
-            self.err_max.zero_()
-            wp.launch(
-                iisph.pressure_update,
-                dim=n,
-                inputs=[gid, state.x, state.m, state.h, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation],
-                outputs=[state.p, self.err_sum, self.err_max],
-                device=dev,
-            )
-            it += 1
-            # host read of the convergence measure (CUDA: to become wp.capture_while, issue 4)
-            es = self.err_sum.numpy()
-            avg = float(es[0] / es[1]) if es[1] > 0 else 0.0
-            mx = float(self.err_max.numpy()[0])
-            if it >= cfg.min_iterations and avg <= cfg.tolerance:
-                break
+        self.pressure_solve(state)
+        es = self.err_avg.numpy()
+        avg = float(es[0])
+        mx = float(self.err_last_max.numpy()[0])
+        it = int(self.it.numpy()[0])
+        self._finish_step(state)
+        stats = StepStats(dt_host, it, avg, mx)
+        if self.adaptivity is not None:
+            c = self.adaptivity.apply(self, state)
+            self.grid_valid = True
+            stats.splits, stats.merges, stats.redistributions = c.splits, c.merges, c.redistributions
+        return stats
+
+    # ------------------------------------------------------------------
+    def _pressure_sweep(self, state: ParticleArrays) -> None:
+        m = self.model
+        cfg = m.scene.solver
+        dev = m.device
+        n = state.n
+        fp = m.params
         wp.launch(
             iisph.pressure_accel,
             dim=n,
-            inputs=[gid, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
+            inputs=[self.nl.start, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
+            outputs=[state.a_p],
+            device=dev,
+        )
+        self.err_sum.zero_()
+        self.err_max.zero_()
+        wp.launch(
+            iisph.pressure_update,
+            dim=n,
+            inputs=[self.nl.start, self.nl.index, state.x, state.m, state.h, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation],
+            outputs=[state.p, self.err_sum, self.err_max],
+            device=dev,
+        )
+        wp.launch(
+            iisph.pressure_convergence_kernel,
+            dim=1,
+            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance],
+            outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag],
+            device=dev,
+        )
+
+    def pressure_solve(self, state: ParticleArrays) -> None:
+        """Relaxed Jacobi until converged (SPEC 5), as a device-controlled loop.
+
+        wp.capture_while: on CUDA inside a captured graph a conditional node, no host
+        read at all; run eagerly it reads the one-int flag per sweep.
+        """
+        wp.launch(iisph.pressure_loop_start_kernel, dim=1, outputs=[self.it, self.loop_flag], device=self.model.device)
+        wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
+
+    def _finish_step(self, state: ParticleArrays) -> None:
+        """Final pressure acceleration, integration, walls."""
+        m = self.model
+        dev = m.device
+        n = state.n
+        fp = m.params
+        wp.launch(
+            iisph.pressure_accel,
+            dim=n,
+            inputs=[self.nl.start, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
             outputs=[state.a_p],
             device=dev,
         )
@@ -191,9 +268,125 @@ class Solver:
             outputs=[state.x, state.v],
             device=dev,
         )
-        stats = StepStats(dt_host, it, avg, mx)
-        if self.adaptivity is not None:
-            c = self.adaptivity.apply(self, state)
-            self.grid_valid = True
-            stats.splits, stats.merges, stats.redistributions = c.splits, c.merges, c.redistributions
-        return stats
+
+
+    # ------------------------------------------------------------------
+    # the device loop: whole steps without host synchronisation
+    @property
+    def supports_device_loop(self) -> bool:
+        """True while no stage needs the host between steps (no adaptivity: its capacity and counts are host-side)."""
+        return self.adaptivity is None
+
+    def _device_step(self, state: ParticleArrays) -> None:
+        """One step with dt, time and statistics on the device (SPEC 7 order)."""
+        m = self.model
+        cfg = m.scene.solver
+        dev = m.device
+        n = state.n
+        fp = m.params
+        wp.launch(iisph.dt_start_kernel, dim=1, outputs=[self.dt], device=dev)
+        wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt], device=dev)
+        wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.t, self.t_end, cfg.dt_min, cfg.dt_max], outputs=[self.dt, self.dt_last], device=dev)
+        self.neighbours(state, check=False)
+        self.density(state)
+        wp.launch(iisph.advect_kernel, dim=n, inputs=[self.nl.start, self.nl.index, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
+        wp.launch(
+            iisph.iisph_setup,
+            dim=n,
+            inputs=[self.nl.start, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start],
+            outputs=[state.rho_adv, state.a_ii, state.p],
+            device=dev,
+        )
+        self.pressure_solve(state)
+        self._finish_step(state)
+        wp.launch(
+            iisph.end_step_kernel,
+            dim=1,
+            inputs=[self.dt, self.dt_last, self.t_end, self._eps, self.it, self.err_avg, self.err_last_max, RECORD_CAPACITY],
+            outputs=[self.t, self.rec_count, self.rec_dt, self.rec_it, self.rec_avg, self.rec_max, self.step_flag],
+            device=dev,
+        )
+
+    def advance_to(self, state: ParticleArrays, time: float, t_end: float) -> tuple[float, list[StepStats]]:
+        """Steps from ``time`` to ``t_end`` with the loop on the device; returns (new time, per-step stats).
+
+        On CUDA the loop (steps, each with its pressure iteration) is captured once as a
+        graph of conditional nodes and replayed: one launch and one read-back per call.
+        Elsewhere it runs eagerly through the same code.
+        """
+        if not self.supports_device_loop:
+            raise RuntimeError("advance_to needs a solver without host-side stages (adaptivity)")
+        dev = self.model.device
+        self._eps = wp.float64(1e-9 * max(1.0, abs(t_end)))
+        if self.reorder and state.n > 1:
+            self.reorder_particles(state)
+        # size the neighbour lists on the current state (host-checked build), with
+        # headroom for the frame: the loop below cannot grow them
+        self.neighbours(state, check=True)
+        need = int(self.nl.start[state.n : state.n + 1].numpy()[0])
+        if 1.5 * need > self.nl.pair_capacity:
+            self.nl.reserve(self.nl.capacity, int(1.5 * need) + 1)
+        out: list[StepStats] = []
+        self.grid_valid = False
+        while time < t_end - float(self._eps):
+            self.t.assign(np.array([time], dtype=np.float64))
+            self.t_end.assign(np.array([t_end], dtype=np.float64))
+            self.rec_count.zero_()
+            self.step_flag.fill_(1)
+            if dev.is_cuda and self.use_graph:
+                key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), float(self._eps),
+                       self.nl.index.ptr, self.nl.pair_capacity, self.nl.start.ptr)
+                if self._graph is None or self._graph_key != key:
+                    self.grid.reserve(state.capacity)
+                    with wp.ScopedCapture(device=dev, force_module_load=True) as cap:
+                        wp.capture_while(self.step_flag, self._device_step, state=state)
+                    self._graph, self._graph_key = cap.graph, key
+                wp.capture_launch(self._graph)
+            else:
+                wp.capture_while(self.step_flag, self._device_step, state=state)
+            k = min(int(self.rec_count.numpy()[0]), RECORD_CAPACITY)
+            dts, its = self.rec_dt.numpy()[:k], self.rec_it.numpy()[:k]
+            avgs, mxs = self.rec_avg.numpy()[:k], self.rec_max.numpy()[:k]
+            out.extend(StepStats(float(a), int(b), float(c), float(d)) for a, b, c, d in zip(dts, its, avgs, mxs))
+            time = float(self.t.numpy()[0])
+            cut = int(self.nl.overflow.numpy()[0])
+            if cut:
+                # lists were cut in this loop (compression beyond the 1.5 x headroom): grow, count, warn
+                self.lists_overflowed += cut
+                self.nl.overflow.zero_()
+                self.nl.reserve(self.nl.capacity, 2 * self.nl.pair_capacity)
+                import warnings
+
+                warnings.warn(f"neighbour lists overflowed by {cut} pairs before t = {time:.6g} s; capacity doubled", RuntimeWarning)
+            if k == 0 or (k and not np.isfinite(avgs[-1])):
+                break
+        return time, out
+
+    def reorder_particles(self, state: ParticleArrays) -> None:
+        """Spatial reordering of every particle array: sort by cell (size h_max) of the domain box."""
+        dev = self.model.device
+        n = state.n
+        if self._sort_keys is None or self._sort_keys.shape[0] < 2 * state.capacity:
+            self._sort_keys = wp.empty(2 * state.capacity, dtype=wp.int32, device=dev)
+            self._sort_values = wp.empty(2 * state.capacity, dtype=wp.int32, device=dev)
+        fp = self.model.params
+        lo = np.array(fp.domain_lo, dtype=np.float64)
+        hi = np.array(fp.domain_hi, dtype=np.float64)
+        cell = max(float(fp.h_max), 1e-9)
+        dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
+        if self.model.dim == 2:
+            dims[2] = 1
+        while int(np.prod(dims)) >= 2**31 - 1:  # int32 keys: coarser sort cells
+            cell *= 2.0
+            dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
+            if self.model.dim == 2:
+                dims[2] = 1
+        wp.launch(
+            iisph.cell_key_kernel,
+            dim=n,
+            inputs=[state.x, fp.domain_lo, 1.0 / cell, int(dims[0]), int(dims[1]), int(dims[2])],
+            outputs=[self._sort_keys, self._sort_values],
+            device=dev,
+        )
+        wp.utils.radix_sort_pairs(self._sort_keys, self._sort_values, n)
+        state.permute_in_place(self._sort_values)
