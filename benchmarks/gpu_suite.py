@@ -171,7 +171,10 @@ def _alarm(signum, frame):
     raise RunTimeout()
 
 
-def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, profile_steps: int = 0) -> dict:
+def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, profile_steps: int = 0, frame: float = 0.02, loop: str = "auto") -> dict:
+    """One 3-D run.  ``loop``: "auto" times the path Simulation.advance takes (the device loop,
+    a CUDA graph per frame, where the scene allows it; else step by step from the host), "host"
+    forces step-by-step timing."""
     scene = parse_scene(scene_dict(3, cfg["spacing"], cfg["ratio"]))
     pool0 = pool_in_use(device)
     t0 = time.perf_counter()
@@ -180,62 +183,120 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
     setup_s = time.perf_counter() - t0
     m0 = sim.total_mass()
     n0 = sim.particle_count
-    t0 = time.perf_counter()
-    first = sim.step()
-    wp.synchronize_device(sim.device)
-    first_ms = 1000 * (time.perf_counter() - t0)
-    # at most MAX_UNTIMED steps to reach start_time: a run whose time step collapses is measured where it is
-    while sim.time < start_time and sim.step_count < MAX_UNTIMED:
-        sim.step()
-    for _ in range(warmup):
-        sim.step()
-    wp.synchronize_device(sim.device)
-    warm_steps = sim.step_count
-    times, its, avg, mx, dts, counts = [], [], [], [], [], []
-    ops = np.zeros(3, dtype=np.int64)
-    for _ in range(steps):
+    device_loop = loop != "host" and bool(getattr(sim.solver, "supports_device_loop", False)) and bool(getattr(sim, "device_loop", False))
+    if loop == "host" and hasattr(sim, "device_loop"):
+        sim.device_loop = False
+    rec = {"loop": "device" if device_loop else "host", "particles_initial": n0, "spacing": cfg["spacing"], "setup_s": setup_s}
+    if device_loop:
+        # frames of `frame` simulated seconds through Simulation.advance; the first one (graph capture,
+        # the hydrostatic pressure built from zero) and those up to start_time are not timed
         t0 = time.perf_counter()
-        st = sim.step()
+        sim.advance(max(start_time, frame))
+        rec["first_advance_s"] = time.perf_counter() - t0
+        rec["first_step_iterations"] = sim.history[0].iterations if sim.history else None
+        for _ in range(max(1, warmup // 5)):
+            sim.advance(frame)
+        untimed = sim.step_count
+        walls, nst, its_f, dts_f, avg, mx, its = [], [], [], [], [], [], []
+        while sum(nst) < steps and len(walls) < 200:
+            t0 = time.perf_counter()
+            out = sim.advance(frame)
+            wp.synchronize_device(sim.device)
+            walls.append(time.perf_counter() - t0)
+            nst.append(len(out))
+            its_f.append(sum(st.iterations for st in out))
+            dts_f.append(sum(st.dt for st in out))
+            avg += [st.avg_density_error for st in out]
+            mx += [st.max_density_error for st in out]
+            its += [st.iterations for st in out]
+            if not out or not math.isfinite(out[-1].avg_density_error):
+                break
+        walls, nst, its_f = np.array(walls), np.maximum(np.array(nst), 1), np.array(its_f)
+        per_step = walls / nst
+        rec.update(
+            {
+                "frame_s": frame,
+                "timed_frames": len(walls),
+                "untimed_steps": untimed,
+                "start_time_reached": True,
+                "measured_from_time": float(sum(st.dt for st in sim.history[:untimed])),
+                "measured_steps": int(nst.sum()),
+                "ms_per_step_median": 1000 * float(np.median(per_step)),
+                "ms_per_step_p90": 1000 * float(np.percentile(per_step, 90)),
+                "ms_per_step_mean": 1000 * float(walls.sum() / nst.sum()),
+                "ms_per_iteration": 1000 * float(walls.sum() / max(its_f.sum(), 1)),
+                "dt_mean": float(np.sum(dts_f) / nst.sum()),
+                "wall_s_per_sim_s": float(walls.sum() / np.sum(dts_f)),
+            }
+        )
+        if len(walls) >= 3 and len(np.unique(its_f / nst)) >= 3:
+            coef, *_ = np.linalg.lstsq(np.stack([nst, its_f], axis=1).astype(np.float64), 1000 * walls, rcond=None)
+            rec.update({"ms_per_step_fixed_fit": float(coef[0]), "ms_per_iteration_fit": float(coef[1])})
+        else:
+            rec.update({"ms_per_iteration_fit": None, "ms_per_step_fixed_fit": None})
+        ops = np.zeros(3, dtype=np.int64)
+        counts = [sim.particle_count]
+    else:
+        t0 = time.perf_counter()
+        first = sim.step()
         wp.synchronize_device(sim.device)
-        times.append(time.perf_counter() - t0)
-        its.append(st.iterations)
-        avg.append(st.avg_density_error)
-        mx.append(st.max_density_error)
-        dts.append(st.dt)
-        counts.append(sim.particle_count)
-        ops += (st.splits, st.merges, st.redistributions)
-        if not math.isfinite(st.avg_density_error):
-            break
-    times, its = np.array(times), np.array(its)
-    rec = {
-        "particles": int(round(np.mean(counts))),
-        "particles_initial": n0,
-        "spacing": cfg["spacing"],
-        "setup_s": setup_s,
-        "first_step_ms": first_ms,
-        "first_step_iterations": first.iterations,
-        "untimed_steps": warm_steps,
-        "start_time_reached": bool(sim.history and sum(st.dt for st in sim.history[: warm_steps - warmup]) >= start_time - 1e-9),
-        "measured_from_time": float(sum(st.dt for st in sim.history[:warm_steps])),
-        "measured_steps": len(times),
-        "ms_per_step_median": 1000 * float(np.median(times)),
-        "ms_per_step_p90": 1000 * float(np.percentile(times, 90)),
-        "ms_per_iteration": 1000 * float(np.median(times / np.maximum(its, 1))),
-        "iterations_mean": float(np.mean(its)),
-        "iterations_max": int(np.max(its)),
-        "dt_mean": float(np.mean(dts)),
-        "wall_s_per_sim_s": float(np.sum(times) / np.sum(dts)),
-        "avg_density_error": float(np.mean(avg)),
-        "max_density_error": float(np.max(mx)),
-        "mass_drift": (sim.total_mass() - m0) / m0,
-        "sim_time": sim.time,
-        "splits": int(ops[0]),
-        "merges": int(ops[1]),
-        "redistributions": int(ops[2]),
-    }
-    rec.update(iteration_fit(1000 * times, its))
+        rec["first_step_ms"] = 1000 * (time.perf_counter() - t0)
+        rec["first_step_iterations"] = first.iterations
+        # at most MAX_UNTIMED steps to reach start_time: a run whose time step collapses is measured where it is
+        while sim.time < start_time and sim.step_count < MAX_UNTIMED:
+            sim.step()
+        reached = sim.time >= start_time - 1e-9
+        for _ in range(warmup):
+            sim.step()
+        wp.synchronize_device(sim.device)
+        untimed = sim.step_count
+        times, its, avg, mx, dts, counts = [], [], [], [], [], []
+        ops = np.zeros(3, dtype=np.int64)
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            st = sim.step()
+            wp.synchronize_device(sim.device)
+            times.append(time.perf_counter() - t0)
+            its.append(st.iterations)
+            avg.append(st.avg_density_error)
+            mx.append(st.max_density_error)
+            dts.append(st.dt)
+            counts.append(sim.particle_count)
+            ops += (st.splits, st.merges, st.redistributions)
+            if not math.isfinite(st.avg_density_error):
+                break
+        times, its_a = np.array(times), np.array(its)
+        rec.update(
+            {
+                "untimed_steps": untimed,
+                "start_time_reached": bool(reached),
+                "measured_from_time": float(sum(st.dt for st in sim.history[:untimed])),
+                "measured_steps": len(times),
+                "ms_per_step_median": 1000 * float(np.median(times)),
+                "ms_per_step_p90": 1000 * float(np.percentile(times, 90)),
+                "ms_per_step_mean": 1000 * float(np.mean(times)),
+                "ms_per_iteration": 1000 * float(np.median(times / np.maximum(its_a, 1))),
+                "dt_mean": float(np.mean(dts)),
+                "wall_s_per_sim_s": float(np.sum(times) / np.sum(dts)),
+            }
+        )
+        rec.update(iteration_fit(1000 * times, its_a))
+    rec.update(
+        {
+            "particles": int(round(np.mean(counts))),
+            "iterations_mean": float(np.mean(its)),
+            "iterations_max": int(np.max(its)),
+            "avg_density_error": float(np.mean(avg)),
+            "max_density_error": float(np.max(mx)),
+            "mass_drift": (sim.total_mass() - m0) / m0,
+            "sim_time": sim.time,
+            "splits": int(ops[0]),
+            "merges": int(ops[1]),
+            "redistributions": int(ops[2]),
+        }
+    )
     rec.update(mass_summary(sim))
-    rec.update(neighbour_statistics(sim.solver, sim.state))
+    rec.update(neighbour_statistics(sim.solver, sim.state, rec["iterations_mean"]))
     rec["memory"] = memory_record(sim, device, pool0)
     rec.update(kernel_profile(sim, profile_steps))
     return rec
@@ -286,7 +347,7 @@ def run_2d(cfg: dict, device, t_end_T: float) -> dict:
         "mass_drift": (sim.total_mass() - m0) / m0,
     }
     rec.update(mass_summary(sim))
-    rec.update(neighbour_statistics(sim.solver, sim.state))
+    rec.update(neighbour_statistics(sim.solver, sim.state, rec["iterations_mean"]))
     rec["memory"] = memory_record(sim, device, pool0)
     return rec
 
@@ -340,6 +401,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=None, help="3-D: timed steps (default 20, quick 4)")
     ap.add_argument("--start-time", type=float, default=None, help="3-D: simulated seconds run untimed before the warm-up (default 0.1: the column mid-collapse; quick 0.02)")
     ap.add_argument("--profile-steps", type=int, default=3, help="3-D on CUDA: steps after the timed ones under Warp's kernel timing (0 = off)")
+    ap.add_argument("--frame", type=float, default=0.02, help="3-D, device loop: simulated seconds per timed advance() call")
+    ap.add_argument("--loop", choices=("auto", "host"), default="auto", help="3-D: auto = the path Simulation.advance takes (device loop where possible); host = step by step")
     ap.add_argument("--t-end", type=float, default=2.6, help="2-D: end of the run in Martin & Moyce's T (default 2.6)")
     ap.add_argument("--only", nargs="*", default=None, help="run only configurations whose name starts with one of these")
     ap.add_argument("--budget-s", type=float, default=None, help="start no new run after this many seconds (later runs: status 'skipped')")
@@ -369,6 +432,8 @@ def main(argv=None):
         "warmup_steps": warmup,
         "measured_steps": steps,
         "start_time": start_time,
+        "frame_s": args.frame,
+        "loop": args.loop,
         "t_end_T": args.t_end,
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "runs": [],
@@ -389,7 +454,7 @@ def main(argv=None):
         signal.alarm(args.run_timeout)
         try:
             if cfg["dim"] == 3:
-                rec.update(run_3d(cfg, device, warmup, steps, start_time, args.profile_steps))
+                rec.update(run_3d(cfg, device, warmup, steps, start_time, args.profile_steps, args.frame, args.loop))
             else:
                 rec.update(run_2d(cfg, device, args.t_end))
             rec["status"] = "ok"
