@@ -273,7 +273,8 @@ def run_engine(engine: str, args) -> dict:
             env["OMP_NUM_THREADS"] = str(args.threads)
     t0 = time.perf_counter()
     try:
-        p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.engine_timeout)
+        limit = args.cpu_timeout if engine == "warp:cpu" else args.engine_timeout
+        p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=limit)
         rc, tail = p.returncode, (p.stdout + p.stderr)[-1500:]
     except subprocess.TimeoutExpired as e:
         rc, tail = "timeout", str(e)[-500:]
@@ -303,7 +304,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=None, help="SPlisHSPlasH's OMP_NUM_THREADS (default: unset = every core)")
     ap.add_argument("--gl-libs", default=None, help="folder put first on LD_LIBRARY_PATH for SPlisHSPlasH (see --make-gl-libs)")
     ap.add_argument("--make-gl-libs", metavar="DIR", default=None, help="build that folder here and exit")
-    ap.add_argument("--engine-timeout", type=float, default=540.0, help="seconds per engine process")
+    ap.add_argument("--engine-timeout", type=float, default=300.0, help="seconds per engine process (SPlisHSPlasH, warp_asph on CUDA)")
+    ap.add_argument("--cpu-timeout", type=float, default=300.0, help="seconds for the warp:cpu process (its CPU kernels compile first)")
     ap.add_argument("--label", default=None, help="machine label for the report (default: CPU model and core count)")
     ap.add_argument("--out", default="compare.json")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
