@@ -14,7 +14,7 @@ import numpy as np
 
 from .scene import Scene
 from .simulation import Simulation
-from .usd import FrameWriter, NullWriter, UsdWriter
+from .usd import FrameWriter, NullWriter, make_writer
 
 
 class SimulationFailure(RuntimeError):
@@ -75,7 +75,8 @@ def run_scene(
         summary_path.unlink()  # a stale summary must not make an unfinished run look finished
     if writer is None:
         if scene.output.usd:
-            writer = UsdWriter(out / scene.output.usd, fps=fps, dimension=scene.dimension, schema=scene.output.schema)
+            writer = make_writer(out / scene.output.usd, layout=scene.output.layout, background=scene.output.write_in_background,
+                                 fps=fps, dimension=scene.dimension, schema=scene.output.schema)
         else:
             writer = NullWriter()
     t_start = time.perf_counter()

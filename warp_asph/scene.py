@@ -118,6 +118,10 @@ class OutputConfig:
     """"instancer" | "points" | "both\""""
     preview: bool = True
     """write preview.png of the last frame"""
+    layout: str = "single"
+    """"single" (one time-sampled layer) | "clips" (one layer per frame in frames/, stitched with value clips)"""
+    write_in_background: bool = True
+    """write frames on a worker thread (at most 2 frames queued) so the simulation does not wait on the disk"""
 
 
 @dataclass
@@ -375,11 +379,13 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         raise SceneError("adaptivity.phi_max", f"must be > 0, got {adapt.phi_max}")
 
     ou = _table(doc, "output")
-    _no_unknown(ou, "output", {"usd", "schema", "preview"})
+    _no_unknown(ou, "output", {"usd", "schema", "preview", "layout", "write_in_background"})
     output = OutputConfig(
         usd=_string(ou, "usd", "output", "fluid.usdc"),
         schema=_string(ou, "schema", "output", "both", choices=("instancer", "points", "both")),
         preview=_bool(ou, "preview", "output", True),
+        layout=_string(ou, "layout", "output", "single", choices=("single", "clips")),
+        write_in_background=_bool(ou, "write_in_background", "output", True),
     )
     if output.usd and not output.usd.endswith((".usd", ".usdc", ".usda")):
         raise SceneError("output.usd", f"must end in .usd, .usdc or .usda, got {output.usd!r}")

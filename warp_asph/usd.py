@@ -21,9 +21,16 @@ that frame (so no stale array of the wrong length is held over).
 Only numpy and usd-core (``pxr``) are used, and ``pxr`` is imported lazily
 inside :class:`UsdWriter`, so ``import warp_asph.usd`` works without it.
 
-Layout of the stage (one layer, ``.usdc`` or ``.usda`` by extension)::
+Two layouts compose to the same stage.  ``"single"`` (:class:`UsdWriter`):
+one layer holds every frame's time samples.  ``"clips"``
+(:class:`warp_asph.usd_clips.UsdClipsWriter`): one layer per frame, stitched
+into a top-level file with value clips.  Either can be wrapped in
+:class:`warp_asph.async_writer.BackgroundWriter` so that frames are written
+by a worker thread (:func:`make_writer` builds all of these).
 
-    /fluid                         Xform, defaultPrim
+Layout of the stage (``.usdc`` or ``.usda`` by extension)::
+
+    /fluid                         Xform, defaultPrim, kind = component
     /fluid/points                  Points      (schema "points" or "both")
     /fluid/instancer               PointInstancer (schema "instancer"/"both")
     /fluid/instancer/prototypes    over (not traversed/drawn on its own)
@@ -47,6 +54,8 @@ __all__ = [
     "NullWriter",
     "UsdWriter",
     "make_writer",
+    "open_stage_fresh",
+    "LAYOUTS",
     "read_usd_summary",
     "SCHEMAS",
 ]
@@ -129,8 +138,171 @@ def _prepare(particles: dict) -> dict:
     return out
 
 
+def _check_options(*, fps, dimension, schema, up_axis, meters_per_unit) -> str:
+    """Validate the options shared by the USD writers; returns the up axis "Y"/"Z"."""
+    if schema not in SCHEMAS:
+        raise ValueError(f"schema must be one of {SCHEMAS}, got {schema!r}")
+    if dimension not in (2, 3):
+        raise ValueError(f"dimension must be 2 or 3, got {dimension!r}")
+    if not (float(fps) > 0.0):
+        raise ValueError(f"fps must be positive, got {fps!r}")
+    up = str(up_axis).upper()
+    if up not in ("Y", "Z"):
+        raise ValueError(f"up_axis must be 'Y' or 'Z', got {up_axis!r}")
+    if not (float(meters_per_unit) > 0.0):
+        raise ValueError(f"meters_per_unit must be positive, got {meters_per_unit!r}")
+    return up
+
+
+def _check_path(path) -> str:
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in (".usdc", ".usda", ".usd"):
+        raise ValueError(f"path must end in .usdc, .usda or .usd, got {path!r}")
+    return path
+
+
+class _FluidPrims:
+    """The prims of one fluid stage and the authoring of one frame's samples.
+
+    Shared by :class:`UsdWriter` (all frames into one stage) and
+    :class:`warp_asph.usd_clips.UsdClipsWriter` (one stage per frame, and a
+    top-level stage holding the same prims without samples), so that both
+    layouts compose to the same scene description.
+    """
+
+    def __init__(self, stage, *, schema: str, fps: float, dimension: int, up: str,
+                 meters_per_unit: float, start_frame: int, layout: str = "single"):
+        from pxr import Gf, Kind, Sdf, Usd, UsdGeom, Vt  # lazy: optional dependency
+
+        self._Gf, self._Sdf, self._Usd, self._UsdGeom, self._Vt = Gf, Sdf, Usd, UsdGeom, Vt
+        self.stage = stage
+        stage.SetTimeCodesPerSecond(fps)
+        stage.SetFramesPerSecond(fps)
+        stage.SetStartTimeCode(start_frame)
+        stage.SetEndTimeCode(start_frame)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up == "Y" else UsdGeom.Tokens.z)
+        UsdGeom.SetStageMetersPerUnit(stage, float(meters_per_unit))
+        stage.GetRootLayer().customLayerData = {
+            "warp_asph": {"dimension": dimension, "schema": schema, "fps": fps, "layout": layout}
+        }
+
+        root = UsdGeom.Xform.Define(stage, ROOT_PATH)
+        stage.SetDefaultPrim(root.GetPrim())
+        # a leaf model: pipelines (Houdini LOPs, asset resolvers, the compliance
+        # checker's model-hierarchy rules) expect kind on the default prim
+        Usd.ModelAPI(root.GetPrim()).SetKind(Kind.Tokens.component)
+        self.sim_time = root.GetPrim().CreateAttribute(
+            "warp_asph:simTime", Sdf.ValueTypeNames.Double, custom=True)
+
+        self.points = None
+        self.inst = None
+        if schema in ("points", "both"):
+            pts = UsdGeom.Points.Define(stage, POINTS_PATH)
+            self.points = {
+                "prim": pts,
+                "points": pts.CreatePointsAttr(),
+                # the schema attribute "widths", not primvars:widths: Blender and
+                # Houdini read it as the per-point size (Blender: radius = widths / 2)
+                "widths": pts.CreateWidthsAttr(),
+                "velocities": pts.CreateVelocitiesAttr(),
+                "ids": pts.CreateIdsAttr(),
+                "extent": pts.CreateExtentAttr(),
+                "primvars": self._make_primvars(pts.GetPrim()),
+            }
+            pts.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
+        if schema in ("instancer", "both"):
+            inst = UsdGeom.PointInstancer.Define(stage, INSTANCER_PATH)
+            sphere = UsdGeom.Sphere.Define(stage, SPHERE_PATH)
+            # Standard way to keep a prototype from being drawn / traversed on
+            # its own: its container beneath the instancer is an "over", not a
+            # "def" (Define above authored "def" for the ancestor, so re-specify).
+            stage.GetPrimAtPath(PROTOTYPES_PATH).SetSpecifier(Sdf.SpecifierOver)
+            sphere.CreateRadiusAttr(1.0)
+            sphere.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-1.0, -1.0, -1.0),
+                                                   Gf.Vec3f(1.0, 1.0, 1.0)]))
+            inst.CreatePrototypesRel().SetTargets([Sdf.Path(SPHERE_PATH)])
+            self.inst = {
+                "prim": inst,
+                "positions": inst.CreatePositionsAttr(),
+                "protoIndices": inst.CreateProtoIndicesAttr(),
+                "ids": inst.CreateIdsAttr(),
+                "scales": inst.CreateScalesAttr(),
+                "velocities": inst.CreateVelocitiesAttr(),
+                "extent": inst.CreateExtentAttr(),
+                "primvars": self._make_primvars(inst.GetPrim()),
+            }
+
+    def _make_primvars(self, prim):
+        api = self._UsdGeom.PrimvarsAPI(prim)
+        return {
+            key: api.CreatePrimvar(name, self._Sdf.ValueTypeNames.FloatArray,
+                                   self._UsdGeom.Tokens.vertex)
+            for key, name in _PRIMVARS
+        }
+
+    def _set(self, attr, value, tc) -> None:
+        if value is None:
+            attr.Set(self._Sdf.ValueBlock(), tc)
+        else:
+            attr.Set(value, tc)
+
+    def author_frame(self, frame: int, time: float, d: dict) -> None:
+        """Author the time samples of one frame (``d`` from :func:`_prepare`) at time code ``frame``."""
+        Vt, Gf = self._Vt, self._Gf
+        n = d["n"]
+        tc = self._Usd.TimeCode(float(frame))
+
+        pos = d["position"]
+        rad = d["radius"]
+        v3 = Vt.Vec3fArray.FromNumpy
+        vf = Vt.FloatArray.FromNumpy
+        positions = v3(pos)
+        ids = Vt.Int64Array.FromNumpy(d["id"])
+        vel = None if d["velocity"] is None else v3(d["velocity"])
+        pv_vals = {key: (None if d[key] is None else vf(d[key])) for key, _ in _PRIMVARS}
+
+        if n > 0:
+            lo_c = pos.min(axis=0)
+            hi_c = pos.max(axis=0)
+        else:
+            lo_c = hi_c = np.zeros(3, np.float32)
+
+        if self.points is not None:
+            p = self.points
+            rmax = float(rad.max()) if n > 0 else 0.0
+            lo, hi = lo_c - rmax, hi_c + rmax
+            p["points"].Set(positions, tc)
+            p["widths"].Set(vf(np.ascontiguousarray(2.0 * rad, dtype=np.float32)), tc)
+            self._set(p["velocities"], vel, tc)
+            p["ids"].Set(ids, tc)
+            p["extent"].Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)),
+                                           Gf.Vec3f(*map(float, hi))]), tc)
+            for key, _ in _PRIMVARS:
+                self._set(p["primvars"][key], pv_vals[key], tc)
+
+        if self.inst is not None:
+            q = self.inst
+            if n > 0:
+                lo = (pos - rad[:, None]).min(axis=0)
+                hi = (pos + rad[:, None]).max(axis=0)
+            else:
+                lo, hi = lo_c, hi_c
+            q["positions"].Set(positions, tc)
+            q["protoIndices"].Set(Vt.IntArray.FromNumpy(np.zeros(n, np.int32)), tc)
+            q["ids"].Set(ids, tc)
+            q["scales"].Set(v3(np.ascontiguousarray(np.repeat(rad[:, None], 3, axis=1))), tc)
+            self._set(q["velocities"], vel, tc)
+            q["extent"].Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)),
+                                           Gf.Vec3f(*map(float, hi))]), tc)
+            for key, _ in _PRIMVARS:
+                self._set(q["primvars"][key], pv_vals[key], tc)
+
+        self.sim_time.Set(float(time), tc)
+
+
 class UsdWriter(FrameWriter):
-    """Writes all frames into one time-sampled USD stage.
+    """Writes all frames into one time-sampled USD stage (``layout = "single"``).
 
     Parameters
     ----------
@@ -154,25 +326,12 @@ class UsdWriter(FrameWriter):
 
     def __init__(self, path, *, fps: float, dimension: int, schema: str = "both",
                  up_axis: str = "Y", meters_per_unit: float = 1.0, start_frame: int = 0):
-        if schema not in SCHEMAS:
-            raise ValueError(f"schema must be one of {SCHEMAS}, got {schema!r}")
-        if dimension not in (2, 3):
-            raise ValueError(f"dimension must be 2 or 3, got {dimension!r}")
-        if not (float(fps) > 0.0):
-            raise ValueError(f"fps must be positive, got {fps!r}")
-        up = str(up_axis).upper()
-        if up not in ("Y", "Z"):
-            raise ValueError(f"up_axis must be 'Y' or 'Z', got {up_axis!r}")
-        if not (float(meters_per_unit) > 0.0):
-            raise ValueError(f"meters_per_unit must be positive, got {meters_per_unit!r}")
-        path = os.fspath(path)
-        ext = os.path.splitext(path)[1].lower()
-        if ext not in (".usdc", ".usda", ".usd"):
-            raise ValueError(f"path must end in .usdc, .usda or .usd, got {path!r}")
+        up = _check_options(fps=fps, dimension=dimension, schema=schema, up_axis=up_axis,
+                            meters_per_unit=meters_per_unit)
+        path = _check_path(path)
 
-        from pxr import Gf, Sdf, Usd, UsdGeom, Vt  # lazy: optional dependency
+        from pxr import Sdf, Usd  # lazy: optional dependency
 
-        self._Gf, self._Sdf, self._Usd, self._UsdGeom, self._Vt = Gf, Sdf, Usd, UsdGeom, Vt
         self.path = path
         self.fps = float(fps)
         self.dimension = int(dimension)
@@ -192,137 +351,24 @@ class UsdWriter(FrameWriter):
             if layer is None:
                 raise RuntimeError(f"could not create USD layer {path!r}")
         self._layer = layer
-        stage = Usd.Stage.Open(layer)
-        self._stage = stage
-
-        stage.SetTimeCodesPerSecond(self.fps)
-        stage.SetFramesPerSecond(self.fps)
-        stage.SetStartTimeCode(self.start_frame)
-        stage.SetEndTimeCode(self.start_frame)
-        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up == "Y" else UsdGeom.Tokens.z)
-        UsdGeom.SetStageMetersPerUnit(stage, float(meters_per_unit))
-        layer.customLayerData = {
-            "warp_asph": {"dimension": self.dimension, "schema": schema, "fps": self.fps}
-        }
-
-        root = UsdGeom.Xform.Define(stage, ROOT_PATH)
-        stage.SetDefaultPrim(root.GetPrim())
-        self._sim_time = root.GetPrim().CreateAttribute(
-            "warp_asph:simTime", Sdf.ValueTypeNames.Double, custom=True)
-
-        self._points = None
-        self._inst = None
-        if schema in ("points", "both"):
-            pts = UsdGeom.Points.Define(stage, POINTS_PATH)
-            self._points = {
-                "prim": pts,
-                "points": pts.CreatePointsAttr(),
-                "widths": pts.CreateWidthsAttr(),
-                "velocities": pts.CreateVelocitiesAttr(),
-                "ids": pts.CreateIdsAttr(),
-                "extent": pts.CreateExtentAttr(),
-                "primvars": self._make_primvars(pts.GetPrim()),
-            }
-            pts.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
-        if schema in ("instancer", "both"):
-            inst = UsdGeom.PointInstancer.Define(stage, INSTANCER_PATH)
-            sphere = UsdGeom.Sphere.Define(stage, SPHERE_PATH)
-            # Standard way to keep a prototype from being drawn / traversed on
-            # its own: its container beneath the instancer is an "over", not a
-            # "def" (Define above authored "def" for the ancestor, so re-specify).
-            stage.GetPrimAtPath(PROTOTYPES_PATH).SetSpecifier(Sdf.SpecifierOver)
-            sphere.CreateRadiusAttr(1.0)
-            sphere.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-1.0, -1.0, -1.0),
-                                                   Gf.Vec3f(1.0, 1.0, 1.0)]))
-            inst.CreatePrototypesRel().SetTargets([Sdf.Path(SPHERE_PATH)])
-            self._inst = {
-                "prim": inst,
-                "positions": inst.CreatePositionsAttr(),
-                "protoIndices": inst.CreateProtoIndicesAttr(),
-                "ids": inst.CreateIdsAttr(),
-                "scales": inst.CreateScalesAttr(),
-                "velocities": inst.CreateVelocitiesAttr(),
-                "extent": inst.CreateExtentAttr(),
-                "primvars": self._make_primvars(inst.GetPrim()),
-            }
+        self._stage = Usd.Stage.Open(layer)
+        self._prims = _FluidPrims(self._stage, schema=schema, fps=self.fps,
+                                  dimension=self.dimension, up=up,
+                                  meters_per_unit=float(meters_per_unit),
+                                  start_frame=self.start_frame, layout="single")
         self._save()
-
-    # ------------------------------------------------------------------ helpers
-    def _make_primvars(self, prim):
-        api = self._UsdGeom.PrimvarsAPI(prim)
-        return {
-            key: api.CreatePrimvar(name, self._Sdf.ValueTypeNames.FloatArray,
-                                   self._UsdGeom.Tokens.vertex)
-            for key, name in _PRIMVARS
-        }
 
     def _save(self) -> None:
         if not self._layer.Save():
             raise RuntimeError(f"failed to save USD layer {self.path!r}")
 
-    def _set(self, attr, value, tc) -> None:
-        if value is None:
-            attr.Set(self._Sdf.ValueBlock(), tc)
-        else:
-            attr.Set(value, tc)
-
     # ---------------------------------------------------------------- interface
     def write_frame(self, frame: int, time: float, particles: dict) -> None:
         if self._closed:
             raise RuntimeError("UsdWriter is closed")
-        Vt, Gf = self._Vt, self._Gf
         d = _prepare(particles)
-        n = d["n"]
         frame = int(frame)
-        tc = self._Usd.TimeCode(float(frame))
-
-        pos = d["position"]
-        rad = d["radius"]
-        v3 = Vt.Vec3fArray.FromNumpy
-        vf = Vt.FloatArray.FromNumpy
-        positions = v3(pos)
-        ids = Vt.Int64Array.FromNumpy(d["id"])
-        vel = None if d["velocity"] is None else v3(d["velocity"])
-        pv_vals = {key: (None if d[key] is None else vf(d[key])) for key, _ in _PRIMVARS}
-
-        if n > 0:
-            lo_c = pos.min(axis=0)
-            hi_c = pos.max(axis=0)
-        else:
-            lo_c = hi_c = np.zeros(3, np.float32)
-
-        if self._points is not None:
-            p = self._points
-            rmax = float(rad.max()) if n > 0 else 0.0
-            lo, hi = lo_c - rmax, hi_c + rmax
-            p["points"].Set(positions, tc)
-            p["widths"].Set(vf(np.ascontiguousarray(2.0 * rad, dtype=np.float32)), tc)
-            self._set(p["velocities"], vel, tc)
-            p["ids"].Set(ids, tc)
-            p["extent"].Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)),
-                                           Gf.Vec3f(*map(float, hi))]), tc)
-            for key, _ in _PRIMVARS:
-                self._set(p["primvars"][key], pv_vals[key], tc)
-
-        if self._inst is not None:
-            q = self._inst
-            if n > 0:
-                lo = (pos - rad[:, None]).min(axis=0)
-                hi = (pos + rad[:, None]).max(axis=0)
-            else:
-                lo, hi = lo_c, hi_c
-            q["positions"].Set(positions, tc)
-            q["protoIndices"].Set(Vt.IntArray.FromNumpy(np.zeros(n, np.int32)), tc)
-            q["ids"].Set(ids, tc)
-            q["scales"].Set(v3(np.ascontiguousarray(np.repeat(rad[:, None], 3, axis=1))), tc)
-            self._set(q["velocities"], vel, tc)
-            q["extent"].Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)),
-                                           Gf.Vec3f(*map(float, hi))]), tc)
-            for key, _ in _PRIMVARS:
-                self._set(q["primvars"][key], pv_vals[key], tc)
-
-        self._sim_time.Set(float(time), tc)
-
+        self._prims.author_frame(frame, time, d)
         self._first = frame if self._first is None else min(self._first, frame)
         self._last = frame if self._last is None else max(self._last, frame)
         self._stage.SetStartTimeCode(min(self.start_frame, self._first))
@@ -335,32 +381,78 @@ class UsdWriter(FrameWriter):
         self._save()
         self._closed = True
         self._stage = None
-        self._points = None
-        self._inst = None
-        self._sim_time = None
+        self._prims = None
         self._layer = None
 
 
-def make_writer(path=None, **kwargs) -> FrameWriter:
-    """``NullWriter()`` when ``path`` is None/empty, else ``UsdWriter(path, **kwargs)``."""
+LAYOUTS = ("single", "clips")
+
+
+def make_writer(path=None, *, layout: str = "single", background: bool = False,
+                max_queued: int = 2, **kwargs) -> FrameWriter:
+    """The frame writer for an output file.
+
+    ``NullWriter()`` when ``path`` is None/empty; else :class:`UsdWriter`
+    (``layout="single"``: one time-sampled layer) or
+    :class:`warp_asph.usd_clips.UsdClipsWriter` (``layout="clips"``: one layer
+    per frame stitched with value clips), with ``kwargs`` passed on.  With
+    ``background=True`` it is wrapped in a
+    :class:`warp_asph.async_writer.BackgroundWriter` (one worker thread,
+    ``max_queued`` frames in flight).
+    """
     if not path:
         return NullWriter()
-    return UsdWriter(path, **kwargs)
+    if layout == "single":
+        writer: FrameWriter = UsdWriter(path, **kwargs)
+    elif layout == "clips":
+        from .usd_clips import UsdClipsWriter
+
+        writer = UsdClipsWriter(path, **kwargs)
+    else:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if background:
+        from .async_writer import BackgroundWriter
+
+        writer = BackgroundWriter(writer, max_queued=max_queued)
+    return writer
+
+
+def open_stage_fresh(path):
+    """``Usd.Stage.Open`` of ``path`` as it is on disk now.
+
+    Sdf keeps layers that are open in this process in a registry; a layer
+    found there (e.g. a top-level file that a writer has since replaced on
+    disk) is reloaded first.  A layer with unsaved edits in memory (a
+    :class:`UsdWriter` mid-frame) is read through an anonymous copy instead,
+    so those edits are neither lost nor read.  Relative clip asset paths
+    resolve against ``path``.
+    """
+    from pxr import Sdf, Usd
+
+    path = os.fspath(path)
+    layer = Sdf.Layer.Find(path)
+    if layer is not None and layer.dirty:
+        layer = Sdf.Layer.OpenAsAnonymous(path)
+    elif layer is not None:
+        layer.Reload()
+    else:
+        layer = Sdf.Layer.FindOrOpen(path)
+    if layer is None:
+        raise RuntimeError(f"could not open USD layer {path!r}")
+    return Usd.Stage.Open(layer)
 
 
 def read_usd_summary(path) -> dict:
-    """Read back a stage written by :class:`UsdWriter` (fresh from disk).
+    """Read back a stage written by :class:`UsdWriter` or
+    :class:`warp_asph.usd_clips.UsdClipsWriter` (fresh from disk).
 
     Returns ``{"frames": [time codes], "counts": {t: n}, "ids": {t: array},
     "radius": {t: array}, "fps": float, "prim": path used}``; data come from
     /fluid/points if present, else /fluid/instancer.
     """
-    from pxr import Sdf, Usd, UsdGeom
+    from pxr import UsdGeom
 
-    layer = Sdf.Layer.OpenAsAnonymous(os.fspath(path))  # bypass the layer registry
-    if layer is None:
-        raise RuntimeError(f"could not open USD layer {path!r}")
-    stage = Usd.Stage.Open(layer)
+    stage = open_stage_fresh(path)
     prim = stage.GetPrimAtPath(POINTS_PATH)
     if prim and prim.IsA(UsdGeom.Points):
         pos_attr = UsdGeom.Points(prim).GetPointsAttr()
