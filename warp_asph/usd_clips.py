@@ -12,9 +12,10 @@ The top-level stage holds the same prims as the single-layer layout
 metadata on ``/fluid`` (``UsdClipsAPI``: ``clipAssetPaths``, ``clipActive``,
 ``clipTimes``, ``clipPrimPath``, ``clipManifestAssetPath``, one clip set
 "default").  Clip *k* is active from its frame's time code to the next
-frame's, and maps stage time to clip time one to one, so a reader sees each
-frame's arrays held until the next frame and never interpolated between
-frames (particle counts change between frames).  Every frame layer is also a
+frame's, and maps stage time to clip time one to one, so the composed stage
+gives the same value as the single layer at every time code, also between
+frames (USD blends samples across clip boundaries as within one layer: held
+where the particle count changes, linear where it does not).  Every frame layer is also a
 complete stage of its own (defaultPrim, upAxis, metersPerUnit, fps).
 
 Why: a single layer grows with every frame and is saved whole (or appended)
