@@ -187,3 +187,45 @@ def test_single_writer_unchanged_by_factory(tmp_path):
     w = make_writer(tmp_path / "a.usdc", fps=30, dimension=3)
     assert isinstance(w, UsdWriter)
     w.close()
+
+
+SCENE_OUTPUT = """
+[simulation]
+dimension = 2
+domain_min = [0.0, 0.0]
+domain_max = [0.4, 0.3]
+[fluid]
+spacing = 0.025
+[[fluid.block]]
+min = [0.0, 0.0]
+max = [0.15, 0.2]
+[output]
+"""
+
+
+@pytest.mark.parametrize("line, key, word", [
+    ('layout = "frames"', "output.layout", "'single', 'clips'"),
+    ("layout = 1", "output.layout", "string"),
+    ('write_in_background = "yes"', "output.write_in_background", "true or false"),
+])
+def test_bad_output_keys_exit_2(tmp_path, capsys, line, key, word):
+    from warp_asph.cli import main
+
+    (tmp_path / "s.toml").write_text(SCENE_OUTPUT + line + "\n")
+    with pytest.raises(SystemExit) as e:
+        main(["run", str(tmp_path / "s.toml"), "--device", "cpu", "--quiet"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and key in err[0] and word in err[0], err
+    assert not (tmp_path / "s").exists()  # nothing written
+
+
+def test_output_key_defaults():
+    import tomllib
+
+    from warp_asph.scene import parse_scene
+
+    out = parse_scene(tomllib.loads(SCENE_OUTPUT)).output
+    assert (out.layout, out.write_in_background) == ("single", True)
+    out = parse_scene(tomllib.loads(SCENE_OUTPUT + 'layout = "clips"\nwrite_in_background = false\n')).output
+    assert (out.layout, out.write_in_background) == ("clips", False)

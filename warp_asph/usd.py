@@ -78,6 +78,9 @@ class FrameWriter:
     def write_frame(self, frame: int, time: float, particles: dict) -> None:
         raise NotImplementedError
 
+    def flush(self) -> None:
+        """Return once every frame handed over is on disk (synchronous writers: at once)."""
+
     def close(self) -> None:
         pass
 
