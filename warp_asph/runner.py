@@ -16,10 +16,14 @@ Long runs (issue 5):
   frames, at the last frame and on Ctrl-C; ``resume_run`` continues from it to the
   same result as a run that was never stopped (bit-identical on the CPU).
 
-Order of the writes of one frame: USD frame, metrics line, checkpoint.  A kill at
-any point loses at most the frame in progress, and a resume re-simulates from the
-checkpoint: metrics.jsonl is rewritten from the checkpoint's rows and the USD
-frames after the checkpoint are dropped before they are written again.
+Order of the writes of one frame: USD frame, metrics line, checkpoint.  With
+``write_in_background`` the USD frame is only queued there (at most 2 frames wait),
+and a checkpoint first waits until every queued frame is on disk (``writer.flush``),
+so a checkpoint never claims frames that are not written.  Every USD save is atomic
+(temporary file, then rename), so a kill at any point loses at most the frames in
+progress, and a resume re-simulates from the checkpoint: metrics.jsonl is rewritten
+from the checkpoint's rows and the USD frames after the checkpoint are dropped
+before they are written again.
 """
 
 from __future__ import annotations
@@ -38,7 +42,7 @@ import numpy as np
 from .checkpoint import CHECKPOINT_NAME, Checkpoint, checked_scene_doc, read_checkpoint, write_checkpoint
 from .scene import Scene
 from .simulation import Simulation
-from .usd import FrameWriter, NullWriter, UsdWriter
+from .usd import LARGE_SINGLE_LAYER_BYTES, FrameWriter, NullWriter, estimated_single_layer_bytes, make_writer
 
 #: exit code of a run stopped by Ctrl-C (128 + SIGINT, the shell's convention)
 EXIT_INTERRUPTED = 130
@@ -145,24 +149,31 @@ class Progress:
 
 # ---------------------------------------------------------------------------
 def make_frame_writer(scene: Scene, out: Path, *, resume_from_frame: int | None = None, say=None) -> FrameWriter:
-    """The frame writer of a run (the one place where it is constructed).
+    """The frame writer of a run (the one place where it is constructed): ``[output]`` layout
+    ("single" | "clips"), on a background thread if ``write_in_background``.
 
-    ``resume_from_frame``: continue the existing file after that frame.  A file that no
-    longer opens (a kill during its save) is moved aside to ``NAME.broken`` and a new
-    one started, so the run still completes; ``say`` reports it.
+    ``resume_from_frame``: continue the existing output after that frame (the frames after
+    it are dropped; the resumed run writes them again).  A single-layer file that no longer
+    opens is moved aside to ``NAME.broken`` and a new one started, so the run still
+    completes; ``say`` reports it.  (Every save is atomic, so a kill does not damage the
+    file; this covers files damaged otherwise, or written by an older version.)
     """
     if not scene.output.usd:
         return NullWriter()
     path = out / scene.output.usd
+    ou = scene.output
 
     def writer(resume):
-        return UsdWriter(path, fps=scene.simulation.fps, dimension=scene.dimension, schema=scene.output.schema, resume_from_frame=resume)
+        return make_writer(path, layout=ou.layout, background=ou.write_in_background, fps=scene.simulation.fps,
+                           dimension=scene.dimension, schema=ou.schema, resume_from_frame=resume)  # fmt: skip
 
     if resume_from_frame is None:
         return writer(None)
     try:
         return writer(resume_from_frame)
     except Exception as e:  # pxr raises Tf.ErrorException for a damaged layer
+        if not path.is_file():
+            raise
         broken = path.with_name(path.name + ".broken")
         os.replace(path, broken)
         (say or print)(
@@ -170,6 +181,71 @@ def make_frame_writer(scene: Scene, out: Path, *, resume_from_frame: int | None 
             f"the new file holds the frames after {resume_from_frame} only"
         )
         return writer(None)
+
+
+def large_single_layer_note(scene: Scene, n_particles: int, n_frames: int) -> str | None:
+    """One line recommending ``layout = "clips"`` when a single-layer file would be large.
+
+    Every save of the single layout rewrites the whole file (that keeps it valid through a
+    kill), so its cost per frame grows with the frames written; the clips layout's does not.
+    """
+    ou = scene.output
+    if not ou.usd or ou.layout != "single":
+        return None
+    size = estimated_single_layer_bytes(n_particles, n_frames + 1, ou.schema)
+    if size <= LARGE_SINGLE_LAYER_BYTES:
+        return None
+    return (
+        f"note: {ou.usd} will be about {size / 1024**3:.1f} GB ({n_particles} particles x {n_frames + 1} frames), "
+        f'rewritten whole at every frame; set [output] layout = "clips" for a per-frame cost that does not grow'
+    )
+
+
+class _MetricsLog:
+    """metrics.jsonl: a frame's line is written once the frame is both simulated (its row
+    is added) and on disk (the writer reports it), in frame order.
+
+    So a line in metrics.jsonl always means that the frame is in the USD output, also with
+    a background writer whose frames reach the disk after the simulation has moved on.
+    ``frame_on_disk`` may be called from the writer's worker thread.
+    """
+
+    def __init__(self, fh):
+        self.fh = fh
+        self.pending: list[dict] = []
+        self.on_disk: set[int] = set()
+        self.lock = threading.Lock()
+
+    def add(self, row: dict) -> None:
+        with self.lock:
+            self.pending.append(row)
+            self._write()
+
+    def frame_on_disk(self, frame: int) -> None:
+        with self.lock:
+            self.on_disk.add(int(frame))
+            self._write()
+
+    def _write(self) -> None:
+        n = 0
+        while n < len(self.pending) and self.pending[n]["frame"] in self.on_disk:
+            self.on_disk.discard(self.pending[n]["frame"])
+            n += 1
+        if n:
+            self.fh.writelines(json.dumps(r) + "\n" for r in self.pending[:n])
+            self.fh.flush()
+            del self.pending[:n]
+
+
+def _report_frames_on_disk(writer: FrameWriter, callback) -> bool:
+    """Have a background writer call ``callback(frame)`` once each frame is on disk; False
+    for a synchronous writer (its frames are on disk when ``write_frame`` returns)."""
+    from .async_writer import BackgroundWriter
+
+    if isinstance(writer, BackgroundWriter) and writer.on_written is None:
+        writer.on_written = callback
+        return True
+    return False
 
 
 def frame_metrics(sim: Simulation, frame: int, steps, wall: float) -> dict:
@@ -319,6 +395,9 @@ def _frame_loop(scene, sim, out, *, n_frames, end_time, scene_doc, rows, start_f
         except BaseException:
             bar.close()
             raise
+        note = large_single_layer_note(scene, sim.particle_count, n_frames)
+        if note:
+            bar.say(note)
 
     def checkpoint(frame: int) -> None:
         writer.flush()  # the checkpoint must not claim frames that are not on disk yet
@@ -330,13 +409,17 @@ def _frame_loop(scene, sim, out, *, n_frames, end_time, scene_doc, rows, start_f
 
     status = "completed"
     parts = sim.particles()
+    mf = open(metrics_path, "a" if start_frame > 0 else "w")
+    mlog = _MetricsLog(mf)
+    reports = _report_frames_on_disk(writer, mlog.frame_on_disk)
     try:
-        with _SigintStops(control, bar.say), open(metrics_path, "a" if start_frame > 0 else "w") as mf:
+        with _SigintStops(control, bar.say):
 
             def emit(row: dict) -> None:
-                mf.write(json.dumps(row) + "\n")
-                mf.flush()
                 rows.append(row)
+                mlog.add(row)
+                if not reports:  # a synchronous writer: the frame is on disk once write_frame returns
+                    mlog.frame_on_disk(row["frame"])
 
             last_checkpoint = start_frame - 1
             if start_frame == 0:
@@ -372,7 +455,10 @@ def _frame_loop(scene, sim, out, *, n_frames, end_time, scene_doc, rows, start_f
                     checkpoint(last)
     finally:
         bar.close()
-        writer.close()
+        try:
+            writer.close()  # writes the queued frames (and so their metrics lines)
+        finally:
+            mf.close()
     if scene.output.preview:
         from .preview import write_preview_png
 
