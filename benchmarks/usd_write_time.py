@@ -1,6 +1,11 @@
 """Measured USD write time per frame (benchmark script, not a test).
 
     python benchmarks/usd_write_time.py [--particles 1000000] [--frames 8] [--out DIR]
+    python benchmarks/usd_write_time.py --particles 100000 --frames 50 --no-background
+
+The second form shows how the single layer's cost per frame grows (its every save
+rewrites all frames so far, atomically) while the clips layout's does not: compare
+``frame1_ms`` with ``last_ms`` and ``last_over_frame1``.
 
 Host I/O only (no simulation, no GPU): frames of N particles in 3-D with
 every field (position, velocity, radius, mass, density, id), schema "both"
@@ -9,8 +14,8 @@ every field (position, velocity, radius, mass, density, id), schema "both"
 Before each run the page cache is synced (``os.sync``), so no run pays for
 flushing the previous one's data.
 
-- ``single``: :class:`warp_asph.usd.UsdWriter`, all frames in one layer
-  saved after every frame;
+- ``single``: :class:`warp_asph.usd.UsdWriter`, all frames in one layer,
+  written whole to a temporary file and renamed over the file after every frame;
 - ``clips``: :class:`warp_asph.usd_clips.UsdClipsWriter`, one layer per frame
   plus the top-level rewritten after every frame;
 - ``background``: the clips writer behind
@@ -83,7 +88,9 @@ def stats(ts: list[float], cpu: list[float] | None = None) -> dict:
     out = {
         "median_ms": round(1000 * float(np.median(rest)), 1),
         "first_ms": round(1000 * ts[0], 1),
+        "frame1_ms": round(1000 * ts[min(1, len(ts) - 1)], 1),  # the first frame without one-off costs
         "last_ms": round(1000 * ts[-1], 1),
+        "last_over_frame1": round(ts[-1] / ts[min(1, len(ts) - 1)], 2),
         "all_ms": [round(1000 * t, 1) for t in ts],
     }
     if cpu is not None:  # CPU time of the writing thread; the rest of the wall time is waiting on the disk
@@ -163,6 +170,7 @@ def main():
     ap.add_argument("--out", default=None, help="folder to write into (default: a temporary one, removed)")
     ap.add_argument("--sim-seconds", type=float, default=None)
     ap.add_argument("--layouts", default="single,clips", help="order of the foreground runs")
+    ap.add_argument("--no-background", action="store_true", help="skip the background-writer runs")
     args = ap.parse_args()
 
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="usd_write_time_"))
@@ -183,8 +191,9 @@ def main():
         result["usd_version"] = ".".join(map(str, Usd.GetVersion()))
         for layout in args.layouts.split(","):
             result[layout] = run_layout(layout, frames, out)
-        sim = args.sim_seconds if args.sim_seconds is not None else 1.5 * result["clips"]["median_ms"] / 1000
-        result["background_clips"] = run_background(frames, out, sim)
+        if not args.no_background:
+            sim = args.sim_seconds if args.sim_seconds is not None else 1.5 * result["clips"]["median_ms"] / 1000
+            result["background_clips"] = run_background(frames, out, sim)
     finally:
         if not args.out:
             shutil.rmtree(out, ignore_errors=True)

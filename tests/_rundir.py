@@ -57,12 +57,13 @@ def metrics(run_dir) -> list[dict]:
 
 
 def usd_frames(path) -> dict[int, dict[str, np.ndarray]]:
-    """Every frame of a run's USD file, read fresh from disk: frame -> arrays of /fluid/points."""
-    from pxr import Sdf, Usd, UsdGeom
+    """Every frame of a run's USD file (either layout), read fresh from disk: frame -> arrays of
+    /fluid/points."""
+    from pxr import UsdGeom
 
-    layer = Sdf.Layer.OpenAsAnonymous(str(path))  # not the layer registry's (possibly open) copy
-    assert layer is not None, f"{path} does not open"
-    stage = Usd.Stage.Open(layer)
+    from warp_asph.usd import open_stage_fresh
+
+    stage = open_stage_fresh(path)  # not the layer registry's (possibly open) copy; clips resolve
     pts = UsdGeom.Points(stage.GetPrimAtPath("/fluid/points"))
     pv = UsdGeom.PrimvarsAPI(pts)
     attrs = {
@@ -80,6 +81,22 @@ def usd_frames(path) -> dict[int, dict[str, np.ndarray]]:
         frame["time"] = np.array(sim_time.Get(t))
         out[int(t)] = frame
     return out
+
+
+def with_layout(scene_text: str, layout: str) -> str:
+    """A scene of this file with ``[output] layout = LAYOUT`` (its [output] table is the last one)."""
+    assert scene_text.rstrip().splitlines()[-1] != "[output]" and "[output]" in scene_text
+    return scene_text.replace("[output]\n", f'[output]\nlayout = "{layout}"\n')
+
+
+def clip_frame_files(run_dir, stem="fluid") -> list[int]:
+    """The frames of the clips layout's frame files in RUN_DIR/frames; asserts that nothing else
+    (temporary files, stale frames) is there but the manifest."""
+    names = sorted(p.name for p in (Path(run_dir) / "frames").iterdir())
+    assert f"{stem}.manifest.usda" in names, names
+    names.remove(f"{stem}.manifest.usda")
+    assert all(n.startswith(f"{stem}.") and n.endswith(".usdc") for n in names), names
+    return [int(n.split(".")[1]) for n in names]
 
 
 def checkpoint_state(run_dir) -> dict[str, np.ndarray]:

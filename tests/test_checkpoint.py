@@ -7,7 +7,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from _rundir import ADAPTIVE, ROOT, UNIFORM, assert_same_run, checkpoint_state, metrics, usd_frames
+from _rundir import ADAPTIVE, ROOT, UNIFORM, assert_same_run, checkpoint_state, clip_frame_files, metrics, usd_frames, with_layout
 from warp_asph import checkpoint as ckpt_mod
 from warp_asph.checkpoint import CHECKPOINT_NAME, Checkpoint, CheckpointError, read_checkpoint, scene_to_doc, write_checkpoint
 from warp_asph.cli import main
@@ -105,18 +105,24 @@ def test_restored_simulation_equals_the_saved_one():
 
 
 # ---------------------------------------------------------------------------
-def test_resume_uniform_bit_identical(tmp_path, uniform_full):
-    """30 frames uninterrupted == stopped after frame 12 (checkpoint_every = 5: the stop writes its own) + resume."""
-    scene = scene_of(UNIFORM, tmp_path)
+@pytest.mark.parametrize("layout", ["single", "clips"])
+def test_resume_uniform_bit_identical(tmp_path, uniform_full, layout):
+    """30 frames uninterrupted == stopped after frame 12 (checkpoint_every = 5: the stop writes its own) + resume.
+    The clips run is compared with the uninterrupted single-layer run: the composed stages are equal."""
+    scene = scene_of(with_layout(UNIFORM, layout), tmp_path)
     out = tmp_path / "stopped"
     s = run_scene(scene, out, device=DEVICE, log=None, control=RunControl(stop_after_frame=12))
     assert s["status"] == "interrupted" and s["last_frame"] == 12
     assert read_checkpoint(out).frame == 12
     assert sorted(usd_frames(out / "fluid.usdc")) == list(range(13))
     assert [r["frame"] for r in metrics(out)] == list(range(13))
+    if layout == "clips":
+        assert clip_frame_files(out) == list(range(13))
     s = resume_run(out, log=None)
     assert s["status"] == "completed" and s["resumed_from_frames"] == [12]
     assert_same_run(uniform_full, out)
+    if layout == "clips":
+        assert clip_frame_files(out) == list(range(31))
 
 
 def test_resume_adaptive_bit_identical(tmp_path, adaptive_full):
@@ -131,8 +137,9 @@ def test_resume_adaptive_bit_identical(tmp_path, adaptive_full):
     assert_same_run(adaptive_full, out)
 
 
-def test_resume_after_crash_rewrites_the_frames_after_the_checkpoint(tmp_path, monkeypatch, uniform_full):
-    """A crash after frame 13 with the last checkpoint at frame 10: frames 11-13 are in the USD file and
+@pytest.mark.parametrize("layout", ["single", "clips"])
+def test_resume_after_crash_rewrites_the_frames_after_the_checkpoint(tmp_path, monkeypatch, uniform_full, layout):
+    """A crash after frame 13 with the last checkpoint at frame 10: frames 11-13 are in the USD output and
     metrics.jsonl; resume drops them, simulates them again, and the result equals the uninterrupted run
     (no duplicate or missing metrics line)."""
     out = tmp_path / "crashed"
@@ -146,15 +153,20 @@ def test_resume_after_crash_rewrites_the_frames_after_the_checkpoint(tmp_path, m
         return path
 
     monkeypatch.setattr("warp_asph.runner.write_checkpoint", keep_frame_10)
-    run_scene(scene_of(UNIFORM, tmp_path), out, device=DEVICE, log=None, control=RunControl(stop_after_frame=13))
+    scene = scene_of(with_layout(UNIFORM, layout), tmp_path)
+    run_scene(scene, out, device=DEVICE, log=None, control=RunControl(stop_after_frame=13))
     monkeypatch.undo()
     shutil.copy(saved, out / CHECKPOINT_NAME)  # as if killed after frame 13, before the next checkpoint
     (out / "summary.json").unlink()
     assert sorted(usd_frames(out / "fluid.usdc")) == list(range(14))
     assert len(metrics(out)) == 14
+    if layout == "clips":
+        assert clip_frame_files(out) == list(range(14))
     s = resume_run(out, log=None)
     assert s["resumed_from_frames"] == [10]
     assert_same_run(uniform_full, out)
+    if layout == "clips":
+        assert clip_frame_files(out) == list(range(31))
 
 
 def test_resume_of_a_finished_run_changes_nothing(tmp_path, uniform_full):
@@ -224,35 +236,78 @@ def test_checkpoint_schedule(tmp_path, monkeypatch):
     assert checkpoint_state(tmp_path / "o")["time"] == pytest.approx(0.24)
 
 
-def test_usd_writer_resume_keeps_frames_up_to_the_checkpoint(tmp_path):
-    """UsdWriter(resume_from_frame=k) keeps frames 0..k of the existing file, drops the later ones, appends."""
-    from warp_asph.usd import UsdWriter
+def _frame_data(frame, n=None):
+    n = 3 + frame if n is None else n  # the count changes from frame to frame
+    pos = np.full((n, 3), float(frame), np.float32)
+    return {"position": pos, "velocity": pos, "radius": np.full(n, 0.01, np.float32), "mass": np.ones(n, np.float32),
+            "density": np.ones(n, np.float32), "id": np.arange(n)}  # fmt: skip
+
+
+@pytest.mark.parametrize("layout", ["single", "clips"])
+def test_usd_writer_resume_keeps_frames_up_to_the_checkpoint(tmp_path, layout):
+    """Writer(resume_from_frame=k) keeps frames 0..k of the existing output, drops the later ones, appends;
+    temporary files that a killed writer left are removed."""
+    from warp_asph.usd import make_writer, open_stage_fresh
 
     path = tmp_path / "f.usdc"
-
-    def parts(frame):
-        n = 3 + frame  # the count changes from frame to frame
-        pos = np.full((n, 3), float(frame), np.float32)
-        return {"position": pos, "velocity": pos, "radius": np.full(n, 0.01, np.float32), "mass": np.ones(n, np.float32),
-                "density": np.ones(n, np.float32), "id": np.arange(n)}  # fmt: skip
-
-    w = UsdWriter(path, fps=50, dimension=2)
+    w = make_writer(path, layout=layout, fps=50, dimension=2)
     for f in range(6):
-        w.write_frame(f, f / 50, parts(f))
+        w.write_frame(f, f / 50, _frame_data(f))
     w.close()
-    w = UsdWriter(path, fps=50, dimension=2, resume_from_frame=3)
+    stale = [tmp_path / ".f.tmp999.usdc", tmp_path / ".f.tmp999.a1B2c3"]  # ours, and Export's own
+    if layout == "clips":
+        assert clip_frame_files(tmp_path, "f") == list(range(6))
+        stale += [tmp_path / "frames" / ".f.0006.tmp999.usdc", tmp_path / "frames" / ".f.manifest.tmp999.usda"]
+    for p in stale:
+        p.write_bytes(b"half a file")
+    w = make_writer(path, layout=layout, fps=50, dimension=2, resume_from_frame=3)
     assert sorted(usd_frames(path)) == [0, 1, 2, 3]  # saved on opening: a kill now keeps 0..3
-    w.write_frame(4, 0.08, parts(40))
+    assert not any(p.exists() for p in stale)
+    if layout == "clips":
+        assert clip_frame_files(tmp_path, "f") == [0, 1, 2, 3]
+    w.write_frame(4, 0.08, _frame_data(40))
     w.close()
     frames = usd_frames(path)
     assert sorted(frames) == [0, 1, 2, 3, 4]
     for f in range(4):
         assert len(frames[f]["position"]) == 3 + f and np.all(frames[f]["position"] == f)
     assert len(frames[4]["position"]) == 43 and frames[4]["time"] == pytest.approx(0.08)
-    from pxr import Sdf, Usd
-
-    stage = Usd.Stage.Open(Sdf.Layer.OpenAsAnonymous(str(path)))
+    stage = open_stage_fresh(path)
     assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (0, 4)
+
+
+@pytest.mark.parametrize("layout", ["single", "clips"])
+@pytest.mark.parametrize("schema", ["both", "instancer"])
+def test_resume_finds_the_existing_prims(tmp_path, layout, schema):
+    """Resuming at the last frame and closing leaves the output's layers exactly as they were: the
+    writer finds the prims, attributes and primvars of the file (and their samples) instead of
+    authoring new or different ones."""
+    from pxr import Sdf, UsdGeom
+
+    from warp_asph.usd import make_writer, open_stage_fresh
+
+    path = tmp_path / "f.usdc"
+    with make_writer(path, layout=layout, fps=50, dimension=3, schema=schema) as w:
+        for f in range(3):
+            w.write_frame(f, f / 50, _frame_data(f))
+
+    def text():
+        return Sdf.Layer.OpenAsAnonymous(str(path)).ExportToString()
+
+    before = text()
+    assert before.count('def Points "points"') == (schema == "both")
+    assert before.count('def PointInstancer "instancer"') == 1
+    with make_writer(path, layout=layout, fps=50, dimension=3, schema=schema, resume_from_frame=2):
+        pass
+    assert text() == before
+    with make_writer(path, layout=layout, fps=50, dimension=3, schema=schema, resume_from_frame=2) as w:
+        w.write_frame(3, 3 / 50, _frame_data(3))
+    after = text()
+    assert after != before and after.count('def PointInstancer "instancer"') == 1
+    stage = open_stage_fresh(path)
+    positions = UsdGeom.PointInstancer(stage.GetPrimAtPath("/fluid/instancer")).GetPositionsAttr()
+    assert list(positions.GetTimeSamples()) == [0.0, 1.0, 2.0, 3.0]
+    assert np.all(np.asarray(positions.Get(3)) == 3.0) and np.all(np.asarray(positions.Get(2)) == 2.0)
 
 
 def test_resume_with_a_damaged_usd_file_still_completes(tmp_path, capsys, uniform_full):

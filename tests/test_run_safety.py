@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from _rundir import ROOT, UNIFORM, assert_same_run, cli, metrics, run_cli, usd_frames
+from _rundir import ROOT, UNIFORM, assert_same_run, cli, clip_frame_files, metrics, run_cli, usd_frames, with_layout
 from warp_asph.checkpoint import read_checkpoint
 from warp_asph.cli import main
 from warp_asph.runner import run_scene
@@ -112,8 +112,11 @@ def test_ctrl_c_stops_after_the_frame_and_resumes(tmp_path, uninterrupted):
     assert_same_run(uninterrupted, out)
 
 
-def test_sigkill_loses_at_most_the_frame_in_progress(tmp_path, uninterrupted):
-    (tmp_path / "s.toml").write_text(UNIFORM)
+@pytest.mark.parametrize("layout", ["single", "clips"])
+def test_sigkill_loses_at_most_the_frame_in_progress(tmp_path, uninterrupted, layout):
+    """Frames are written on the background thread (the default): a frame's metrics line is written
+    once its USD frame is on disk, so every frame reported done is in the file that opens."""
+    (tmp_path / "s.toml").write_text(with_layout(UNIFORM, layout))
     out = tmp_path / "run"
     proc = _start(tmp_path, out)
     _wait_for_lines(proc, out / "metrics.jsonl", 8)
@@ -126,13 +129,55 @@ def test_sigkill_loses_at_most_the_frame_in_progress(tmp_path, uninterrupted):
     assert done == list(range(len(done)))
     usd = sorted(usd_frames(out / "fluid.usdc"))  # the file opens
     assert usd == list(range(len(usd)))
-    # the USD frame is written before its metrics line: the USD file holds every completed frame
+    # the USD frame is on disk before its metrics line is written: the USD file holds every completed frame
     assert usd[-1] >= done[-1] and usd[-1] <= done[-1] + 1
+    if layout == "clips":  # frame file first, then the top-level that lists it
+        files = clip_frame_files(out)
+        assert files == list(range(len(files))) and usd[-1] <= files[-1] <= usd[-1] + 1
     ckpt = read_checkpoint(out).frame
     assert ckpt <= done[-1] and ckpt % 5 == 0
     r = run_cli("resume", out, "--quiet")
     assert r.returncode == 0, r.stderr
     assert_same_run(uninterrupted, out)
+    if layout == "clips":
+        assert clip_frame_files(out) == list(range(31))
+
+
+def test_metrics_line_waits_for_the_background_writer(tmp_path):
+    """With a disk slower than the simulation the background writer lags, and each frame's metrics
+    line waits for it: when the worker starts writing frame k, metrics.jsonl holds exactly frames
+    0..k-1; checkpoints wait for the queue, so the checkpoint never claims a frame not on disk."""
+    from warp_asph.async_writer import BackgroundWriter
+    from warp_asph.usd import FrameWriter, make_writer
+
+    out = tmp_path / "run"
+    seen = []
+
+    class SlowDisk(FrameWriter):
+        def __init__(self, inner):
+            self.inner = inner
+
+        def write_frame(self, frame, t, parts):
+            lines = (out / "metrics.jsonl").read_text().splitlines()
+            seen.append((frame, [json.loads(x)["frame"] for x in lines]))
+            ckpt = out / "checkpoint.npz"
+            if ckpt.exists():
+                assert read_checkpoint(out).frame < frame
+            time.sleep(0.03)
+            self.inner.write_frame(frame, t, parts)
+
+        def close(self):
+            self.inner.close()
+
+    (tmp_path / "s.toml").write_text(UNIFORM.replace("end_time = 0.6", "end_time = 0.2"))
+    scene = load_scene(tmp_path / "s.toml")
+    inner = make_writer(out / "fluid.usdc", fps=50, dimension=2)
+    run_scene(scene, out, device="cpu", log=None, writer=BackgroundWriter(SlowDisk(inner), max_queued=2))
+    assert [f for f, _ in seen] == list(range(11))
+    for frame, lines in seen:
+        assert lines == list(range(frame)), (frame, lines)
+    assert [r["frame"] for r in metrics(out)] == list(range(11))
+    assert sorted(usd_frames(out / "fluid.usdc")) == list(range(11))
 
 
 def test_progress_bar(tmp_path, capsys):

@@ -181,11 +181,16 @@ def _temp_path(path: str) -> str:
     return os.path.join(head, f".{stem}.tmp{os.getpid()}{ext}")
 
 
+#: what follows ``.STEM.tmpPID`` in a temporary file: our extension, or the random suffix of
+#: the temporary file that Sdf.Layer.Export itself writes first (TfSafeOutputFile)
+_TEMP_SUFFIX = r"\d+(\.usd[ac]?|\.[A-Za-z0-9_]{6})"
+
+
 def _remove_stale_temps(path) -> None:
     """Remove the temporary files of ``path`` that a writer killed inside a save left behind."""
     head, tail = os.path.split(os.path.abspath(os.fspath(path)))
-    stem, ext = os.path.splitext(tail)
-    stale = re.compile(re.escape(f".{stem}.tmp") + r"\d+" + re.escape(ext))
+    stem = os.path.splitext(tail)[0]
+    stale = re.compile(re.escape(f".{stem}.tmp") + _TEMP_SUFFIX)
     if os.path.isdir(head):
         for name in os.listdir(head):
             if stale.fullmatch(name):

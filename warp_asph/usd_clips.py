@@ -42,6 +42,7 @@ from .usd import (
     FrameWriter,
     _check_options,
     _check_path,
+    _TEMP_SUFFIX,
     _FluidPrims,
     _prepare,
     _remove_stale_temps,
@@ -95,7 +96,7 @@ class UsdClipsWriter(FrameWriter):
         _remove_stale_temps(self.path)  # of a writer killed inside a save
         stem = re.escape(self._stem)
         frame_file = re.compile(stem + r"\.(\d+)\.usdc")
-        own = re.compile(stem + r"\.manifest\.usda|\." + stem + r"\.(\d+|manifest)\.tmp\d+\.usd[ac]")
+        own = re.compile(stem + r"\.manifest\.usda|\." + stem + r"\.(\d+|manifest)\.tmp" + _TEMP_SUFFIX)
         for old in sorted(os.listdir(self.frames_dir)):  # leftovers of an earlier run of this name
             m = frame_file.fullmatch(old)
             if m and resume_from_frame is not None and int(m.group(1)) <= int(resume_from_frame):
