@@ -172,8 +172,8 @@ def make_frame_writer(scene: Scene, out: Path, *, resume_from_frame: int | None 
     try:
         return writer(resume_from_frame)
     except Exception as e:  # pxr raises Tf.ErrorException for a damaged layer
-        if not path.is_file():
-            raise
+        if ou.layout != "single" or not path.is_file():
+            raise  # the clips writer opens no existing layer; a fresh one would delete the kept frames
         broken = path.with_name(path.name + ".broken")
         os.replace(path, broken)
         (say or print)(
