@@ -89,12 +89,15 @@ def with_layout(scene_text: str, layout: str) -> str:
     return scene_text.replace("[output]\n", f'[output]\nlayout = "{layout}"\n')
 
 
-def clip_frame_files(run_dir, stem="fluid") -> list[int]:
-    """The frames of the clips layout's frame files in RUN_DIR/frames; asserts that nothing else
-    (temporary files, stale frames) is there but the manifest."""
+def clip_frame_files(run_dir, stem="fluid", temps_allowed=0) -> list[int]:
+    """The frames of the clips layout's frame files in RUN_DIR/frames; asserts that nothing else is
+    there but the manifest and at most ``temps_allowed`` temporary files (of a save cut by a kill)."""
     names = sorted(p.name for p in (Path(run_dir) / "frames").iterdir())
     assert f"{stem}.manifest.usda" in names, names
     names.remove(f"{stem}.manifest.usda")
+    temps = [n for n in names if n.startswith(f".{stem}.") and ".tmp" in n]
+    assert len(temps) <= temps_allowed, names
+    names = [n for n in names if n not in temps]
     assert all(n.startswith(f"{stem}.") and n.endswith(".usdc") for n in names), names
     return [int(n.split(".")[1]) for n in names]
 

@@ -131,14 +131,15 @@ def test_sigkill_loses_at_most_the_frame_in_progress(tmp_path, uninterrupted, la
     assert usd == list(range(len(usd)))
     # the USD frame is on disk before its metrics line is written: the USD file holds every completed frame
     assert usd[-1] >= done[-1] and usd[-1] <= done[-1] + 1
-    if layout == "clips":  # frame file first, then the top-level that lists it
-        files = clip_frame_files(out)
+    if layout == "clips":  # frame file first, then the top-level that lists it; a save cut by the kill
+        files = clip_frame_files(out, temps_allowed=1)  # leaves its temporary file (removed on resume)
         assert files == list(range(len(files))) and usd[-1] <= files[-1] <= usd[-1] + 1
     ckpt = read_checkpoint(out).frame
     assert ckpt <= done[-1] and ckpt % 5 == 0
     r = run_cli("resume", out, "--quiet")
     assert r.returncode == 0, r.stderr
     assert_same_run(uninterrupted, out)
+    assert not [p.name for p in out.iterdir() if ".tmp" in p.name]  # a killed save's leftovers are gone
     if layout == "clips":
         assert clip_frame_files(out) == list(range(31))
 
