@@ -1,0 +1,177 @@
+"""One USD layer per frame, stitched into one animation with value clips.
+
+``layout = "clips"`` of the ``[output]`` table.  For ``out/fluid.usdc``::
+
+    out/fluid.usdc                      top-level stage: open this one
+    out/frames/fluid.manifest.usda      clip manifest: the attributes the clips animate
+    out/frames/fluid.0000.usdc          frame 0: the samples at time code 0
+    out/frames/fluid.0001.usdc          ...
+
+The top-level stage holds the same prims as the single-layer layout
+(:class:`warp_asph.usd.UsdWriter`) without time samples, plus value-clip
+metadata on ``/fluid`` (``UsdClipsAPI``: ``clipAssetPaths``, ``clipActive``,
+``clipTimes``, ``clipPrimPath``, ``clipManifestAssetPath``, one clip set
+"default").  Clip *k* is active from its frame's time code to the next
+frame's, and maps stage time to clip time one to one, so the composed stage
+gives the same value as the single layer at every time code, also between
+frames (USD blends samples across clip boundaries as within one layer: held
+where the particle count changes, linear where it does not).  Every frame layer is also a
+complete stage of its own (defaultPrim, upAxis, metersPerUnit, fps).
+
+Why: a single layer grows with every frame and is written whole on every
+frame (that is what makes its save atomic); here the cost of a frame does not
+depend on how many frames came before, and a reader can load one frame
+without touching the others.
+
+Crash safety: each frame layer and each new version of the top-level are
+written to a temporary file in the same folder, fsynced and moved into
+place with ``os.replace`` (atomic on POSIX and Windows), frame first, then
+the top-level.  So the top-level on disk is always a valid stage that lists only
+complete frame files: a crash loses at most the frame in progress.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+
+import numpy as np
+
+from .usd import (
+    ROOT_PATH,
+    FrameWriter,
+    _check_options,
+    _check_path,
+    _TEMP_SUFFIX,
+    _FluidPrims,
+    _prepare,
+    _remove_stale_temps,
+    _replace_by_export,
+)
+
+__all__ = ["UsdClipsWriter", "FRAMES_DIR"]
+
+#: folder (beside the top-level file) of the per-frame layers and the manifest
+FRAMES_DIR = "frames"
+
+
+class UsdClipsWriter(FrameWriter):
+    """Writes each frame to its own layer and keeps a top-level value-clip stage up to date.
+
+    Same parameters as :class:`warp_asph.usd.UsdWriter`; ``path`` is the
+    top-level file.  Frame layers are always ``.usdc`` (crate), in
+    ``FRAMES_DIR`` beside ``path``, named ``<stem>.<frame:04d>.usdc``.  Stale
+    frame files of an earlier run with the same name are removed, so the
+    folder holds exactly the frames of this run.
+
+    ``resume_from_frame`` (``warp-asph resume``): keep the frame files up to and
+    including this frame, delete the later ones (the resumed run writes them
+    again), write the top-level anew listing the kept frames, and append.
+    """
+
+    def __init__(self, path, *, fps: float, dimension: int, schema: str = "both",
+                 up_axis: str = "Y", meters_per_unit: float = 1.0, start_frame: int = 0,
+                 resume_from_frame: int | None = None):
+        up = _check_options(fps=fps, dimension=dimension, schema=schema, up_axis=up_axis,
+                            meters_per_unit=meters_per_unit)
+        path = _check_path(path)
+
+        from pxr import Sdf, Usd, Vt  # lazy: optional dependency
+
+        self._Sdf, self._Usd, self._Vt = Sdf, Usd, Vt
+        self.path = os.path.abspath(path)
+        self.fps = float(fps)
+        self.dimension = int(dimension)
+        self.schema = schema
+        self.start_frame = int(start_frame)
+        self._options = dict(schema=schema, fps=self.fps, dimension=self.dimension, up=up,
+                             meters_per_unit=float(meters_per_unit))
+        self._closed = False
+        self._frames: dict[int, str] = {}  # frame -> asset path relative to the top-level
+
+        top_dir, name = os.path.split(self.path)
+        self._stem = os.path.splitext(name)[0]
+        self.frames_dir = os.path.join(top_dir, FRAMES_DIR)
+        os.makedirs(self.frames_dir, exist_ok=True)
+        _remove_stale_temps(self.path)  # of a writer killed inside a save
+        stem = re.escape(self._stem)
+        frame_file = re.compile(stem + r"\.(\d+)\.usdc")
+        own = re.compile(stem + r"\.manifest\.usda|\." + stem + r"\.(\d+|manifest)\.tmp" + _TEMP_SUFFIX)
+        for old in sorted(os.listdir(self.frames_dir)):  # leftovers of an earlier run of this name
+            m = frame_file.fullmatch(old)
+            if m and resume_from_frame is not None and int(m.group(1)) <= int(resume_from_frame):
+                # complete (written under a temporary name, then renamed): kept
+                self._frames[int(m.group(1))] = f"./{FRAMES_DIR}/{old}"
+            elif m or own.fullmatch(old):
+                os.remove(os.path.join(self.frames_dir, old))
+
+        # Manifest: the attributes the clips animate, generated by USD from an
+        # empty frame that has every optional field, so it never depends on
+        # which fields the first real frame happens to carry.
+        empty = {"position": np.zeros((0, 3), np.float32), "radius": np.zeros(0, np.float32),
+                 "velocity": np.zeros((0, 3), np.float32), "mass": np.zeros(0, np.float32),
+                 "density": np.zeros(0, np.float32), "id": np.zeros(0, np.int64)}
+        probe = self._frame_layer(self.start_frame, 0.0, _prepare(empty))
+        manifest = Usd.ClipsAPI.GenerateClipManifestFromLayers([probe], Sdf.Path(ROOT_PATH))
+        self._manifest_asset = f"./{FRAMES_DIR}/{self._stem}.manifest.usda"
+        _replace_by_export(manifest, os.path.join(self.frames_dir, f"{self._stem}.manifest.usda"))
+
+        # Top-level: the prims without samples; the clip metadata is authored
+        # on its Sdf prim spec each frame (no composed stage is kept on it, so
+        # nothing tries to open clip files while the writer is editing).
+        top = Sdf.Layer.CreateAnonymous("top" + os.path.splitext(path)[1].lower())
+        stage = Usd.Stage.Open(top)
+        _FluidPrims(stage, start_frame=self.start_frame, layout="clips", **self._options)
+        del stage
+        self._top = top
+        self._write_top()
+
+    # ------------------------------------------------------------------ helpers
+    def _frame_layer(self, frame: int, time: float, d: dict):
+        """An anonymous crate layer holding one frame as a complete stage."""
+        layer = self._Sdf.Layer.CreateAnonymous(f"frame{frame}.usdc")
+        stage = self._Usd.Stage.Open(layer)
+        prims = _FluidPrims(stage, start_frame=frame, layout="clips-frame", **self._options)
+        prims.author_frame(frame, time, d)
+        return layer
+
+    def frame_path(self, frame: int) -> str:
+        """Absolute path of the layer of ``frame``."""
+        return os.path.join(self.frames_dir, f"{self._stem}.{int(frame):04d}.usdc")
+
+    def _write_top(self) -> None:
+        Sdf, Vt = self._Sdf, self._Vt
+        top = self._top
+        spec = top.GetPrimAtPath(ROOT_PATH)
+        frames = sorted(self._frames)
+        if frames:
+            clip_set = {
+                "assetPaths": Sdf.AssetPathArray([self._frames[f] for f in frames]),
+                "primPath": ROOT_PATH,
+                "manifestAssetPath": Sdf.AssetPath(self._manifest_asset),
+                # clip i is active from its frame on; stage time = clip time
+                "active": Vt.Vec2dArray([(float(f), float(i)) for i, f in enumerate(frames)]),
+                "times": Vt.Vec2dArray([(float(f), float(f)) for f in frames]),
+            }
+            spec.SetInfo("clips", {"default": clip_set})
+            top.startTimeCode = float(min(self.start_frame, frames[0]))
+            top.endTimeCode = float(max(self.start_frame, frames[-1]))
+        _replace_by_export(top, self.path)
+
+    # ---------------------------------------------------------------- interface
+    def write_frame(self, frame: int, time: float, particles: dict) -> None:
+        if self._closed:
+            raise RuntimeError("UsdClipsWriter is closed")
+        d = _prepare(particles)
+        frame = int(frame)
+        fpath = self.frame_path(frame)
+        _replace_by_export(self._frame_layer(frame, time, d), fpath)  # frame first ...
+        self._frames[frame] = f"./{FRAMES_DIR}/{os.path.basename(fpath)}"
+        self._write_top()  # ... then the top-level that lists it
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._write_top()
+        self._closed = True
+        self._top = None
