@@ -40,6 +40,10 @@ class FluidParams:
     h_max: float
     domain_lo: wp.vec3
     domain_hi: wp.vec3
+    #: the optimal-size field of SPEC (2) for the wall's size-gradient term: dm_opt/dphi
+    #: (0: uniform particles, no term) and the depth phi_max from which it is flat
+    size_dm_dphi: float
+    size_phi_max: float
     #: 1 = Omega of SPEC (7), 0 = Omega = 1 (the constant-h form)
     grad_h: int
     omega_min: float
@@ -98,6 +102,7 @@ def density_kernel(
     cls: wp.array(dtype=wp.int32),
     beta: wp.array(dtype=float),
     rho_o: wp.array(dtype=float),
+    phi: wp.array(dtype=float),
     fp: FluidParams,
     obstacles_lo: wp.array(dtype=wp.vec3),
     obstacles_hi: wp.array(dtype=wp.vec3),
@@ -119,9 +124,14 @@ def density_kernel(
     drho_dh = float(0.0)
     rho0 = fp.rest_density
     lamv = wall_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
-    near_wall = lamv[0] > 0.0
-    # near a wall: the SPH gradient of the support field, sum_j V_j (h_j - h_i) grad W_ij
-    # normalised by tr(sum_j V_j grad W_ij (x_j - x_i)) / d (the kernel is cut by the wall)
+    phi_i = phi[i]
+    near_wall = lamv[0] > 0.0 and fp.size_dm_dphi > 0.0 and wp.abs(phi_i) < fp.size_phi_max
+    # near a wall: the gradient of the optimal-size field h_opt(phi) of SPEC (1, 2),
+    # dh/dm dm_opt/dphi grad phi, with grad phi = sum_j V_j (phi_j - phi_i) grad W_ij
+    # normalised by tr(sum_j V_j grad W_ij (x_j - x_i)) / d (the kernel is cut by the wall).
+    # The particles' own h would carry their mass noise (m / m_opt scatters by +-30 %),
+    # and this term is multiplied by the pressure: at the floor of a 1:100 tank that
+    # noise drove the bottom layer along the floor at 0.5 m/s.
     gh = wp.vec3(0.0)
     tr = float(0.0)
     for k in range(nbr_start[i], nbr_end[i]):
@@ -135,12 +145,13 @@ def density_kernel(
             if near_wall and j != i:
                 g = kernel_grad_w(xij, r, hij, dim)
                 vj = m[j] / rho0
-                gh += vj * (h[j] - hi) * g
+                gh += vj * (phi[j] - phi_i) * g
                 tr -= vj * wp.dot(g, xij)
     rho_i += rho0 * lamv[0]
     gwi = wp.vec3(lamv[1], lamv[2], lamv[3])
     if near_wall and tr > 0.0:
-        gwi += wall_size_gradient_term(xi, hi, gwi, gh * (float(dim) / tr), dim, fp, obstacles_lo, obstacles_hi, tab)
+        dh_dphi = hi / (float(dim) * m[i]) * fp.size_dm_dphi
+        gwi += wall_size_gradient_term(xi, hi, gwi, gh * (dh_dphi * float(dim) / tr), dim, fp, obstacles_lo, obstacles_hi, tab)
     gw[i] = rho0 * gwi
     lam[i] = lamv[0]
     om = float(1.0)

@@ -64,6 +64,8 @@ class Model:
         fp.grad_h = 1 if scene.solver.grad_h else 0
         fp.omega_min = 0.5
         fp.omega_max = 2.0
+        fp.size_dm_dphi = 0.0
+        fp.size_phi_max = 0.0
         self.params = fp
         #: smallest support radius of any particle (0: unknown, one grid level)
         self.h_min = 0.0
@@ -181,7 +183,7 @@ class Solver:
         wp.launch(
             iisph.density_kernel,
             dim=state.n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.phi, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
             outputs=[state.rho, state.omega, state.gw, state.lam],
             device=m.device,
         )
