@@ -91,8 +91,13 @@ def scene_to_doc(scene: Scene) -> dict:
     if spheres:
         fluid["sphere"] = spheres
     doc["fluid"] = fluid
-    if scene.obstacles:
-        doc["obstacle"] = [_plain(dataclasses.asdict(o)) for o in scene.obstacles]
+    obstacles = [_plain(dataclasses.asdict(o)) for o in scene.obstacles + scene.mesh_obstacles]
+    if obstacles:
+        doc["obstacle"] = obstacles
+    if scene.emitters:
+        doc["emitter"] = [_plain(dataclasses.asdict(e)) for e in scene.emitters]
+    if scene.outflows:
+        doc["outflow"] = [_plain(dataclasses.asdict(o)) for o in scene.outflows]
     return doc
 
 

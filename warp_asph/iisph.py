@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import warp as wp
 
-from .boundary import BoundaryTables, wall_density, wall_density_dh
+from .boundary import BoundaryTables
+from .mesh_boundary import MeshWalls, walls_density, walls_density_dh
 from .kernels import kernel_dw_dh, kernel_grad_w, kernel_w, pair_support
 
 CLASS_L = 3  # class l of SPEC (3): "too heavy, redistributes" (Omega uses the self term only)
@@ -57,6 +58,7 @@ def wall_size_gradient_term(
     obstacles_lo: wp.array(dtype=wp.vec3),
     obstacles_hi: wp.array(dtype=wp.vec3),
     tab: BoundaryTables,
+    mw: MeshWalls,
 ):
     """First-order wall term of a varying support field (added to grad lambda_i).
 
@@ -74,14 +76,14 @@ def wall_size_gradient_term(
     derivative by a central difference in h.
     """
     b = 0.5 * grad_h
-    dl = wall_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+    dl = walls_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
     c = dl * b
     ln = wp.length(grad_lam)
     if ln > 1.0e-12:
         nrm = grad_lam / ln
         e = 0.05 * hi
-        dlp = wall_density_dh(xi, hi + e, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
-        dlm = wall_density_dh(xi, hi - e, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+        dlp = walls_density_dh(xi, hi + e, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
+        dlm = walls_density_dh(xi, hi - e, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
         face = dl + hi * (dlp - dlm) / (2.0 * e)
         c += face * wp.dot(b, nrm) * nrm
     return c
@@ -100,6 +102,7 @@ def density_kernel(
     obstacles_lo: wp.array(dtype=wp.vec3),
     obstacles_hi: wp.array(dtype=wp.vec3),
     tab: BoundaryTables,
+    mw: MeshWalls,
     rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
     gw: wp.array(dtype=wp.vec3),
@@ -116,7 +119,7 @@ def density_kernel(
     # would leave Omega ~ 0.87 inside a uniform fluid, where the continuum gives exactly 1)
     drho_dh = float(0.0)
     rho0 = fp.rest_density
-    lamv = wall_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+    lamv = walls_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
     near_wall = lamv[0] > 0.0
     # near a wall: the SPH gradient of the support field, sum_j V_j (h_j - h_i) grad W_ij
     # normalised by tr(sum_j V_j grad W_ij (x_j - x_i)) / d (the kernel is cut by the wall)
@@ -139,7 +142,7 @@ def density_kernel(
     rho_i += rho0 * lamv[0]
     gwi = wp.vec3(lamv[1], lamv[2], lamv[3])
     if near_wall and tr > 0.0:
-        gwi += wall_size_gradient_term(xi, hi, gwi, gh * (float(dim) / tr), dim, fp, obstacles_lo, obstacles_hi, tab)
+        gwi += wall_size_gradient_term(xi, hi, gwi, gh * (float(dim) / tr), dim, fp, obstacles_lo, obstacles_hi, tab, mw)
     gw[i] = rho0 * gwi
     lam[i] = lamv[0]
     om = float(1.0)
@@ -148,7 +151,7 @@ def density_kernel(
             # SPEC (7), C_i(t-1) = l: the self term only
             drho_dh = m[i] * kernel_dw_dh(0.0, hi, dim)
         else:
-            drho_dh += rho0 * wall_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+            drho_dh += rho0 * walls_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
         om = 1.0 + hi / (float(dim) * rho_i) * drho_dh
         om = wp.clamp(om, fp.omega_min, fp.omega_max)
     # SPEC (4): particles made by a split or merge blend towards the pre-operation density

@@ -188,6 +188,11 @@ def frame_metrics(sim: Simulation, frame: int, steps, wall: float) -> dict:
         "splits": int(sum(s.splits for s in steps)),
         "merges": int(sum(s.merges for s in steps)),
         "redistributions": int(sum(s.redistributions for s in steps)),
+        # emitters / outflow: total_mass(frame) = total_mass(previous frame) + emitted_mass - removed_mass
+        "emitted": int(sum(s.emitted for s in steps)),
+        "removed": int(sum(s.removed for s in steps)),
+        "emitted_mass": float(sum(s.emitted_mass for s in steps)),
+        "removed_mass": float(sum(s.removed_mass for s in steps)),
         "mass_min": float(np.min(sim.state.numpy("m"))) if n else 0.0,
         "mass_max": float(np.max(sim.state.numpy("m"))) if n else 0.0,
     }

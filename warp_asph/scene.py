@@ -43,6 +43,44 @@ class Sphere:
 
 
 @dataclass
+class MeshObstacle:
+    """A static obstacle from a triangle mesh (mesh_boundary.py)."""
+
+    mesh: str
+    """path of the OBJ or USD file (relative to the scene file in TOML; stored resolved)"""
+    scale: tuple[float, ...]
+    """per-axis scale applied to the file's coordinates (before translate)"""
+    translate: tuple[float, ...]
+    """offset added after scaling [m]"""
+    prim: str | None = None
+    """USD only: the prim under which every UsdGeom.Mesh is taken (default: the whole stage)"""
+
+
+@dataclass
+class Emitter:
+    """An inflow (emitters.py): layers of particles on a lattice enter through a box face or a disc."""
+
+    shape: str
+    """"box" (min, max; velocity along one axis: the box's upstream face emits) or "disc" (center, radius, normal)"""
+    velocity: tuple[float, ...]
+    """velocity of the emitted fluid [m/s]; the inflow is area * (velocity . normal) per second"""
+    min: tuple[float, ...] | None = None
+    """box: lower corner [m]"""
+    max: tuple[float, ...] | None = None
+    """box: upper corner [m]"""
+    center: tuple[float, ...] | None = None
+    """disc: centre [m]"""
+    radius: float | None = None
+    """disc: radius [m] (2-D: half the length of the emitting segment)"""
+    normal: tuple[float, ...] | None = None
+    """disc: direction of the disc's normal (default: along velocity)"""
+    start: float = 0.0
+    """time the emission starts [s]"""
+    end: float | None = None
+    """time the emission stops [s] (default: never)"""
+
+
+@dataclass
 class SimulationConfig:
     dimension: int
     """2 or 3"""
@@ -132,6 +170,10 @@ class Scene:
     output: OutputConfig
     obstacles: list[Box]
     path: Path | None = None
+    mesh_obstacles: list[MeshObstacle] = field(default_factory=list)
+    emitters: list[Emitter] = field(default_factory=list)
+    outflows: list[Box] = field(default_factory=list)
+    """[[outflow]] boxes: particles inside are removed"""
 
     @property
     def dimension(self) -> int:
@@ -251,7 +293,7 @@ def _inside(lo, hi, d_lo, d_hi) -> bool:
 
 def parse_scene(doc: dict, path: Path | None = None) -> Scene:
     """Validate a parsed TOML document into a Scene (raises SceneError)."""
-    _no_unknown(doc, "", {"simulation", "fluid", "obstacle", "solver", "adaptivity", "output"})
+    _no_unknown(doc, "", {"simulation", "fluid", "obstacle", "emitter", "outflow", "solver", "adaptivity", "output"})
     s = _table(doc, "simulation", required=True)
     _no_unknown(s, "simulation", {"dimension", "domain_min", "domain_max", "gravity", "end_time", "fps", "max_particles"})
     if "dimension" not in s:
@@ -299,17 +341,30 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
                 _vector(sp, "velocity", where, dim, default=[0.0] * dim),
             )
         )
-    if not fluid.blocks and not fluid.spheres:
-        raise SceneError("fluid", "no fluid: add at least one [[fluid.block]] or [[fluid.sphere]]")
+    for key in ("emitter", "outflow"):
+        if key in doc and not isinstance(doc[key], list):
+            raise SceneError(key, f"must be an array of tables ([[{key}]])")
+    if not fluid.blocks and not fluid.spheres and not doc.get("emitter"):
+        raise SceneError("fluid", "no fluid: add at least one [[fluid.block]], [[fluid.sphere]] or [[emitter]]")
 
+    base_dir = path.parent if path is not None else Path.cwd()
     obstacles = []
+    meshes = []  # (index in [[obstacle]], MeshObstacle)
     obs = doc.get("obstacle", [])
     if not isinstance(obs, list):
         raise SceneError("obstacle", "must be an array of tables ([[obstacle]])")
     for n, o in enumerate(obs):
-        b = _box(o, f"obstacle[{n}]", dim, fluid=False)
+        where = f"obstacle[{n}]"
+        if isinstance(o, dict) and "mesh" in o:
+            meshes.append((n, _mesh_obstacle(o, where, dim, base_dir, dlo, dhi)))
+            continue
+        if isinstance(o, dict):
+            for k in ("scale", "translate", "prim"):
+                if k in o:
+                    raise SceneError(f"{where}.{k}", "applies to mesh obstacles only (add mesh = \"file.obj\" or remove it)")
+        b = _box(o, where, dim, fluid=False)
         if not _overlap(b.min, b.max, dlo, dhi):
-            raise SceneError(f"obstacle[{n}]", "lies entirely outside the domain")
+            raise SceneError(where, "lies entirely outside the domain")
         obstacles.append(b)
 
     # fluid placement
@@ -332,6 +387,10 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
                         continue
                 raise SceneError(name, f"fluid inside obstacle[{n}]")
     dx = fluid.spacing
+    for n, mo in meshes:
+        for name, lo, hi in shapes:
+            if _fluid_in_mesh(name, lo, hi, fluid, mo, dim, dlo, dx):
+                raise SceneError(name, f"fluid inside obstacle[{n}] (mesh {Path(mo.mesh).name})")
     for name, lo, hi in shapes:
         if min(hi[k] - lo[k] for k in range(dim)) < dx:
             raise SceneError(name, f"smaller than one particle spacing ({dx})")
@@ -389,7 +448,146 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         raise SceneError("output.usd", f"must end in .usd, .usdc or .usda, got {output.usd!r}")
     if output.usd and ("/" in output.usd or "\\" in output.usd):
         raise SceneError("output.usd", "must be a file name inside the output folder, not a path")
-    return Scene(sim, fluid, solver, adapt, output, obstacles, path)
+    outflows = []
+    for n, o in enumerate(doc.get("outflow", [])):
+        where = f"outflow[{n}]"
+        b = _box(o, where, dim, fluid=False)
+        if not _overlap(b.min, b.max, dlo, dhi):
+            raise SceneError(where, "lies entirely outside the domain")
+        outflows.append(b)
+    emitters = [
+        _emitter(e, f"emitter[{n}]", dim, dx, dlo, dhi, obstacles, meshes, outflows) for n, e in enumerate(doc.get("emitter", []))
+    ]
+    return Scene(sim, fluid, solver, adapt, output, obstacles, path, [mo for _, mo in meshes], emitters, outflows)
+
+
+# ---------------------------------------------------------------------------
+# mesh obstacles, emitters
+# ---------------------------------------------------------------------------
+
+
+def _mesh_obstacle(tab: dict, where: str, dim: int, base_dir: Path, dlo, dhi) -> MeshObstacle:
+    from .mesh_boundary import MESH_SUFFIXES, MeshError, polygon_edges, world_mesh
+
+    for k in ("min", "max"):
+        if k in tab:
+            raise SceneError(where, "either a box (min, max) or a mesh, not both")
+    _no_unknown(tab, where, {"mesh", "scale", "translate", "prim"})
+    v = tab["mesh"]
+    if not isinstance(v, str) or not v:
+        raise SceneError(f"{where}.mesh", f"must be a file name (string), got {v!r}")
+    p = Path(v)
+    p = (p if p.is_absolute() else base_dir / p).resolve()
+    if p.suffix.lower() not in MESH_SUFFIXES:
+        raise SceneError(f"{where}.mesh", f"unknown mesh format {p.suffix!r} (use {', '.join(MESH_SUFFIXES)})")
+    if not p.is_file():
+        raise SceneError(f"{where}.mesh", f"file not found: {p}")
+    if "scale" in tab and isinstance(tab["scale"], (int, float)) and not isinstance(tab["scale"], bool):
+        scale = (_number(tab, "scale", where, positive=True),) * dim
+    else:
+        scale = _vector(tab, "scale", where, dim, default=[1.0] * dim)
+        for k, c in enumerate(scale):
+            if c <= 0:
+                raise SceneError(f"{where}.scale[{k}]", f"must be > 0, got {c!r}")
+    translate = _vector(tab, "translate", where, dim, default=[0.0] * dim)
+    prim = None
+    if "prim" in tab:
+        prim = tab["prim"]
+        if not isinstance(prim, str) or not prim.startswith("/"):
+            raise SceneError(f"{where}.prim", f"must be an absolute USD prim path such as \"/World/Rock\", got {prim!r}")
+        if p.suffix.lower() == ".obj":
+            raise SceneError(f"{where}.prim", "applies to USD files only")
+    mo = MeshObstacle(str(p), tuple(scale), tuple(translate), prim)
+    try:
+        d = world_mesh(mo, dim)
+        if dim == 2:
+            n_el = len(polygon_edges(d))
+        else:
+            n_el = d.triangle_count
+    except MeshError as e:
+        raise SceneError(f"{where}.mesh", f"{p.name}: {e}") from None
+    if n_el == 0:
+        raise SceneError(f"{where}.mesh", f"{p.name}: no faces")
+    lo, hi = d.points.min(axis=0)[:dim], d.points.max(axis=0)[:dim]
+    if not _overlap(tuple(lo), tuple(hi), dlo, dhi):
+        raise SceneError(where, f"lies entirely outside the domain (mesh bounds {lo.round(4).tolist()} to {hi.round(4).tolist()})")
+    return mo
+
+
+def _fluid_in_mesh(name, lo, hi, fluid, mo, dim, dlo, dx) -> bool:
+    """Whether seed points of a fluid shape lie inside a mesh (every k-th lattice point, at most ~4000 per shape)."""
+    import numpy as np
+
+    from .mesh_boundary import inside_mask_of
+
+    vol = math.prod(hi[k] - lo[k] for k in range(dim))
+    stride = max(1, math.ceil((vol / 4000.0) ** (1.0 / dim) / dx))
+    origin = np.array(dlo) + 0.5 * dx
+    axes = []
+    for k in range(dim):
+        a = np.ceil((lo[k] - origin[k]) / dx - 1e-9)
+        b = np.floor((hi[k] - origin[k]) / dx + 1e-9)
+        axes.append(origin[k] + dx * np.arange(a, b + 1)[::stride])
+    pts = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
+    if name.startswith("fluid.sphere"):
+        sp = fluid.spheres[int(name.split("[")[1][:-1])]
+        pts = pts[np.sum((pts - np.array(sp.center)) ** 2, axis=1) <= sp.radius**2]
+    return bool(np.any(inside_mask_of([mo], dim, pts)))
+
+
+def _emitter(tab, where: str, dim: int, dx: float, dlo, dhi, obstacles, meshes, outflows) -> Emitter:
+    import numpy as np
+
+    if not isinstance(tab, dict):
+        raise SceneError(where, "must be a table")
+    shape = _string(tab, "shape", where, "", choices=("box", "disc"))
+    if not shape:
+        raise SceneError(f"{where}.shape", 'missing (required): "box" or "disc"')
+    common = {"shape", "velocity", "start", "end"}
+    _no_unknown(tab, where, common | ({"min", "max"} if shape == "box" else {"center", "radius", "normal"}))
+    vel = _vector(tab, "velocity", where, dim)
+    if not any(vel):
+        raise SceneError(f"{where}.velocity", "must not be zero (the inflow is area * speed)")
+    start = _number(tab, "start", where, 0.0, nonneg=True)
+    end = _number(tab, "end", where, -1.0) if "end" in tab else None
+    if end is not None and end <= start:
+        raise SceneError(f"{where}.end", f"must exceed start ({start}), got {end}")
+    if shape == "box":
+        b = _box({k: tab[k] for k in ("min", "max") if k in tab}, where, dim, fluid=False)
+        if sum(1 for c in vel if c != 0.0) != 1:
+            raise SceneError(f"{where}.velocity", 'a box emitter\'s velocity must be along one axis (one nonzero component); use shape = "disc" for other directions')
+        e = Emitter(shape, vel, min=b.min, max=b.max, start=start, end=end)
+    else:
+        center = _vector(tab, "center", where, dim)
+        radius = _number(tab, "radius", where, positive=True)
+        normal = _vector(tab, "normal", where, dim) if "normal" in tab else None
+        if normal is not None and not any(normal):
+            raise SceneError(f"{where}.normal", "must not be zero")
+        e = Emitter(shape, vel, center=center, radius=radius, normal=normal, start=start, end=end)
+    from .emitters import EmitterLayoutError, emitter_layout
+
+    try:
+        lay = emitter_layout(e, dim, dx)
+    except EmitterLayoutError as err:
+        raise SceneError(f"{where}.{err.key}" if err.key else where, str(err)) from None
+    # the emitting points and the held region: in the domain, out of every obstacle and outflow
+    pts = lay.sample_points()
+    tol = 1e-9 * max(dhi[k] - dlo[k] for k in range(dim))
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    if not _inside(tuple(lo + tol), tuple(hi - tol), dlo, dhi):
+        raise SceneError(where, f"emitter outside the domain [{list(dlo)}, {list(dhi)}] (it spans {lo.round(4).tolist()} to {hi.round(4).tolist()})")
+    for n, o in enumerate(obstacles):
+        if np.any(np.all((pts > np.array(o.min)) & (pts < np.array(o.max)), axis=1)):
+            raise SceneError(where, f"emitter inside obstacle[{n}]")
+    for n, o in enumerate(outflows):
+        if np.any(np.all((pts >= np.array(o.min)) & (pts <= np.array(o.max)), axis=1)):
+            raise SceneError(where, f"emitter inside outflow[{n}] (its particles would be removed at once)")
+    from .mesh_boundary import inside_mask_of
+
+    for n, mo in meshes:
+        if np.any(inside_mask_of([mo], dim, pts)):
+            raise SceneError(where, f"emitter inside obstacle[{n}] (mesh {Path(mo.mesh).name})")
+    return e
 
 
 def load_scene(path) -> Scene:

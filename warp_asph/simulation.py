@@ -16,6 +16,8 @@ import warp as wp
 from .kernels import ETA, w_np
 from .particles import ParticleArrays
 from .scene import Scene
+from .emitters import Sources
+from .mesh_boundary import remove_inside
 from .solver import Model, Solver, StepStats
 
 
@@ -66,6 +68,8 @@ def seed_fluid(scene: Scene) -> dict[str, np.ndarray]:
         idx = idx[inside]
         keys.append(idx)
         vels.append(np.broadcast_to(np.array(sp.velocity, dtype=np.float64), idx.shape))
+    if not keys:  # emitters only: no initial fluid
+        keys, vels = [np.zeros((0, dim), np.int64)], [np.zeros((0, dim))]
     idx = np.concatenate(keys)
     vel = np.concatenate(vels)
     _, first = np.unique(idx, axis=0, return_index=True)
@@ -135,9 +139,14 @@ class Simulation:
             data = seed_adaptive(scene, phi_max)
         else:
             data = seed_fluid(scene)
+        if saved is None:
+            data = remove_inside(data, self.model.mesh_obstacles)
+        #: emitters and outflow regions (emitters.py), or None
+        self.sources = Sources(scene, self.device, lattice_density_factor(self.dim, ETA[self.dim])) if scene.emitters or scene.outflows else None
         self.state = ParticleArrays(max(len(data["x"]), 1), self.device)
         self.state.set_from_numpy(data)
-        self.model.set_h_max(float(np.max(data["h"])) if len(data["h"]) else 0.0)
+        h_max = float(np.max(data["h"])) if len(data["h"]) else 0.0
+        self.model.set_h_max(max(h_max, self.sources.max_support if self.sources else 0.0))
         self.solver = Solver(self.model)
         if self.adaptive:
             from .adaptivity.controller import Adaptivity
@@ -182,6 +191,8 @@ class Simulation:
             out["adaptivity.seed"] = np.array(ad.seed, dtype=np.int64)
             out["adaptivity.step_index"] = np.array(ad.step_index, dtype=np.int64)
             out["adaptivity.h_max"] = np.array(ad.params.h_max, dtype=np.float32)
+        if self.sources is not None:
+            out["emitters.next_layer"] = self.sources.next_layer.copy()
         return out
 
     def _restore_solver_state(self, saved: dict) -> None:
@@ -199,6 +210,8 @@ class Simulation:
             ad.seed = int(saved["adaptivity.seed"])
             ad.step_index = int(saved["adaptivity.step_index"])
             ad.params.h_max = float(saved["adaptivity.h_max"])
+        if self.sources is not None and "emitters.next_layer" in saved:
+            self.sources.next_layer[:] = np.asarray(saved["emitters.next_layer"], dtype=np.int64)
         if bool(saved["solver.grid_valid"]):
             # the same build on the same positions and cell size as at the end of the saved step
             self.solver.neighbours(self.state)
@@ -212,6 +225,16 @@ class Simulation:
     def step(self, dt_limit: float = float("inf")) -> StepStats:
         stats = self.solver.step(self.state, dt_limit)
         self.time += stats.dt
+        if self.sources is not None:
+            src = self.sources.apply(self.state, self.time)
+            stats.emitted, stats.removed = src.emitted, src.removed
+            stats.emitted_mass, stats.removed_mass = src.emitted_mass, src.removed_mass
+            if src.emitted or src.removed:
+                self.solver.grid_valid = False  # new or moved particle indices
+            if src.emitted and self.model.params.h_max < self.sources.support:
+                self.model.set_h_max(self.sources.support)  # the first particles of an emitter-only scene
+                if self.solver.adaptivity is not None:
+                    self.solver.adaptivity.params.h_max = self.sources.support
         self.step_count += 1
         self.history.append(stats)
         return stats

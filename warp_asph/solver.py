@@ -15,6 +15,7 @@ import warp as wp
 
 from . import iisph
 from .boundary import enforce_walls, make_tables
+from .mesh_boundary import MeshObstacles, enforce_mesh_walls
 from .particles import ParticleArrays
 from .scene import Scene
 from .kernels import ETA
@@ -49,6 +50,8 @@ class Model:
         hi = [o.max for o in scene.obstacles]
         self.obstacles_lo = wp.array([vec3(v, dim) for v in lo], dtype=wp.vec3, device=device)
         self.obstacles_hi = wp.array([vec3(v, dim) for v in hi], dtype=wp.vec3, device=device)
+        #: mesh obstacles (mesh_boundary.py); .params is the MeshWalls struct the kernels take
+        self.mesh_obstacles = MeshObstacles(scene, device, self.tables.em)
         fp = iisph.FluidParams()
         fp.dim = dim
         fp.rest_density = fluid.rest_density
@@ -75,6 +78,11 @@ class StepStats:
     splits: int = 0
     merges: int = 0
     redistributions: int = 0
+    #: emitters / outflow (emitters.py, applied by Simulation.step); masses in float64
+    emitted: int = 0
+    removed: int = 0
+    emitted_mass: float = 0.0
+    removed_mass: float = 0.0
 
 
 class Solver:
@@ -124,7 +132,7 @@ class Solver:
         wp.launch(
             iisph.density_kernel,
             dim=state.n,
-            inputs=[self.grid.id, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
+            inputs=[self.grid.id, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, m.params, m.obstacles_lo, m.obstacles_hi, m.tables, m.mesh_obstacles.params],
             outputs=[state.rho, state.omega, state.gw, state.lam],
             device=m.device,
         )
@@ -191,6 +199,14 @@ class Solver:
             outputs=[state.x, state.v],
             device=dev,
         )
+        if m.mesh_obstacles.active:
+            wp.launch(
+                enforce_mesh_walls,
+                dim=n,
+                inputs=[state.x_old, state.m, state.h, fp.rest_density, WALL_MARGIN, m.dim, fp.domain_lo, fp.domain_hi, m.mesh_obstacles.params],
+                outputs=[state.x, state.v],
+                device=dev,
+            )
         stats = StepStats(dt_host, it, avg, mx)
         if self.adaptivity is not None:
             c = self.adaptivity.apply(self, state)
