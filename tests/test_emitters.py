@@ -218,3 +218,37 @@ def test_good_mesh_scene_parses(tmp_path):
     assert s.mesh_obstacles[0].mesh == str((tmp_path / "cube.obj").resolve())
     assert s.mesh_obstacles[0].scale == (0.3, 0.3, 0.3) and len(s.emitters) == 1 and len(s.outflows) == 1
     checked_scene_doc(s)  # the checkpoint's scene round trip keeps meshes, emitters, outflows
+
+
+def test_shipped_mesh_examples_load(root):
+    """The mesh / emitter examples parse (their meshes resolve relative to the scene file) and the assets stay small."""
+    from warp_asph import load_scene
+
+    for name in ("mesh_emitter_3d.toml", "mesh_emitter_2d.toml"):
+        s = load_scene(root / "examples" / name)
+        assert s.mesh_obstacles and s.emitters and s.outflows
+    for p in ("ramp.obj", "ramp_2d.obj", "rock.usda"):
+        assert (root / "assets" / p).stat().st_size < 200_000
+
+
+def test_blocked_emitter_stops_instead_of_stacking():
+    """An emitter spanning a closed channel 3 spacings above its floor, pointing at it: once the space
+    in front is full it creates no more layers (they are dropped, not stacked), and the fluid stays sane.
+    (A jet onto an open floor spreads sideways and keeps emitting, as it should.)"""
+    dx = 0.02
+    scene = parse_scene(
+        {
+            "simulation": {"dimension": 2, "domain_min": [0.0, 0.0], "domain_max": [0.1, 0.5]},
+            "fluid": {"spacing": dx},
+            "emitter": [{"shape": "disc", "center": [0.05, 3 * dx], "radius": 0.05, "velocity": [0.0, -1.0]}],
+        }
+    )
+    sim = Simulation(scene, device=DEVICE)
+    steps = sim.advance(0.5)
+    npts = len(sim.sources.layouts[0].points)
+    layers = sim.particle_count // npts
+    print(f"{sim.particle_count} particles = {layers} layers of {npts}; {int(sim.sources.blocked_layers[0])} layers blocked")
+    assert sim.particle_count == sum(s.emitted for s in steps)
+    assert layers <= 4 and sim.sources.blocked_layers[0] >= 20
+    p = sim.particles()
+    assert np.all(np.isfinite(p["position"])) and p["density"].max() < 1.3 * scene.fluid.rest_density

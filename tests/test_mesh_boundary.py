@@ -212,12 +212,13 @@ def test_mesh_lambda_matches_exact_box(tmp_path, dim):
     assert err_l.max() < 2e-3
     assert err_g.max() < 0.01
     assert err_h.max() < 0.01
-    # beside a convex edge (0.4 h outside both faces) the half-space counts the quarter-space twice
-    e = np.array([[hi[0] + 0.02, hi[1] + 0.02, 0.5][:dim]])
+    # at a convex edge the half-space over-counts: 0.2 h above the edge, and 0.4 h off both faces
+    e = np.array([[hi[0], hi[1] + 0.01, 0.5][:dim], [hi[0] + 0.02, hi[1] + 0.02, 0.5][:dim]])
     ex, _ = wall_terms({**base, "obstacle": [{"min": lo, "max": hi}]}, e, h)
     me, _ = wall_terms({**base, "obstacle": [{"mesh": mesh}]}, e, h)
-    print(f"{dim}-D convex edge at 0.4 h: exact lambda {ex[0, 0]:.4f}, half-space {me[0, 0]:.4f}")
-    assert me[0, 0] >= ex[0, 0]
+    for k, where in enumerate(("0.2 h above the edge", "0.4 h off both faces")):
+        print(f"{dim}-D convex edge, {where}: exact lambda {ex[k, 0]:.4f}, half-space {me[k, 0]:.4f}")
+    assert np.all(me[:, 0] >= ex[:, 0])
 
 
 def test_mesh_floor_beside_domain_walls_union(tmp_path):

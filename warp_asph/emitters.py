@@ -15,7 +15,11 @@ on the rest lattice of the fluid (mass rho_0 dx^d / S, simulation.lattice_densit
 While the emitter is active, particles inside its held region (the box; for a disc a
 cylinder of the disc's radius and 2 dx length downstream) have their velocity set to
 v: the newest layers cannot be pushed back by the fluid in front of them (a layer
-placed onto a slowed one would be compressed).
+placed onto a slowed one would be compressed).  A layer is only created if the nearest
+particle in front of it (over the emitter's footprint) is at least 3/4 dx away: an
+emitter blocked by fluid or a wall stops emitting (its due layers are dropped, not
+queued) instead of stacking particles onto each other.  In free flow the layer in
+front is exactly dx away and nothing is dropped.
 
 Outflow (``[[outflow]]``, a box): particles inside are removed by the compaction of
 the adaptivity stage (flags, exclusive scan, gather of every persistent field).
@@ -55,6 +59,7 @@ class EmitterLayout:
     """The lattice and held region of one emitter (host, float64)."""
 
     points: np.ndarray  # (k, 3) lattice points of the emitting plane
+    origin: np.ndarray  # (3,) a point of the emitting plane (its centre)
     velocity: np.ndarray  # (3,)
     normal: np.ndarray  # (3,) unit
     period: float  # T = dx / (v . n)
@@ -121,6 +126,8 @@ def emitter_layout(e, dim: int, dx: float) -> EmitterLayout:
         pts = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
         p3 = np.zeros((len(pts), 3))
         p3[:, :dim] = pts
+        origin = 0.5 * (lo + hi)
+        origin[axis] = lo[axis] if sgn > 0 else hi[axis]
         hold = (0, lo, hi, 0.0, 0.0)
     else:
         c = np.zeros(3)
@@ -153,6 +160,7 @@ def emitter_layout(e, dim: int, dx: float) -> EmitterLayout:
             p3 = best
             if len(p3) < 1:
                 raise EmitterLayoutError("radius", f"the disc holds no lattice point at spacing {dx}")
+        origin = c
         hold = (1, c, n, r + 0.5 * dx, DISC_HOLD_SPACINGS * dx)
     vn = float(np.dot(v, n))
     if vn <= 0.0:
@@ -160,7 +168,7 @@ def emitter_layout(e, dim: int, dx: float) -> EmitterLayout:
     if dim == 2:
         p3[:, 2] = 0.0
     return EmitterLayout(
-        points=p3, velocity=v, normal=n, period=dx / vn, spacing=dx, dim=dim, area=len(p3) * dx ** (dim - 1),
+        points=p3, origin=np.asarray(origin, float), velocity=v, normal=n, period=dx / vn, spacing=dx, dim=dim, area=len(p3) * dx ** (dim - 1),
         hold_kind=hold[0], hold_a=np.asarray(hold[1], float), hold_b=np.asarray(hold[2], float),
         hold_radius=float(hold[3]), hold_length=float(hold[4]), start=float(e.start), end=e.end,
     )  # fmt: skip
@@ -199,6 +207,38 @@ def hold_kernel(
                     inside = 1
             if inside == 1:
                 v[i] = vel[k]
+
+
+@wp.kernel
+def front_kernel(
+    x: wp.array(dtype=wp.vec3),
+    kind: wp.array(dtype=wp.int32),
+    a: wp.array(dtype=wp.vec3),
+    b: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    origin: wp.array(dtype=wp.vec3),
+    normal: wp.array(dtype=wp.vec3),
+    behind: float,
+    dim: int,
+    front: wp.array(dtype=float),
+):
+    """front[k] = min over particles in emitter k's footprint of their distance in front of its plane (> -behind)."""
+    i = wp.tid()
+    xi = x[i]
+    for k in range(kind.shape[0]):
+        n = normal[k]
+        s = wp.dot(xi - origin[k], n)
+        if s > -behind:
+            inside = int(1)
+            if kind[k] == 0:
+                for c in range(dim):
+                    if wp.abs(n[c]) < 0.5 and (xi[c] < a[k][c] or xi[c] > b[k][c]):
+                        inside = 0
+            else:
+                if wp.length(xi - origin[k] - s * n) > radius[k]:
+                    inside = 0
+            if inside == 1:
+                wp.atomic_min(front, k, s)
 
 
 @wp.kernel
@@ -317,6 +357,7 @@ class Sources:
         dx = scene.fluid.spacing
         rho0 = scene.fluid.rest_density
         self.rest_density = rho0
+        self.spacing = dx
         self.layouts = [emitter_layout(e, dim, dx) for e in scene.emitters]
         #: float32 mass and support of an emitted particle (the seeding's, simulation.seed_fluid)
         self.mass = float(np.float32(rho0 * dx**dim / lattice_factor))
@@ -332,6 +373,11 @@ class Sources:
         self.hold_radius = wp.array(np.array([l.hold_radius for l in L], dtype=np.float32), dtype=float, device=device)
         self.hold_length = wp.array(np.array([l.hold_length for l in L], dtype=np.float32), dtype=float, device=device)
         self.velocity = f3([l.velocity for l in L])
+        self.origin = f3([l.origin for l in L])
+        self.normal = f3([l.normal for l in L])
+        self.front = wp.zeros(len(L), dtype=float, device=device)
+        #: layers not created because fluid or a wall blocked the emitter (module docstring)
+        self.blocked_layers = np.zeros(len(L), dtype=np.int64)
         self.active = wp.zeros(len(L), dtype=wp.int32, device=device)
         self._active_host = np.zeros(len(L), dtype=np.int32)
         self.out_lo = f3([list(o.min) + [-1.0] * (3 - dim) for o in scene.outflows])
@@ -370,9 +416,30 @@ class Sources:
             if st.removed:
                 st.removed_mass = float(self.removed_mass.numpy()[0])
                 compact_deleted(state)
+        due = [lay.layers_due(t) for lay in self.layouts]
+        if any(d > int(j) for d, j in zip(due, self.next_layer)):
+            # room in front of the new layers: nearest particle over each footprint
+            self.front.fill_(1.0e30)
+            if state.n:
+                wp.launch(
+                    front_kernel, dim=state.n,
+                    inputs=[state.x, self.hold_kind, self.hold_a, self.hold_b, self.hold_radius, self.origin, self.normal, 0.5 * self.spacing, self.dim],
+                    outputs=[self.front], device=self.device,
+                )  # fmt: skip
+            front = self.front.numpy()
         for e, lay in enumerate(self.layouts):
-            due = lay.layers_due(t)
-            layers = due - int(self.next_layer[e])
+            j0 = int(self.next_layer[e])
+            if due[e] <= j0:
+                continue
+            self.next_layer[e] = due[e]
+            # layer j's centre crossed the plane (j + 1/2) T after start (module docstring); the
+            # oldest layers lie farthest in front: create those with 3/4 dx of room ahead
+            vn = float(np.dot(lay.velocity, lay.normal))
+            j_fit = j0
+            while j_fit < due[e] and vn * (t - lay.start - (j_fit + 0.5) * lay.period) > front[e] - 0.75 * self.spacing:
+                j_fit += 1
+            self.blocked_layers[e] += j_fit - j0
+            layers = due[e] - j_fit
             if layers <= 0:
                 continue
             npts = len(lay.points)
@@ -382,9 +449,7 @@ class Sources:
                 state.grow(max(int(1.5 * (n + n_new)), 2 * state.capacity))
             for name in self.zero_fields:
                 getattr(state, name)[n : n + n_new].zero_()
-            j0 = int(self.next_layer[e])
-            # layer j's centre crossed the plane (j + 1/2) T after start (module docstring)
-            age0 = t - lay.start - (j0 + 0.5) * lay.period
+            age0 = t - lay.start - (j_fit + 0.5) * lay.period
             wp.launch(
                 emit_kernel, dim=n_new,
                 inputs=[self.points[e], float(age0), float(lay.period), self.velocity, e, self.mass, self.support, self.rest_density, state.count, state.next_id],
@@ -394,7 +459,6 @@ class Sources:
             )  # fmt: skip
             wp.launch(finish_emit_kernel, dim=1, inputs=[n_new], outputs=[state.count, state.next_id], device=self.device)
             state.n = n + n_new
-            self.next_layer[e] = due
             st.emitted += n_new
             st.emitted_mass += n_new * self.mass
         return st

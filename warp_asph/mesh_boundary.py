@@ -27,21 +27,26 @@ outward normal at the closest point; d lambda_m / dh = -L'(s / h) s / h^2.
 
 The approximation is that the wall is planar within the kernel support:
 - at a convex edge or corner of the mesh (fluid outside a box's edge) the half-space
-  over-counts the solid (a quarter-space at an edge): lambda too large there;
+  over-counts the solid (a quarter-space at an edge): 0.2 h above a box's edge lambda
+  is 0.22 where the exact integral is 0.11 (+11 % of rho_0 there; measured, both 2-D
+  and 3-D), and the fluid is pushed off such edges a little;
 - in a concave corner of the mesh (fluid inside a bowl's corner) only the nearest
   face is counted: lambda too small there;
 - a mesh thinner than the support (a plate) counts as a half-space.
-Measured against the exact box integral (tests/test_mesh_boundary.py): on a box's
-faces, farther than the support from its edges, lambda and grad lambda agree to
-0.1 %; within the support of an edge the error grows to the quarter-space value.
+On a box's faces, farther than the support from its edges, lambda, grad lambda and
+d lambda / dh equal the exact box integral to 5e-4 of their peak values
+(tests/test_mesh_boundary.py).  The exact alternative for any polyhedron is the
+divergence theorem (a sum of face integrals over the triangles within the support);
+it is not implemented.
 
 Mesh walls are combined with the analytic box walls (domain, box obstacles) as a
 union of independent solids, lambda = 1 - (1 - lambda_box)(1 - lambda_mesh): equal to
 the sum where only one wall is in reach, bounded by 1, and for two perpendicular
 walls exactly the orthant integral of a separable kernel (the cubic spline is nearly
-separable).  A plain sum (SPEC-like) counts the quarter-space behind both walls twice:
-in the corner between a mesh floor and a domain wall it over-estimates lambda by
-0.03-0.06 (3-6 % of rho_0) where the union is within 1 % (measured, test file).
+separable).  A plain sum (as SPEC 6 reads) counts the quarter-space behind both walls
+twice: in the corners between a mesh floor and the domain walls of a 3-D tank the
+first particles' density is then 5.9 % of rho_0 too high; with the union 0.45 %
+(measured against the same floor as an exact box obstacle).
 
 Non-penetration
 ---------------
