@@ -43,7 +43,7 @@ Mesh walls are combined with the analytic box walls (domain, box obstacles) as a
 union of independent solids, lambda = 1 - (1 - lambda_box)(1 - lambda_mesh): equal to
 the sum where only one wall is in reach, bounded by 1, and for two perpendicular
 walls exactly the orthant integral of a separable kernel (the cubic spline is nearly
-separable).  A plain sum (as SPEC 6 reads) counts the quarter-space behind both walls
+separable).  A plain sum (clamped to 1) counts the quarter-space behind both walls
 twice: in the corners between a mesh floor and the domain walls of a 3-D tank the
 first particles' density is then 5.9 % of rho_0 too high; with the union 0.45 %
 (measured against the same floor as an exact box obstacle).
@@ -59,6 +59,12 @@ at the last entry point).  A closest-point check then keeps every particle at le
 the margin outside the mesh (pushing out along the closest-point normal, which also
 rescues a particle that somehow ended inside).  No particle of any size or speed
 passes a mesh face.
+
+Limits: meshes should be closed (an open sheet has winding number ~1/2 near it, so its
+inside is undefined); the adaptivity stage's surface detection (adaptivity/surface.py)
+does not see mesh walls, so particles touching a mesh count as free-surface particles
+there (they stay fine), and split children placed inside a mesh are pushed out by the
+next step's enforcement.
 """
 
 from __future__ import annotations
