@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import warp as wp
 
-from .boundary import BoundaryTables, wall_density, wall_density_dh
+from .boundary import BoundaryTables
+from .mesh_boundary import MeshWalls, walls_density, walls_density_dh
 from .kernels import kernel_dw_dh, kernel_grad_w, kernel_w, pair_support
 
 CLASS_L = 3  # class l of SPEC (3): "too heavy, redistributes" (Omega uses the self term only)
@@ -61,6 +62,7 @@ def wall_size_gradient_term(
     obstacles_lo: wp.array(dtype=wp.vec3),
     obstacles_hi: wp.array(dtype=wp.vec3),
     tab: BoundaryTables,
+    mw: MeshWalls,
 ):
     """First-order wall term of a varying support field (added to grad lambda_i).
 
@@ -78,14 +80,14 @@ def wall_size_gradient_term(
     derivative by a central difference in h.
     """
     b = 0.5 * grad_h
-    dl = wall_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+    dl = walls_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
     c = dl * b
     ln = wp.length(grad_lam)
     if ln > 1.0e-12:
         nrm = grad_lam / ln
         e = 0.05 * hi
-        dlp = wall_density_dh(xi, hi + e, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
-        dlm = wall_density_dh(xi, hi - e, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+        dlp = walls_density_dh(xi, hi + e, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
+        dlm = walls_density_dh(xi, hi - e, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
         face = dl + hi * (dlp - dlm) / (2.0 * e)
         c += face * wp.dot(b, nrm) * nrm
     return c
@@ -107,6 +109,7 @@ def density_kernel(
     obstacles_lo: wp.array(dtype=wp.vec3),
     obstacles_hi: wp.array(dtype=wp.vec3),
     tab: BoundaryTables,
+    mw: MeshWalls,
     rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
     gw: wp.array(dtype=wp.vec3),
@@ -123,7 +126,7 @@ def density_kernel(
     # would leave Omega ~ 0.87 inside a uniform fluid, where the continuum gives exactly 1)
     drho_dh = float(0.0)
     rho0 = fp.rest_density
-    lamv = wall_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+    lamv = walls_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
     phi_i = phi[i]
     near_wall = lamv[0] > 0.0 and fp.size_dm_dphi > 0.0 and wp.abs(phi_i) < fp.size_phi_max
     # near a wall: the gradient of the optimal-size field h_opt(phi) of SPEC (1, 2),
@@ -151,7 +154,7 @@ def density_kernel(
     gwi = wp.vec3(lamv[1], lamv[2], lamv[3])
     if near_wall and tr > 0.0:
         dh_dphi = hi / (float(dim) * m[i]) * fp.size_dm_dphi
-        gwi += wall_size_gradient_term(xi, hi, gwi, gh * (dh_dphi * float(dim) / tr), dim, fp, obstacles_lo, obstacles_hi, tab)
+        gwi += wall_size_gradient_term(xi, hi, gwi, gh * (dh_dphi * float(dim) / tr), dim, fp, obstacles_lo, obstacles_hi, tab, mw)
     gw[i] = rho0 * gwi
     lam[i] = lamv[0]
     om = float(1.0)
@@ -160,7 +163,7 @@ def density_kernel(
             # SPEC (7), C_i(t-1) = l: the self term only
             drho_dh = m[i] * kernel_dw_dh(0.0, hi, dim)
         else:
-            drho_dh += rho0 * wall_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+            drho_dh += rho0 * walls_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
         om = 1.0 + hi / (float(dim) * rho_i) * drho_dh
         om = wp.clamp(om, fp.omega_min, fp.omega_max)
     # SPEC (4): particles made by a split or merge blend towards the pre-operation density
