@@ -29,6 +29,8 @@ from .mesh_boundary import MeshWalls, walls_density, walls_density_dh
 from .kernels import kernel_dw_dh, kernel_grad_w, kernel_w, pair_support
 
 CLASS_L = 3  # class l of SPEC (3): "too heavy, redistributes" (Omega uses the self term only)
+#: partial sums of the pressure solve's error measure (contention of the atomics)
+ERROR_SLOTS = wp.constant(256)
 
 
 @wp.struct
@@ -358,9 +360,12 @@ def pressure_update(
         err = wp.abs(err)
     # mass-weighted (= volume-weighted) average: with adaptive sizes a per-particle average
     # would let the many fine particles hide an unconverged coarse interior
-    wp.atomic_add(err_sum, 0, wp.float64(m[i] * err))
-    wp.atomic_add(err_sum, 1, wp.float64(m[i]))
-    wp.atomic_max(err_max, 0, err)
+    # spread over ERROR_SLOTS addresses: one address taking every thread's float64 atomics
+    # serialises them (pressure_convergence_kernel adds the slots up)
+    slot = i % ERROR_SLOTS
+    wp.atomic_add(err_sum, 2 * slot, wp.float64(m[i] * err))
+    wp.atomic_add(err_sum, 2 * slot + 1, wp.float64(m[i]))
+    wp.atomic_max(err_max, slot, err)
     diag = a_ii[i]
     if wp.abs(diag) > 1.0e-20:
         pi = wp.max(pi + relaxation * (rho0 - rho_pred) / diag, 0.0)
@@ -447,11 +452,18 @@ def pressure_convergence_kernel(
     """
     n = it[0] + 1
     it[0] = n
+    num = wp.float64(0.0)
+    den = wp.float64(0.0)
+    emax = float(0.0)
+    for k in range(ERROR_SLOTS):
+        num += err_sum[2 * k]
+        den += err_sum[2 * k + 1]
+        emax = wp.max(emax, err_max[k])
     avg = float(0.0)
-    if err_sum[1] > wp.float64(0.0):
-        avg = float(err_sum[0] / err_sum[1])
+    if den > wp.float64(0.0):
+        avg = float(num / den)
     avg_out[0] = avg
-    max_out[0] = err_max[0]
+    max_out[0] = emax
     go = 1
     if n >= max_iterations:
         go = 0

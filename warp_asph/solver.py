@@ -103,8 +103,8 @@ class Solver:
         self.model = model
         dev = model.device
         self.dt = wp.zeros(1, dtype=float, device=dev)
-        self.err_sum = wp.zeros(2, dtype=wp.float64, device=dev)
-        self.err_max = wp.zeros(1, dtype=float, device=dev)
+        self.err_sum = wp.zeros(2 * int(iisph.ERROR_SLOTS), dtype=wp.float64, device=dev)
+        self.err_max = wp.zeros(int(iisph.ERROR_SLOTS), dtype=float, device=dev)
         # device-side loop control (capture_while): pressure iteration count and flag,
         # the last sweep's errors, time, frame end, per-step records of the device loop
         self.it = wp.zeros(1, dtype=wp.int32, device=dev)
