@@ -45,3 +45,16 @@ def example_front(root):
     wall = time.perf_counter() - t0
     print("uniform front errors: " + ", ".join(f"T={t:.2f}: {100 * e:+.1f}%" for t, e in zip(T, err)))
     return T, err, n, wall
+
+
+def equivalent_depth(position, mass, rest_density: float, area: float):
+    """Volume-equivalent depth of each particle: the mass above it (half its own) over rho_0 and
+    the tank's cross-section, d = M_above / (rho_0 A).  At rest p = g M_above / A exactly,
+    whatever the packing."""
+    import numpy as np
+
+    m = np.asarray(mass, dtype=np.float64)
+    order = np.argsort(-np.asarray(position)[:, 1])
+    above = np.empty(len(m))
+    above[order] = np.cumsum(m[order]) - 0.5 * m[order]
+    return above / (rest_density * area)

@@ -2,7 +2,7 @@
 
 import time
 
-from conftest import DEVICE, run_dam_break_front
+from conftest import DEVICE, equivalent_depth, run_dam_break_front
 import numpy as np
 import pytest
 
@@ -62,10 +62,7 @@ def test_adaptive_tank_density_pressure_mass(settled_tank):
     per_class: dict[int, list] = {}
     for snap in snapshots:
         xs, ms, pr = snap["position"], snap["mass"].astype(np.float64), snap["pressure"]
-        order = np.argsort(-xs[:, 1])
-        above = np.empty(len(ms))
-        above[order] = np.cumsum(ms[order]) - 0.5 * ms[order]
-        depth = above / (1000.0 * 1.2)
+        depth = equivalent_depth(xs, ms, 1000.0, 1.2)
         ratio = pr / (1000.0 * G * np.maximum(depth, 1e-9))
         size_class = np.round(np.log2(ms / m_min)).astype(int)
         for q in np.unique(size_class):

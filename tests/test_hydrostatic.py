@@ -1,7 +1,7 @@
 """Hydrostatic tank (VALIDATION.md): at rest p = rho_0 g depth, density error within the
 solver tolerance, speeds decaying to about zero."""
 
-from conftest import DEVICE
+from conftest import DEVICE, equivalent_depth
 import numpy as np
 import pytest
 
@@ -61,10 +61,7 @@ def _layer_ratios(scene, sim, H, snaps):
     per = []
     for sn in snaps:
         xs, ps, m = sn["position"], sn["pressure"], sn["mass"].astype(np.float64)
-        order = np.argsort(-xs[:, 1])
-        above = np.empty(len(m))
-        above[order] = np.cumsum(m[order]) - 0.5 * m[order]
-        depth = above / (1000.0 * area)
+        depth = equivalent_depth(xs, m, 1000.0, area)
         out = {}
         for d in np.arange(0.5 * dx, H, dx):
             layer = np.abs(depth - d) < 0.5 * dx

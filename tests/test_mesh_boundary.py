@@ -1,7 +1,7 @@
 """Mesh obstacles (mesh_boundary.py): loading, wall density against the exact box integral,
 no tunnelling, fluid at rest on a mesh floor."""
 
-from conftest import DEVICE
+from conftest import DEVICE, equivalent_depth
 import numpy as np
 import pytest
 import warp as wp
@@ -367,10 +367,7 @@ def test_hydrostatic_on_mesh_floor(tmp_path):
     assert abs(rho[floor].mean() / 1000.0 - 1.0) < 0.005
     # pressure hydrostatic (test_hydrostatic.py's measure: volume-equivalent depth, layers deeper than h)
     m = p["mass"].astype(np.float64)
-    order = np.argsort(-x[:, 1])
-    above = np.empty(len(m))
-    above[order] = np.cumsum(m[order]) - 0.5 * m[order]
-    depth = above / (1000.0 * W)
+    depth = equivalent_depth(x, m, 1000.0, W)
     h = float(sim.state.numpy("h").max())
     ratios = []
     for d in np.arange(0.5 * dx, H, dx):

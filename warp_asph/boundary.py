@@ -332,6 +332,23 @@ def segment_box_entry(x0: wp.vec3, x1: wp.vec3, lo: wp.vec3, hi: wp.vec3, dim: i
     return wp.vec2(2.0, -1.0)
 
 
+@wp.func
+def clamp_into_domain(xi: wp.vec3, vi: wp.vec3, e: float, dim: int, domain_lo: wp.vec3, domain_hi: wp.vec3):
+    """Clamp a position e inside the domain box and remove the velocity into the wall it touches."""
+    for a in range(dim):
+        lo_a = domain_lo[a] + e
+        hi_a = domain_hi[a] - e
+        if xi[a] < lo_a:
+            xi[a] = lo_a
+            if vi[a] < 0.0:
+                vi[a] = 0.0
+        if xi[a] > hi_a:
+            xi[a] = hi_a
+            if vi[a] > 0.0:
+                vi[a] = 0.0
+    return xi, vi
+
+
 @wp.kernel
 def enforce_walls(
     x_old: wp.array(dtype=wp.vec3),
@@ -401,16 +418,6 @@ def enforce_walls(
                     if vi[ax] < 0.0:
                         vi[ax] = 0.0
     # domain: clamp
-    for a in range(dim):
-        lo_a = domain_lo[a] + e
-        hi_a = domain_hi[a] - e
-        if xi[a] < lo_a:
-            xi[a] = lo_a
-            if vi[a] < 0.0:
-                vi[a] = 0.0
-        if xi[a] > hi_a:
-            xi[a] = hi_a
-            if vi[a] > 0.0:
-                vi[a] = 0.0
+    xi, vi = clamp_into_domain(xi, vi, e, dim, domain_lo, domain_hi)
     x[i] = xi
     v[i] = vi

@@ -78,7 +78,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from .boundary import BoundaryTables, box_influence, box_value, inside_box, orthant_tables, wall_density, wall_density_dh
+from .boundary import BoundaryTables, clamp_into_domain, orthant_tables, wall_density, wall_density_dh
 
 
 class MeshError(ValueError):
@@ -520,32 +520,6 @@ def mesh_wall_density_dh(x: wp.vec3, h: float, dim: int, mw: MeshWalls) -> float
 
 
 @wp.func
-def _box_value_or_inside(x: wp.vec3, h: float, lo: wp.vec3, hi: wp.vec3, dim: int, tab: BoundaryTables) -> float:
-    if box_influence(x, h, lo, hi, dim) == 0:
-        return float(inside_box(x, lo, hi, dim))
-    return box_value(x, h, lo, hi, dim, tab)
-
-
-@wp.func
-def _box_walls_value(
-    x: wp.vec3,
-    h: float,
-    dim: int,
-    domain_lo: wp.vec3,
-    domain_hi: wp.vec3,
-    obstacles_lo: wp.array(dtype=wp.vec3),
-    obstacles_hi: wp.array(dtype=wp.vec3),
-    tab: BoundaryTables,
-) -> float:
-    """lambda of the box walls without its gradient (boundary.wall_density's value)."""
-    val = 1.0 - _box_value_or_inside(x, h, domain_lo, domain_hi, dim, tab)
-    for k in range(obstacles_lo.shape[0]):
-        val += _box_value_or_inside(x, h, obstacles_lo[k], obstacles_hi[k], dim, tab)
-    return val
-
-
-
-@wp.func
 def walls_density(
     x: wp.vec3,
     h: float,
@@ -603,7 +577,7 @@ def walls_density_dh(
     if mw.combine_union == 0:
         return db + dm
     lm = _table(mw.lam, a, mw.n)
-    lb = _box_walls_value(x, h, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi, tab)
+    lb = wall_density(x, h, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi, tab)[0]
     return (1.0 - lm) * db + (1.0 - lb) * dm
 
 
@@ -676,17 +650,7 @@ def enforce_mesh_walls(
             if vn < 0.0:
                 vi = vi - vn * nrm
     # the domain box stays the outermost wall
-    for a in range(dim):
-        lo_a = domain_lo[a] + e
-        hi_a = domain_hi[a] - e
-        if xt[a] < lo_a:
-            xt[a] = lo_a
-            if vi[a] < 0.0:
-                vi[a] = 0.0
-        if xt[a] > hi_a:
-            xt[a] = hi_a
-            if vi[a] > 0.0:
-                vi[a] = 0.0
+    xt, vi = clamp_into_domain(xt, vi, e, dim, domain_lo, domain_hi)
     if dim == 2:
         xt = wp.vec3(xt[0], xt[1], 0.0)
         vi = wp.vec3(vi[0], vi[1], 0.0)

@@ -10,7 +10,7 @@ Layout: ``start[i] .. end[i]`` indexes ``index``; particle i's own index is in i
 list (the density's self term), the other kernels skip it.  Built by count -> segment
 allocation (atomic) -> fill on the device.  The pair capacity is sized on the host; in the host step it
 is checked every step (one integer read), in the captured device loop a fill past the
-capacity is cut and counted in ``overflow``, which the solver reads once per frame and
+capacity is cut and counted in ``overflow``, which the solver reads once per advance_to and
 answers by growing the capacity (warning printed: a frame with cut lists).
 """
 
@@ -24,28 +24,60 @@ from .kernels import pair_support
 MAX_LEVELS = 12
 
 
+@wp.func
+def visit_candidate(
+    j: int,
+    xi: wp.vec3,
+    hi: float,
+    x: wp.array(dtype=wp.vec3),
+    h: wp.array(dtype=float),
+    fill: int,
+    k: int,
+    capacity: int,
+    index: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+) -> int:
+    """One hash-grid candidate: if inside the pair support, count it (and in the fill pass store it at k)."""
+    if wp.length(xi - x[j]) < pair_support(hi, h[j]):
+        if fill == 1:
+            if k < capacity:
+                index[k] = j
+            else:
+                wp.atomic_add(overflow, 0, 1)
+        return k + 1
+    return k
+
+
 @wp.kernel
-def count_neighbours_kernel(
+def grid_pass_kernel(
     grid: wp.uint64,
     x: wp.array(dtype=wp.vec3),
     h: wp.array(dtype=float),
     h_max: float,
+    fill: int,
+    start: wp.array(dtype=wp.int32),
+    capacity: int,
     counts: wp.array(dtype=wp.int32),
     candidates: wp.array(dtype=wp.int32),
+    index: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
 ):
+    """One grid of cell h_max, query radius (h_i + h_max) / 2.  fill = 0: count; 1: store."""
     i = wp.tid()
     xi = x[i]
     hi = h[i]
-    c = int(0)
+    k = int(0)
+    if fill == 1:
+        k = start[i]
     cand = int(0)
     query = wp.hash_grid_query(grid, xi, 0.5 * (hi + h_max))
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         cand += 1
-        if wp.length(xi - x[j]) < pair_support(hi, h[j]):
-            c += 1
-    counts[i] = c
-    candidates[i] = cand
+        k = visit_candidate(j, xi, hi, x, h, fill, k, capacity, index, overflow)
+    if fill == 0:
+        counts[i] = k
+        candidates[i] = cand
 
 
 @wp.kernel
@@ -63,32 +95,6 @@ def allocate_segments_kernel(
 
 
 @wp.kernel
-def fill_neighbours_kernel(
-    grid: wp.uint64,
-    x: wp.array(dtype=wp.vec3),
-    h: wp.array(dtype=float),
-    h_max: float,
-    start: wp.array(dtype=wp.int32),
-    capacity: int,
-    index: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-):
-    i = wp.tid()
-    xi = x[i]
-    hi = h[i]
-    k = start[i]
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
-        if wp.length(xi - x[j]) < pair_support(hi, h[j]):
-            if k < capacity:
-                index[k] = j
-            else:
-                wp.atomic_add(overflow, 0, 1)
-            k += 1
-
-
-@wp.kernel
 def level_kernel(h: wp.array(dtype=float), inv_h_min: float, n_levels: int, level: wp.array(dtype=wp.int32)):
     """Size level of a particle: floor(log2(h / h_min)), clamped to the levels in use."""
     i = wp.tid()
@@ -97,60 +103,39 @@ def level_kernel(h: wp.array(dtype=float), inv_h_min: float, n_levels: int, leve
 
 
 @wp.kernel
-def count_neighbours_levels_kernel(
+def levels_pass_kernel(
     grids: wp.array(dtype=wp.uint64),
     cell: wp.array(dtype=float),
     n_levels: int,
     x: wp.array(dtype=wp.vec3),
     h: wp.array(dtype=float),
+    fill: int,
+    start: wp.array(dtype=wp.int32),
+    capacity: int,
     counts: wp.array(dtype=wp.int32),
     candidates: wp.array(dtype=wp.int32),
+    index: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
 ):
-    """As count_neighbours_kernel, level by level: level L holds the particles with
+    """As grid_pass_kernel, level by level: level L holds the particles with
     h in [h_min 2^L, h_min 2^(L+1)) in a grid of that cell size, queried (group L) with
     the largest pair support against it, (h_i + cell_L) / 2."""
     i = wp.tid()
     xi = x[i]
     hi = h[i]
-    c = int(0)
+    k = int(0)
+    if fill == 1:
+        k = start[i]
     cand = int(0)
     for L in range(n_levels):
         query = wp.hash_grid_query(grids[L], xi, 0.5 * (hi + cell[L]), L)
         j = int(0)
         while wp.hash_grid_query_next(query, j):
             cand += 1
-            if wp.length(xi - x[j]) < pair_support(hi, h[j]):
-                c += 1
-    counts[i] = c
-    candidates[i] = cand
-
-
-@wp.kernel
-def fill_neighbours_levels_kernel(
-    grids: wp.array(dtype=wp.uint64),
-    cell: wp.array(dtype=float),
-    n_levels: int,
-    x: wp.array(dtype=wp.vec3),
-    h: wp.array(dtype=float),
-    start: wp.array(dtype=wp.int32),
-    capacity: int,
-    index: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-):
-    i = wp.tid()
-    xi = x[i]
-    hi = h[i]
-    k = start[i]
-    for L in range(n_levels):
-        query = wp.hash_grid_query(grids[L], xi, 0.5 * (hi + cell[L]), L)
-        j = int(0)
-        while wp.hash_grid_query_next(query, j):
-            if wp.length(xi - x[j]) < pair_support(hi, h[j]):
-                if k < capacity:
-                    index[k] = j
-                else:
-                    wp.atomic_add(overflow, 0, 1)
-                k += 1
+            k = visit_candidate(j, xi, hi, x, h, fill, k, capacity, index, overflow)
+    if fill == 0:
+        counts[i] = k
+        candidates[i] = cand
 
 
 class LevelGrids:
@@ -204,16 +189,16 @@ class NeighbourLists:
     def reserve(self, capacity: int, pair_capacity: int) -> None:
         if capacity > self.capacity:
             self.capacity = int(capacity)
-            self.counts = wp.zeros(self.capacity + 1, dtype=wp.int32, device=self.device)
-            self.start = wp.zeros(self.capacity + 1, dtype=wp.int32, device=self.device)
-            self.end = wp.zeros(self.capacity + 1, dtype=wp.int32, device=self.device)
+            self.counts = wp.zeros(self.capacity, dtype=wp.int32, device=self.device)
+            self.start = wp.zeros(self.capacity, dtype=wp.int32, device=self.device)
+            self.end = wp.zeros(self.capacity, dtype=wp.int32, device=self.device)
             self.candidates = wp.zeros(self.capacity, dtype=wp.int32, device=self.device)
         if pair_capacity > self.pair_capacity:
             self.pair_capacity = int(pair_capacity)
             self.index = wp.zeros(self.pair_capacity, dtype=wp.int32, device=self.device)
 
     def build(self, grid: wp.HashGrid, x, h, n: int, h_max: float, check: bool, levels: LevelGrids | None = None) -> None:
-        """Count, scan, fill.  ``check``: read the total on the host and grow first (host step).
+        """Count, allocate segments, fill.  ``check``: read the total on the host and grow first (host step).
 
         ``levels``: query the level grids instead of the one grid of cell h_max.
         """
@@ -221,15 +206,11 @@ class NeighbourLists:
         if n > self.capacity:
             self.reserve(max(n, 2 * self.capacity), max(self.pair_capacity, n * self.pairs_per_particle))
         if levels is not None:
-            wp.launch(
-                count_neighbours_levels_kernel,
-                dim=n,
-                inputs=[levels.ids, levels.cells, levels.n_levels, x, h],
-                outputs=[self.counts, self.candidates],
-                device=dev,
-            )
+            kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, x, h]
         else:
-            wp.launch(count_neighbours_kernel, dim=n, inputs=[grid.id, x, h, float(h_max)], outputs=[self.counts, self.candidates], device=dev)
+            kernel, head = grid_pass_kernel, [grid.id, x, h, float(h_max)]
+        tail = [self.counts, self.candidates, self.index, self.overflow]
+        wp.launch(kernel, dim=n, inputs=head + [0, self.start, self.pair_capacity] + tail, device=dev)
         # segments by atomic allocation, not a prefix scan: the scan's scratch memory is not
         # graph-safe (an illegal access on replay at 1 M particles, H100); the segments'
         # order then varies on the GPU, each particle's own list does not
@@ -239,25 +220,14 @@ class NeighbourLists:
             total = int(self.total.numpy()[0])
             if total > self.pair_capacity:
                 self.reserve(self.capacity, int(1.25 * total) + 1)
-        if levels is not None:
-            wp.launch(
-                fill_neighbours_levels_kernel,
-                dim=n,
-                inputs=[levels.ids, levels.cells, levels.n_levels, x, h, self.start, self.pair_capacity],
-                outputs=[self.index, self.overflow],
-                device=dev,
-            )
-            return
-        wp.launch(
-            fill_neighbours_kernel,
-            dim=n,
-            inputs=[grid.id, x, h, float(h_max), self.start, self.pair_capacity],
-            outputs=[self.index, self.overflow],
-            device=dev,
-        )
+                tail[2] = self.index
+        wp.launch(kernel, dim=n, inputs=head + [1, self.start, self.pair_capacity] + tail, device=dev)
+
+    def totals(self, n: int) -> tuple[int, int]:
+        """(candidates tested, neighbours found) by the last build (diagnostic; host reads)."""
+        return int(self.candidates.numpy()[:n].astype("int64").sum()), int(self.total.numpy()[0])
 
     def candidates_per_neighbour(self, n: int) -> float:
         """Candidates the last build tested per neighbour found (diagnostic; reads two sums)."""
-        c = self.candidates.numpy()[:n].astype("int64").sum()
-        k = int(self.total.numpy()[0])
+        c, k = self.totals(n)
         return float(c) / max(k, 1)

@@ -339,9 +339,11 @@ class Solver:
     def advance_to(self, state: ParticleArrays, time: float, t_end: float) -> tuple[float, list[StepStats]]:
         """Steps from ``time`` to ``t_end`` with the loop on the device; returns (new time, per-step stats).
 
-        On CUDA the loop (steps, each with its pressure iteration) is captured once as a
-        graph of conditional nodes and replayed: one launch and one read-back per call.
-        Elsewhere it runs eagerly through the same code.
+        On CUDA one step (with its pressure iteration as a conditional node) is captured
+        once as a graph and replayed, with one read of the continue flag per step (the
+        grid sort's scratch memory may not live in a conditional body, so the step loop
+        itself cannot be one); the records are read once per call.  Elsewhere the loop
+        runs eagerly through the same code (wp.capture_while).
         """
         if not self.supports_device_loop:
             raise RuntimeError("advance_to needs a solver without host-side stages (adaptivity)")
