@@ -19,7 +19,7 @@ from warp_asph import Simulation
 from warp_asph.scene import parse_scene
 
 
-def dam_break_3d(n_target: int):
+def dam_break_3d(n_target: int, density_relaxation: float | None = None):
     lo, hi = [0.0, 0.0, 0.0], [0.4, 0.8, 0.6]
     vol = np.prod(np.subtract(hi, lo))
     dx = (vol / n_target) ** (1.0 / 3.0)
@@ -27,7 +27,7 @@ def dam_break_3d(n_target: int):
         {
             "simulation": {"dimension": 3, "domain_min": [0, 0, 0], "domain_max": [1.6, 1.0, 0.6], "gravity": [0, -9.81, 0], "max_particles": 100_000_000},
             "fluid": {"spacing": float(dx), "viscosity": 0.01, "block": [{"min": lo, "max": hi}]},
-            "solver": {"tolerance": 0.001},
+            "solver": {"tolerance": 0.001} | ({} if density_relaxation is None else {"density_relaxation": density_relaxation}),
         }
     )
 
@@ -67,6 +67,7 @@ def measure(scene, device, warmup: int, steps: int, host_loop: bool = False, fra
         "loop": "host" if host_loop else "device",
         "particles": sim.particle_count,
         "spacing": scene.fluid.spacing,
+        "density_relaxation": scene.solver.density_relaxation,
         "steps": len(its),
         "ms_per_step_median": 1000 * float(np.median(per_step)),
         "ms_per_iteration": 1000 * float(np.median(per_it)),
@@ -85,13 +86,15 @@ def main():
     ap.add_argument("--warmup", type=int, default=10)
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--host-loop", action="store_true", help="also time the step-by-step host path")
+    ap.add_argument("--density-relaxation", type=float, nargs="+", default=[None], help="[solver] density_relaxation values (default: the scene default)")
     args = ap.parse_args()
     wp.config.log_level = 30  # warnings only: no banner, no per-module load lines
     wp.init()
     for n in args.particles:
-        print(json.dumps(measure(dam_break_3d(n), args.device, args.warmup, args.steps)), flush=True)
-        if args.host_loop:
-            print(json.dumps(measure(dam_break_3d(n), args.device, args.warmup, args.steps, host_loop=True)), flush=True)
+        for k in args.density_relaxation:
+            print(json.dumps(measure(dam_break_3d(n, k), args.device, args.warmup, args.steps)), flush=True)
+            if args.host_loop:
+                print(json.dumps(measure(dam_break_3d(n, k), args.device, args.warmup, args.steps, host_loop=True)), flush=True)
 
 
 if __name__ == "__main__":

@@ -97,8 +97,6 @@ def test_adaptive_tank_mass_follows_depth(settled_tank):
     assert all(b >= a for a, b in zip(med, med[1:])) and med[-1] > 3 * med[0], med
 
 
-@pytest.mark.xfail(strict=True, reason="not robustly at rest: intermittent sliding of the coarse floor layer (bursts of "
-                   "0.5 m/s); at 2.1 s mean 6.4 mm/s passes, p99 2.7 cm/s misses 2.4 cm/s; docs/validation.md")
 def test_adaptive_tank_at_rest(settled_tank):
     scene, sim, _, _, _ = settled_tank
     v = np.linalg.norm(sim.particles()["velocity"], axis=1)

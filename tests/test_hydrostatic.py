@@ -120,3 +120,29 @@ def test_hydrostatic_near_surface_layers(settled, request):
     near = [(d, r) for d, r, _, _ in rows if h < d <= 2 * h]
     assert near
     assert all(abs(r - 1.0) < 0.05 for _, r in near), near
+
+
+def test_deep_coarse_tank_at_rest():
+    """A 2-D tank 20 particles deep (1.2 x 0.6 m at 0.03 m) settles at the default tolerance.
+
+    With the original one-step density correction (solver.density_relaxation = 1) this
+    tank never came to rest: its floor layer jittered at 0.4-0.8 m/s after 0.6 s
+    (docs/validation.md); the relaxed source term (iisph.py) is what this checks.
+    """
+    scene = parse_scene({
+        "simulation": {"dimension": 2, "domain_min": [0, 0], "domain_max": [1.2, 0.9], "gravity": [0, -G]},
+        "fluid": {"spacing": 0.03, "viscosity": 0.3, "block": [{"min": [0, 0], "max": [1.2, 0.6]}]},
+    })
+    sim = Simulation(scene, device=DEVICE)
+    sim.advance(0.8)
+    c = np.sqrt(G * 0.6)
+    steps = []
+    worst = []
+    for _ in range(10):
+        steps += sim.advance(0.02)
+        v = np.linalg.norm(sim.particles()["velocity"], axis=1)
+        worst.append((np.percentile(v, 99), v.mean(), v.max()))
+    p99, mean, vmax = (max(w[k] for w in worst) for k in range(3))
+    print(f"over the last 0.2 s: p99 {p99:.4f} mean {mean:.4f} max {vmax:.4f} m/s (c = {c:.3f} m/s)")
+    assert p99 < 0.01 * c and mean < 0.003 * c and vmax < 0.1 * c
+    assert max(s.avg_density_error for s in steps) <= scene.solver.tolerance * 1.0001

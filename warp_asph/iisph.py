@@ -6,8 +6,22 @@ With P_i = p_i / (rho_i^2 Omega_i) and pair support h_ij = (h_i + h_j) / 2:
     a_i^p        = -sum_j m_j (P_i + P_j) grad W_ij - 2 P_i gw_i                 (8) + wall
     drho_i/dt    = (1/Omega_i) [ sum_j m_j v_ij . grad W_ij + v_i . gw_i ]       (6) + wall
     (A p)_i      = dt^2 / Omega_i [ sum_j m_j (a_i^p - a_j^p) . grad W_ij + a_i^p . gw_i ]
-    rho_adv_i    = rho_i + dt drho_i/dt (v_adv)
+    rho_adv_i    = rho_0 + kappa (rho_i - rho_0) + dt drho_i/dt (v_adv)
     A p          = rho_0 - rho_adv     (solved by relaxed Jacobi, p >= 0)
+
+Density-error relaxation, kappa = [solver] density_relaxation: Ihmsen et al.'s source
+term (kappa = 1, SPEC 5) removes the whole current density error within one step, with
+velocities ~ error h / dt.  The error left at the start of a step is mostly the last
+solve's own residual, and removing it in full every step drove settled tanks into a
+jitter that did not decay (uniform 0.03 m tank at 0.1 %: floor layer at 0.4-0.8 m/s
+after 0.6 s; 2-D adaptive tank: bursts of 0.5-1 m/s in the coarse floor layer;
+docs/validation.md).  kappa < 1 removes that share per step, as Asai et al. 2012 relax
+the density-invariance term ("A stabilized incompressible SPH method by relaxing the
+density invariance condition", J. Appl. Math.).  The error reported and held to the
+tolerance is the predicted error of the real density,
+(rho_i + dt drho/dt + (A p)_i - rho_0) / rho_0 = relaxed residual + (1 - kappa)(rho_i - rho_0) / rho_0,
+so kappa < 1 costs iterations (the relaxed system must be solved to about kappa times the
+tolerance), not accuracy.
 
 where gw_i = rho_0 grad lambda_i is the walls' counterpart of sum_j m_j grad W_ij
 (boundary.py) and the wall pressure is the particle's own, mirrored.  The
@@ -234,11 +248,12 @@ def iisph_setup(
     fp: FluidParams,
     dt: wp.array(dtype=float),
     warm_start: float,
+    kappa: float,
     rho_adv: wp.array(dtype=float),
     a_ii: wp.array(dtype=float),
     p: wp.array(dtype=float),
 ):
-    """Source term rho_adv, diagonal a_ii, warm start p = warm_start * p_prev (SPEC 5: 1/2).
+    """Source term rho_adv (relaxed by kappa, module docstring), diagonal a_ii, warm start p = warm_start * p_prev (SPEC 5: 1/2).
 
     (A p)_i depends on p_i through a_i^p (coefficient D_i = -(sum_j m_j grad W_ij + 2 gw_i) / (rho_i^2 Omega_i))
     and through every a_j^p (coefficient +m_i grad W_ij / (rho_i^2 Omega_i)), so
@@ -268,7 +283,8 @@ def iisph_setup(
     om = omega[i]
     rho_i = rho[i]
     dti = dt[0]
-    rho_adv[i] = rho_i + dti * div / om
+    rho0 = fp.rest_density
+    rho_adv[i] = rho0 + kappa * (rho_i - rho0) + dti * div / om
     c = 1.0 / (rho_i * rho_i * om)
     d_i = -c * (sum_grad + 2.0 * gwi)
     a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + gwi) - c * m[i] * sum_grad2)
@@ -316,6 +332,7 @@ def pressure_update(
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
     gw: wp.array(dtype=wp.vec3),
     a_p: wp.array(dtype=wp.vec3),
@@ -324,15 +341,18 @@ def pressure_update(
     fp: FluidParams,
     dt: wp.array(dtype=float),
     relaxation: float,
+    kappa: float,
     p: wp.array(dtype=float),
     err_sum: wp.array(dtype=wp.float64),
     err_max: wp.array(dtype=float),
 ):
     """One relaxed Jacobi sweep: p_i <- max(0, p_i + omega (rho_0 - rho_adv_i - (A p)_i) / a_ii).
 
-    The density error of the current iterate, (rho_adv + A p - rho_0) / rho_0, is
-    accumulated (mass-weighted: err_sum = (sum m_i err_i, sum m_i)) before the update: counted where the particle is compressed or
-    carries pressure (a free-surface particle below rest density with p = 0 is not an error).
+    The real density error of the current iterate, e_i = (rho_i + dt drho/dt + (A p)_i - rho_0) / rho_0
+    (the relaxed residual plus the share (1 - kappa) left for later steps, module
+    docstring), is accumulated mass-weighted (err_sum per slot: sum m_i e_i, sum m_i) before
+    the update: counted where the particle is compressed or carries pressure (a
+    free-surface particle below rest density with p = 0 is not an error).
     """
     i = wp.tid()
     xi = x[i]
@@ -353,7 +373,7 @@ def pressure_update(
     rho0 = fp.rest_density
     rho_pred = rho_adv[i] + ap
     pi = p[i]
-    err = (rho_pred - rho0) / rho0
+    err = (rho_pred + (1.0 - kappa) * (rho[i] - rho0) - rho0) / rho0
     if pi <= 0.0:
         err = wp.max(err, 0.0)
     else:

@@ -129,6 +129,12 @@ class SolverConfig:
     """initial pressure of a step as a fraction of the previous step's (SPEC 5, Ihmsen et al.).
     1.0 takes 31 % fewer iterations on the dam break but the hydrostatic tanks no longer
     come to rest (docs/performance.md)"""
+    density_relaxation: float = 0.3
+    """kappa: share of the current density error the pressure removes within one step
+    (source term rho_0 + kappa (rho_i - rho_0) + dt div v, after Asai et al. 2012; iisph.py).
+    1.0 is the original IISPH source term: 2.2 x faster on the 2-D dam break at the same
+    front error, but settled tanks keep jittering (docs/validation.md).  The tolerance
+    applies to the real density error either way"""
     cfl: float = 0.4
     """CFL factor lambda: dt = lambda min_i h_i / |v_i|"""
     dt_min: float = 1.0e-6
@@ -434,13 +440,14 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         if min(hi[k] - lo[k] for k in range(dim)) < dx:
             raise SceneError(name, f"smaller than one particle spacing ({dx})")
     sv = _table(doc, "solver")
-    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h"})
+    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h"})
     solver = SolverConfig(
         tolerance=_number(sv, "tolerance", "solver", 0.001, positive=True),
         max_iterations=_number(sv, "max_iterations", "solver", 100, positive=True, integer=True),
         min_iterations=_number(sv, "min_iterations", "solver", 2, positive=True, integer=True),
         relaxation=_number(sv, "relaxation", "solver", 0.5, positive=True),
         warm_start=_number(sv, "warm_start", "solver", 0.5, nonneg=True),
+        density_relaxation=_number(sv, "density_relaxation", "solver", SolverConfig.density_relaxation, positive=True),
         cfl=_number(sv, "cfl", "solver", 0.4, positive=True),
         dt_min=_number(sv, "dt_min", "solver", 1.0e-6, positive=True),
         dt_max=_number(sv, "dt_max", "solver", 0.005, positive=True),
@@ -455,6 +462,8 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         raise SceneError("solver.warm_start", f"must be in [0, 1], got {solver.warm_start}")
     if solver.relaxation > 1.0:
         raise SceneError("solver.relaxation", f"must be in (0, 1], got {solver.relaxation}")
+    if solver.density_relaxation > 1.0:
+        raise SceneError("solver.density_relaxation", f"must be in (0, 1], got {solver.density_relaxation}")
 
     ad = _table(doc, "adaptivity")
     _no_unknown(ad, "adaptivity", {"enabled", "ratio", "phi_max", "blending", "split_patterns"})
