@@ -12,12 +12,15 @@ from warp_asph.scene import parse_scene
 G = 9.81
 
 
-def _adaptive_tank(ratio=100.0, viscosity=0.3):
+def _adaptive_tank(ratio=100.0, viscosity=0.3, density_relaxation=0.3):
+    """The settling setting of the solver (scene.SolverConfig.density_relaxation): with the
+    default 1.0 the coarse floor layer of this tank slides in bursts of 0.5-1 m/s."""
     return parse_scene(
         {
             "simulation": {"dimension": 2, "domain_min": [0, 0], "domain_max": [1.2, 0.9], "gravity": [0, -G]},
             "fluid": {"spacing": 0.01, "viscosity": viscosity, "block": [{"min": [0, 0], "max": [1.2, 0.6]}]},
             "adaptivity": {"enabled": True, "ratio": ratio},
+            "solver": {"density_relaxation": density_relaxation},
         }
     )
 

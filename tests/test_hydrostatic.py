@@ -125,13 +125,15 @@ def test_hydrostatic_near_surface_layers(settled, request):
 def test_deep_coarse_tank_at_rest():
     """A 2-D tank 20 particles deep (1.2 x 0.6 m at 0.03 m) settles at the default tolerance.
 
-    With the original one-step density correction (solver.density_relaxation = 1) this
-    tank never came to rest: its floor layer jittered at 0.4-0.8 m/s after 0.6 s
-    (docs/validation.md); the relaxed source term (iisph.py) is what this checks.
+    With the original one-step density correction (solver.density_relaxation = 1, the
+    default) this tank never comes to rest: its floor layer jitters at 0.4-0.8 m/s after
+    0.6 s (docs/validation.md).  The relaxed source term (iisph.py) at the setting the
+    solver documents for settling scenes is what this checks.
     """
     scene = parse_scene({
         "simulation": {"dimension": 2, "domain_min": [0, 0], "domain_max": [1.2, 0.9], "gravity": [0, -G]},
         "fluid": {"spacing": 0.03, "viscosity": 0.3, "block": [{"min": [0, 0], "max": [1.2, 0.6]}]},
+        "solver": {"density_relaxation": 0.3},
     })
     sim = Simulation(scene, device=DEVICE)
     sim.advance(0.8)
@@ -146,3 +148,17 @@ def test_deep_coarse_tank_at_rest():
     print(f"over the last 0.2 s: p99 {p99:.4f} mean {mean:.4f} max {vmax:.4f} m/s (c = {c:.3f} m/s)")
     assert p99 < 0.01 * c and mean < 0.003 * c and vmax < 0.1 * c
     assert max(s.avg_density_error for s in steps) <= scene.solver.tolerance * 1.0001
+
+
+@pytest.mark.xfail(strict=True, reason="the default one-step density correction keeps a deep tank jittering; docs/validation.md")
+def test_deep_coarse_tank_at_rest_with_default_solver():
+    """The same tank with the default density_relaxation = 1: the floor layer jitters (p99 0.49 m/s at 1 s)."""
+    scene = parse_scene({
+        "simulation": {"dimension": 2, "domain_min": [0, 0], "domain_max": [1.2, 0.9], "gravity": [0, -G]},
+        "fluid": {"spacing": 0.03, "viscosity": 0.3, "block": [{"min": [0, 0], "max": [1.2, 0.6]}]},
+    })
+    sim = Simulation(scene, device=DEVICE)
+    sim.advance(1.0)
+    v = np.linalg.norm(sim.particles()["velocity"], axis=1)
+    print(f"default solver at 1 s: p99 {np.percentile(v, 99):.4f} m/s")
+    assert np.percentile(v, 99) < 0.01 * np.sqrt(G * 0.6)

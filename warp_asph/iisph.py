@@ -21,7 +21,8 @@ density invariance condition", J. Appl. Math.).  The error reported and held to 
 tolerance is the predicted error of the real density,
 (rho_i + dt drho/dt + (A p)_i - rho_0) / rho_0 = relaxed residual + (1 - kappa)(rho_i - rho_0) / rho_0,
 so kappa < 1 costs iterations (the relaxed system must be solved to about kappa times the
-tolerance), not accuracy.
+tolerance), and a step that starts far from rest density (a splash) ends above the
+tolerance, by at most (1 - kappa) of its starting error (pressure_convergence_kernel).
 
 where gw_i = rho_0 grad lambda_i is the walls' counterpart of sum_j m_j grad W_ij
 (boundary.py) and the wall pressure is the particle's own, mirrored.  The
@@ -348,11 +349,13 @@ def pressure_update(
 ):
     """One relaxed Jacobi sweep: p_i <- max(0, p_i + omega (rho_0 - rho_adv_i - (A p)_i) / a_ii).
 
-    The real density error of the current iterate, e_i = (rho_i + dt drho/dt + (A p)_i - rho_0) / rho_0
-    (the relaxed residual plus the share (1 - kappa) left for later steps, module
-    docstring), is accumulated mass-weighted (err_sum per slot: sum m_i e_i, sum m_i) before
-    the update: counted where the particle is compressed or carries pressure (a
-    free-surface particle below rest density with p = 0 is not an error).
+    Two density errors of the current iterate are accumulated before the update,
+    mass-weighted (err_sum per slot: sum m_i e_i, sum m_i, sum m_i r_i): the real one,
+    e_i = (rho_i + dt drho/dt + (A p)_i - rho_0) / rho_0 (reported, with its maximum), and
+    the relaxed system's residual r_i = (rho_adv_i + (A p)_i - rho_0) / rho_0; e_i - r_i is
+    the share (1 - kappa) of the current error left for later steps (module docstring).
+    Each counts where the particle is compressed or carries pressure (a free-surface
+    particle below rest density with p = 0 is not an error).
     """
     i = wp.tid()
     xi = x[i]
@@ -373,18 +376,23 @@ def pressure_update(
     rho0 = fp.rest_density
     rho_pred = rho_adv[i] + ap
     pi = p[i]
-    err = (rho_pred + (1.0 - kappa) * (rho[i] - rho0) - rho0) / rho0
+    res = (rho_pred - rho0) / rho0
+    err = res + (1.0 - kappa) * (rho[i] - rho0) / rho0
     if pi <= 0.0:
         err = wp.max(err, 0.0)
+        res = wp.max(res, 0.0)
     else:
         err = wp.abs(err)
+        res = wp.abs(res)
     # mass-weighted (= volume-weighted) average: with adaptive sizes a per-particle average
     # would let the many fine particles hide an unconverged coarse interior
     # spread over ERROR_SLOTS addresses: one address taking every thread's float64 atomics
     # serialises them (pressure_convergence_kernel adds the slots up)
     slot = i % ERROR_SLOTS
-    wp.atomic_add(err_sum, 2 * slot, wp.float64(m[i] * err))
-    wp.atomic_add(err_sum, 2 * slot + 1, wp.float64(m[i]))
+    mi = wp.float64(m[i])
+    wp.atomic_add(err_sum, 3 * slot, mi * wp.float64(err))
+    wp.atomic_add(err_sum, 3 * slot + 1, mi)
+    wp.atomic_add(err_sum, 3 * slot + 2, mi * wp.float64(res))
     wp.atomic_max(err_max, slot, err)
     diag = a_ii[i]
     if wp.abs(diag) > 1.0e-20:
@@ -460,6 +468,7 @@ def pressure_convergence_kernel(
     min_iterations: int,
     max_iterations: int,
     tolerance: float,
+    kappa: float,
     it: wp.array(dtype=wp.int32),
     avg_out: wp.array(dtype=float),
     max_out: wp.array(dtype=float),
@@ -468,26 +477,34 @@ def pressure_convergence_kernel(
     """After a Jacobi sweep: count it, record the mass-weighted average error, decide whether to go on.
 
     SPEC 5: at least min_iterations, at most max_iterations, until the average density
-    error is at most the tolerance.
+    error is at most the tolerance: the real error e, or, with kappa < 1, the relaxed
+    residual r at most kappa * tolerance.  The second ends a step that starts with a large
+    error (a splash): its real error cannot drop below (1 - kappa) e_0 within the step, and
+    at the fixed point of the relaxed update (e = (1 - kappa) e + r) it is r / kappa, the
+    tolerance.
     """
     n = it[0] + 1
     it[0] = n
     num = wp.float64(0.0)
     den = wp.float64(0.0)
+    res = wp.float64(0.0)
     emax = float(0.0)
     for k in range(ERROR_SLOTS):
-        num += err_sum[2 * k]
-        den += err_sum[2 * k + 1]
+        num += err_sum[3 * k]
+        den += err_sum[3 * k + 1]
+        res += err_sum[3 * k + 2]
         emax = wp.max(emax, err_max[k])
     avg = float(0.0)
+    avg_res = float(0.0)
     if den > wp.float64(0.0):
         avg = float(num / den)
+        avg_res = float(res / den)
     avg_out[0] = avg
     max_out[0] = emax
     go = 1
     if n >= max_iterations:
         go = 0
-    elif n >= min_iterations and avg <= tolerance:
+    elif n >= min_iterations and (avg <= tolerance or avg_res <= kappa * tolerance):
         go = 0
     flag[0] = go
 

@@ -129,12 +129,14 @@ class SolverConfig:
     """initial pressure of a step as a fraction of the previous step's (SPEC 5, Ihmsen et al.).
     1.0 takes 31 % fewer iterations on the dam break but the hydrostatic tanks no longer
     come to rest (docs/performance.md)"""
-    density_relaxation: float = 0.3
+    density_relaxation: float = 1.0
     """kappa: share of the current density error the pressure removes within one step
     (source term rho_0 + kappa (rho_i - rho_0) + dt div v, after Asai et al. 2012; iisph.py).
-    1.0 is the original IISPH source term: 2.2 x faster on the 2-D dam break at the same
-    front error, but settled tanks keep jittering (docs/validation.md).  The tolerance
-    applies to the real density error either way"""
+    1.0 is the original IISPH source term, the fastest for moving fluid.  Scenes that must
+    settle (pools, tanks) want 0.3: with 1.0 a 2-D tank 20 particles deep keeps jittering
+    (floor layer at 0.4-0.8 m/s), with 0.3 it is at rest, at about 2.5 x the iterations;
+    on the 2-D dam break 0.3 costs 2.2 x the wall time at the same front error and ends
+    most steps above the tolerance (docs/validation.md)"""
     cfl: float = 0.4
     """CFL factor lambda: dt = lambda min_i h_i / |v_i|"""
     dt_min: float = 1.0e-6

@@ -103,7 +103,7 @@ class Solver:
         self.model = model
         dev = model.device
         self.dt = wp.zeros(1, dtype=float, device=dev)
-        self.err_sum = wp.zeros(2 * int(iisph.ERROR_SLOTS), dtype=wp.float64, device=dev)
+        self.err_sum = wp.zeros(3 * int(iisph.ERROR_SLOTS), dtype=wp.float64, device=dev)
         self.err_max = wp.zeros(int(iisph.ERROR_SLOTS), dtype=float, device=dev)
         # device-side loop control (capture_while): pressure iteration count and flag,
         # the last sweep's errors, time, frame end, per-step records of the device loop
@@ -255,7 +255,7 @@ class Solver:
         wp.launch(
             iisph.pressure_convergence_kernel,
             dim=1,
-            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance],
+            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, cfg.density_relaxation],
             outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag],
             device=dev,
         )
