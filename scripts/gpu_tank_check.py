@@ -17,8 +17,9 @@ from warp_asph import Simulation
 from warp_asph.scene import parse_scene
 
 
-def tank(ratio):
+def tank(ratio, density_relaxation):
     return parse_scene({
+        "solver": {"density_relaxation": density_relaxation},
         "simulation": {"dimension": 2, "domain_min": [0, 0], "domain_max": [1.2, 0.9], "gravity": [0, -9.81]},
         "fluid": {"spacing": 0.01, "viscosity": 0.3, "block": [{"min": [0, 0], "max": [1.2, 0.6]}]},
         "adaptivity": {"enabled": True, "ratio": ratio},
@@ -29,10 +30,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", default="cuda:0")
     ap.add_argument("--time", type=float, default=2.0)
+    ap.add_argument("--density-relaxation", type=float, default=0.3, help="the settling setting of tests/test_adaptive_physics.py (1.0: the solver default)")
     args = ap.parse_args()
     wp.config.log_level = 30
     for label, freeze in (("operations on", False), ("operations frozen", True)):
-        sim = Simulation(tank(100.0), device=args.device)
+        sim = Simulation(tank(100.0, args.density_relaxation), device=args.device)
         if freeze:
             sim.solver.adaptivity = None
         line = []
