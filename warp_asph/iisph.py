@@ -392,7 +392,8 @@ def pressure_update(
     mi = wp.float64(m[i])
     wp.atomic_add(err_sum, 3 * slot, mi * wp.float64(err))
     wp.atomic_add(err_sum, 3 * slot + 1, mi)
-    wp.atomic_add(err_sum, 3 * slot + 2, mi * wp.float64(res))
+    if kappa < 1.0:  # kappa = 1: r = e (the convergence kernel uses e); no third atomic
+        wp.atomic_add(err_sum, 3 * slot + 2, mi * wp.float64(res))
     wp.atomic_max(err_max, slot, err)
     diag = a_ii[i]
     if wp.abs(diag) > 1.0e-20:
@@ -499,6 +500,8 @@ def pressure_convergence_kernel(
     if den > wp.float64(0.0):
         avg = float(num / den)
         avg_res = float(res / den)
+        if kappa >= 1.0:
+            avg_res = avg
     avg_out[0] = avg
     max_out[0] = emax
     go = 1
