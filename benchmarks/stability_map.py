@@ -25,7 +25,9 @@ covered, and is seeded at the base mass.)
 
 Sweep: CFL factor x adaptivity ratio (1 = uniform particles), and for the
 adaptive cells the variants ``default``, ``no_blending`` ([adaptivity]
-blending = false) and ``naive_patterns`` (split_patterns = "naive").
+blending = false) and ``naive_patterns`` (split_patterns = "naive"), and for
+every cell ``relaxed`` ([solver] density_relaxation = 0.3, the setting for
+settling scenes: does it survive a violent one?).
 
 The time step is the CFL condition's alone: dt = CFL h_min / max(|v|_max, v_floor)
 with the velocity floor at the pool's gravity-wave speed sqrt(g H) = 1.98 m/s
@@ -80,10 +82,12 @@ MAX_ITERATIONS = 100
 VELOCITY_FLOOR = math.sqrt(G * (POOL[1][1] - POOL[0][1]))
 DT_MAX = 0.1
 
+#: scene overrides per variant, by table; variants with solver overrides also run uniform (ratio 1)
 VARIANTS = {
     "default": {},
-    "no_blending": {"blending": False},
-    "naive_patterns": {"split_patterns": "naive"},
+    "no_blending": {"adaptivity": {"blending": False}},
+    "naive_patterns": {"adaptivity": {"split_patterns": "naive"}},
+    "relaxed": {"solver": {"density_relaxation": 0.3}},
 }
 REASONS = ("held", "NaN", "escape", "density", "not converged", "dt collapse", "error", "timeout")
 
@@ -99,8 +103,9 @@ def scene_doc(spacing: float, cfl: float, ratio: float, variant: str, phi_max: f
         },
         "solver": {"tolerance": TOLERANCE, "max_iterations": MAX_ITERATIONS, "cfl": cfl, "dt_max": DT_MAX, "velocity_floor": VELOCITY_FLOOR},
     }
+    doc["solver"].update(VARIANTS[variant].get("solver", {}))
     if ratio > 1:
-        doc["adaptivity"] = {"enabled": True, "ratio": float(ratio), **VARIANTS[variant]}
+        doc["adaptivity"] = {"enabled": True, "ratio": float(ratio), **VARIANTS[variant].get("adaptivity", {})}
         if phi_max is not None:
             doc["adaptivity"]["phi_max"] = phi_max
     return doc
@@ -265,7 +270,7 @@ def plot(doc: dict, png: Path) -> None:
     for ax, var in zip(axes[0], variants):
         for iy, r in enumerate(ratios):
             for ix, cfl in enumerate(cfls):
-                want = "default" if r == 1 else var
+                want = var if (r > 1 or "solver" in VARIANTS.get(var, {})) else "default"
                 c = next((c for c in cells if c["cfl"] == cfl and c["ratio"] == r and c["variant"] == want), None)
                 if c is None:
                     continue
@@ -282,7 +287,7 @@ def plot(doc: dict, png: Path) -> None:
         ax.set_xticks(np.arange(len(cfls)) + 0.5, [f"{c:g}" for c in cfls])
         ax.set_yticks(np.arange(len(ratios)) + 0.5, ["uniform" if r == 1 else f"1:{r:,.0f}" for r in ratios])
         ax.set_xlabel("CFL factor")
-        ax.set_title({"default": "default (blending, optimised patterns)", "no_blending": "blending off", "naive_patterns": "naive split patterns"}[var], fontsize=9)
+        ax.set_title({"default": "default (blending, optimised patterns)", "no_blending": "blending off", "naive_patterns": "naive split patterns", "relaxed": "density_relaxation 0.3 (uniform row too)"}[var], fontsize=9)
         ax.set_aspect("auto")
     axes[0][0].set_ylabel("adaptivity ratio [adaptivity] ratio")
     seen = sorted({c["outcome"] for c in cells}, key=REASONS.index)
@@ -343,7 +348,7 @@ def main(argv=None):
     png = Path(args.png) if args.png else out.with_suffix(".png")
     jobs = []
     for r in args.ratios:
-        for var in (["default"] if r == 1 else args.variants):
+        for var in ([v for v in args.variants if v == "default" or "solver" in VARIANTS[v]] if r == 1 else args.variants):
             for cfl in args.cfl:
                 jobs.append(
                     {"spacing": args.spacing, "cfl": cfl, "ratio": r, "variant": var, "device": args.device, "phi_max": args.phi_max,
