@@ -6,7 +6,7 @@ With P_i = p_i / (rho_i^2 Omega_i) and pair support h_ij = (h_i + h_j) / 2:
     a_i^p        = -sum_j m_j (P_i + P_j) grad W_ij - 2 P_i gw_i                 (8) + wall
     drho_i/dt    = (1/Omega_i) [ sum_j m_j v_ij . grad W_ij + v_i . gw_i ]       (6) + wall
     (A p)_i      = dt^2 / Omega_i [ sum_j m_j (a_i^p - a_j^p) . grad W_ij + a_i^p . gw_i ]
-    rho_adv_i    = rho_0 + kappa (rho_i - rho_0) + dt drho_i/dt (v_adv)
+    rho_adv_i    = rho_i - (1 - kappa) clamp(rho_i - rho_0, -b, b) + dt drho_i/dt (v_adv)
     A p          = rho_0 - rho_adv     (solved by relaxed Jacobi, p >= 0)
 
 Density-error relaxation, kappa = [solver] density_relaxation: Ihmsen et al.'s source
@@ -17,12 +17,13 @@ jitter that did not decay (uniform 0.03 m tank at 0.1 %: floor layer at 0.4-0.8 
 after 0.6 s; 2-D adaptive tank: bursts of 0.5-1 m/s in the coarse floor layer;
 docs/validation.md).  kappa < 1 removes that share per step, as Asai et al. 2012 relax
 the density-invariance term ("A stabilized incompressible SPH method by relaxing the
-density invariance condition", J. Appl. Math.).  The error reported and held to the
+density invariance condition", J. Appl. Math.), up to b = RELAXATION_BAND tolerances
+of error; the excess (a splash) is still removed at once.  The error reported and held to the
 tolerance is the predicted error of the real density,
-(rho_i + dt drho/dt + (A p)_i - rho_0) / rho_0 = relaxed residual + (1 - kappa)(rho_i - rho_0) / rho_0,
+(rho_i + dt drho/dt + (A p)_i - rho_0) / rho_0 = relaxed residual + (1 - kappa) clamp(rho_i - rho_0, -b, b) / rho_0,
 so kappa < 1 costs iterations (the relaxed system must be solved to about kappa times the
-tolerance), and a step that starts far from rest density (a splash) ends above the
-tolerance, by at most (1 - kappa) of its starting error (pressure_convergence_kernel).
+tolerance), and a step that starts off rest density ends above the tolerance, by at most
+(1 - kappa) b (pressure_convergence_kernel).
 
 where gw_i = rho_0 grad lambda_i is the walls' counterpart of sum_j m_j grad W_ij
 (boundary.py) and the wall pressure is the particle's own, mirrored.  The
@@ -46,6 +47,12 @@ from .kernels import kernel_dw_dh, kernel_grad_w, kernel_w, pair_support
 CLASS_L = 3  # class l of SPEC (3): "too heavy, redistributes" (Omega uses the self term only)
 #: partial sums of the pressure solve's error measure (contention of the atomics)
 ERROR_SLOTS = wp.constant(256)
+#: density errors beyond this many tolerances are removed within one step even when
+#: kappa < 1 (module docstring): measured on the geyser of benchmarks/stability_map.py,
+#: kappa = 0.3 relaxing every error failed ("density") at CFL >= 0.6; with the band it
+#: holds wherever kappa = 1 does, and the settled tanks are unchanged (their errors stay
+#: inside it)
+RELAXATION_BAND = 5.0
 
 
 @wp.struct
@@ -250,6 +257,7 @@ def iisph_setup(
     dt: wp.array(dtype=float),
     warm_start: float,
     kappa: float,
+    band: float,
     rho_adv: wp.array(dtype=float),
     a_ii: wp.array(dtype=float),
     p: wp.array(dtype=float),
@@ -285,7 +293,7 @@ def iisph_setup(
     rho_i = rho[i]
     dti = dt[0]
     rho0 = fp.rest_density
-    rho_adv[i] = rho0 + kappa * (rho_i - rho0) + dti * div / om
+    rho_adv[i] = rho_i - (1.0 - kappa) * wp.clamp(rho_i - rho0, -band, band) + dti * div / om
     c = 1.0 / (rho_i * rho_i * om)
     d_i = -c * (sum_grad + 2.0 * gwi)
     a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + gwi) - c * m[i] * sum_grad2)
@@ -343,6 +351,7 @@ def pressure_update(
     dt: wp.array(dtype=float),
     relaxation: float,
     kappa: float,
+    band: float,
     p: wp.array(dtype=float),
     err_sum: wp.array(dtype=wp.float64),
     err_max: wp.array(dtype=float),
@@ -353,7 +362,7 @@ def pressure_update(
     mass-weighted (err_sum per slot: sum m_i e_i, sum m_i, sum m_i r_i): the real one,
     e_i = (rho_i + dt drho/dt + (A p)_i - rho_0) / rho_0 (reported, with its maximum), and
     the relaxed system's residual r_i = (rho_adv_i + (A p)_i - rho_0) / rho_0; e_i - r_i is
-    the share (1 - kappa) of the current error left for later steps (module docstring).
+    the share of the current error left for later steps (module docstring).
     Each counts where the particle is compressed or carries pressure (a free-surface
     particle below rest density with p = 0 is not an error).
     """
@@ -377,7 +386,7 @@ def pressure_update(
     rho_pred = rho_adv[i] + ap
     pi = p[i]
     res = (rho_pred - rho0) / rho0
-    err = res + (1.0 - kappa) * (rho[i] - rho0) / rho0
+    err = res + (1.0 - kappa) * wp.clamp(rho[i] - rho0, -band, band) / rho0
     if pi <= 0.0:
         err = wp.max(err, 0.0)
         res = wp.max(res, 0.0)

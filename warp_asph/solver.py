@@ -212,7 +212,7 @@ class Solver:
         wp.launch(
             iisph.iisph_setup,
             dim=n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start, cfg.density_relaxation],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start, cfg.density_relaxation, iisph.RELAXATION_BAND * cfg.tolerance * fp.rest_density],
             outputs=[state.rho_adv, state.a_ii, state.p],
             device=dev,
         )
@@ -248,7 +248,7 @@ class Solver:
         wp.launch(
             iisph.pressure_update,
             dim=n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, iisph.RELAXATION_BAND * cfg.tolerance * fp.rest_density],
             outputs=[state.p, self.err_sum, self.err_max],
             device=dev,
         )
@@ -322,7 +322,7 @@ class Solver:
         wp.launch(
             iisph.iisph_setup,
             dim=n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start, cfg.density_relaxation],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start, cfg.density_relaxation, iisph.RELAXATION_BAND * cfg.tolerance * fp.rest_density],
             outputs=[state.rho_adv, state.a_ii, state.p],
             device=dev,
         )
