@@ -122,6 +122,15 @@ def test_hydrostatic_near_surface_layers(settled, request):
     assert all(abs(r - 1.0) < 0.05 for _, r in near), near
 
 
+def _deep_tank(**solver):
+    """2-D tank 1.2 x 0.6 m at 0.03 m: 20 particles deep."""
+    return parse_scene({
+        "simulation": {"dimension": 2, "domain_min": [0, 0], "domain_max": [1.2, 0.9], "gravity": [0, -G]},
+        "fluid": {"spacing": 0.03, "viscosity": 0.3, "block": [{"min": [0, 0], "max": [1.2, 0.6]}]},
+        "solver": solver,
+    })
+
+
 def test_deep_coarse_tank_at_rest():
     """A 2-D tank 20 particles deep (1.2 x 0.6 m at 0.03 m) settles at the default tolerance.
 
@@ -130,11 +139,7 @@ def test_deep_coarse_tank_at_rest():
     0.6 s (docs/validation.md).  The relaxed source term (iisph.py) at the setting the
     solver documents for settling scenes is what this checks.
     """
-    scene = parse_scene({
-        "simulation": {"dimension": 2, "domain_min": [0, 0], "domain_max": [1.2, 0.9], "gravity": [0, -G]},
-        "fluid": {"spacing": 0.03, "viscosity": 0.3, "block": [{"min": [0, 0], "max": [1.2, 0.6]}]},
-        "solver": {"density_relaxation": 0.3},
-    })
+    scene = _deep_tank(density_relaxation=0.3)
     sim = Simulation(scene, device=DEVICE)
     sim.advance(0.8)
     c = np.sqrt(G * 0.6)
@@ -153,10 +158,7 @@ def test_deep_coarse_tank_at_rest():
 @pytest.mark.xfail(strict=True, reason="the default one-step density correction keeps a deep tank jittering; docs/validation.md")
 def test_deep_coarse_tank_at_rest_with_default_solver():
     """The same tank with the default density_relaxation = 1: the floor layer jitters (p99 0.49 m/s at 1 s)."""
-    scene = parse_scene({
-        "simulation": {"dimension": 2, "domain_min": [0, 0], "domain_max": [1.2, 0.9], "gravity": [0, -G]},
-        "fluid": {"spacing": 0.03, "viscosity": 0.3, "block": [{"min": [0, 0], "max": [1.2, 0.6]}]},
-    })
+    scene = _deep_tank()
     sim = Simulation(scene, device=DEVICE)
     sim.advance(1.0)
     v = np.linalg.norm(sim.particles()["velocity"], axis=1)

@@ -500,19 +500,8 @@ def _half_space(c: wp.vec4, h: float, mw: MeshWalls) -> wp.vec4:
 
 
 @wp.func
-def mesh_wall_density(x: wp.vec3, h: float, dim: int, mw: MeshWalls) -> wp.vec4:
-    """(lambda_m, grad lambda_m) of the mesh walls: L(s / h) and L'(s / h) / h n (module docstring); 0 beyond h."""
-    if mw.active == 0:
-        return wp.vec4(0.0)
-    return _half_space(mesh_closest(x, h, dim, mw), h, mw)
-
-
-@wp.func
-def mesh_wall_density_dh(x: wp.vec3, h: float, dim: int, mw: MeshWalls) -> float:
-    """d lambda_m / dh = -L'(s / h) s / h^2."""
-    if mw.active == 0:
-        return 0.0
-    c = mesh_closest(x, h, dim, mw)
+def _half_space_dh(c: wp.vec4, h: float, mw: MeshWalls) -> float:
+    """d lambda_m / dh from the closest-point result c: -L'(s / h) s / h^2 (0 beyond the support)."""
     if c[0] > 1.0e29:
         return 0.0
     a = c[0] / h
@@ -572,11 +561,10 @@ def walls_density_dh(
     c = mesh_closest(x, h, dim, mw)
     if c[0] > 1.0e29:
         return db
-    a = c[0] / h
-    dm = -_table_slope(mw.lam, a, mw.n) * a / h
+    dm = _half_space_dh(c, h, mw)
     if mw.combine_union == 0:
         return db + dm
-    lm = _table(mw.lam, a, mw.n)
+    lm = _table(mw.lam, c[0] / h, mw.n)
     lb = wall_density(x, h, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi, tab)[0]
     return (1.0 - lm) * db + (1.0 - lb) * dm
 

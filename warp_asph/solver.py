@@ -196,33 +196,39 @@ class Solver:
             device=m.device,
         )
 
-    def step(self, state: ParticleArrays, dt_limit: float = float("inf")) -> StepStats:
-        """Advance ``state`` (in place) by one CFL time step of at most dt_limit seconds."""
+    def _predict(self, state: ParticleArrays) -> None:
+        """Density, advection (gravity, walls' share, XSPH) and the pressure system's source
+        and diagonal: everything of a step before the pressure solve (host and device loop)."""
         m = self.model
         cfg = m.scene.solver
-        dev = m.device
-        n = state.n
         fp = m.params
+        nl = self.nl
+        self.density(state)
+        wp.launch(iisph.advect_kernel, dim=state.n, inputs=[nl.start, nl.end, nl.index, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=m.device)
+        wp.launch(
+            iisph.iisph_setup,
+            dim=state.n,
+            inputs=[nl.start, nl.end, nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start, cfg.density_relaxation, self.relaxation_band],
+            outputs=[state.rho_adv, state.a_ii, state.p],
+            device=m.device,
+        )
+
+    @property
+    def relaxation_band(self) -> float:
+        """Density error [kg/m^3] up to which density_relaxation applies (iisph.RELAXATION_BAND tolerances)."""
+        return iisph.RELAXATION_BAND * self.model.scene.solver.tolerance * self.model.params.rest_density
+
+    def step(self, state: ParticleArrays, dt_limit: float = float("inf")) -> StepStats:
+        """Advance ``state`` (in place) by one CFL time step of at most dt_limit seconds."""
         dt_host = self.compute_dt(state, dt_limit)
         if not self.grid_valid:
             self.neighbours(state)
         self.grid_valid = False
-        self.density(state)
-        wp.launch(iisph.advect_kernel, dim=n, inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
-        wp.launch(
-            iisph.iisph_setup,
-            dim=n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start, cfg.density_relaxation, iisph.RELAXATION_BAND * cfg.tolerance * fp.rest_density],
-            outputs=[state.rho_adv, state.a_ii, state.p],
-            device=dev,
-        )
+        self._predict(state)
         self.pressure_solve(state)
-        es = self.err_avg.numpy()
-        avg = float(es[0])
-        mx = float(self.err_last_max.numpy()[0])
-        it = int(self.it.numpy()[0])
         self._finish_step(state)
-        stats = StepStats(dt_host, it, avg, mx)
+        # the solve's statistics, read once the integration is queued (the first read waits for it)
+        stats = StepStats(dt_host, int(self.it.numpy()[0]), float(self.err_avg.numpy()[0]), float(self.err_last_max.numpy()[0]))
         if self.adaptivity is not None:
             c = self.adaptivity.apply(self, state)
             self.grid_valid = True
@@ -248,7 +254,7 @@ class Solver:
         wp.launch(
             iisph.pressure_update,
             dim=n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, iisph.RELAXATION_BAND * cfg.tolerance * fp.rest_density],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, self.relaxation_band],
             outputs=[state.p, self.err_sum, self.err_max],
             device=dev,
         )
@@ -312,20 +318,11 @@ class Solver:
         cfg = m.scene.solver
         dev = m.device
         n = state.n
-        fp = m.params
         wp.launch(iisph.dt_start_kernel, dim=1, outputs=[self.dt], device=dev)
         wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt], device=dev)
         wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.t, self.t_end, cfg.dt_min, cfg.dt_max], outputs=[self.dt, self.dt_last], device=dev)
         self.neighbours(state, check=False)
-        self.density(state)
-        wp.launch(iisph.advect_kernel, dim=n, inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=dev)
-        wp.launch(
-            iisph.iisph_setup,
-            dim=n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start, cfg.density_relaxation, iisph.RELAXATION_BAND * cfg.tolerance * fp.rest_density],
-            outputs=[state.rho_adv, state.a_ii, state.p],
-            device=dev,
-        )
+        self._predict(state)
         self.pressure_solve(state)
         self._finish_step(state)
         wp.launch(
