@@ -157,7 +157,7 @@ def test_deep_coarse_tank_at_rest():
 
 @pytest.mark.xfail(strict=True, reason="the default one-step density correction keeps a deep tank jittering; docs/validation.md")
 def test_deep_coarse_tank_at_rest_with_default_solver():
-    """The same tank with the default density_relaxation = 1: the floor layer jitters (p99 0.49 m/s at 1 s)."""
+    """The same tank with the default density_relaxation = 1: the floor layer jitters (p99 0.36-0.49 m/s at 1 s in two runs)."""
     scene = _deep_tank()
     sim = Simulation(scene, device=DEVICE)
     sim.advance(1.0)
