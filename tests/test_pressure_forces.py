@@ -38,10 +38,11 @@ def _random_state(dim, n, seed):
 @pytest.mark.parametrize("dim", [2, 3])
 def test_pressure_forces_sum_to_zero(dim):
     model, solver, st, rng = _random_state(dim, 1500 if dim == 2 else 2000, seed=dim)
+    wp.launch(iisph.pressure_term_kernel, dim=st.n, inputs=[st.p, st.rho, st.omega], outputs=[st.pw], device=DEVICE)
     wp.launch(
         iisph.pressure_accel,
         dim=st.n,
-        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.m, st.h, st.rho, st.omega, st.p, st.gw, model.params],
+        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.m, st.h, st.pw, st.gw, model.params],
         outputs=[st.a_p],
         device=DEVICE,
     )

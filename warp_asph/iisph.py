@@ -241,6 +241,12 @@ def advect_kernel(
     v_adv[i] = vi + dt[0] * (fp.gravity + a_wall) + fp.xsph * dv
 
 
+@wp.func
+def pressure_term(p: float, rho: float, omega: float) -> float:
+    """P_i = p_i / (rho_i^2 Omega_i) of SPEC (8)."""
+    return p / (rho * rho * omega)
+
+
 @wp.kernel
 def iisph_setup(
     nbr_start: wp.array(dtype=wp.int32),
@@ -261,8 +267,10 @@ def iisph_setup(
     rho_adv: wp.array(dtype=float),
     a_ii: wp.array(dtype=float),
     p: wp.array(dtype=float),
+    pw: wp.array(dtype=float),
 ):
-    """Source term rho_adv (relaxed by kappa, module docstring), diagonal a_ii, warm start p = warm_start * p_prev (SPEC 5: 1/2).
+    """Source term rho_adv (relaxed by kappa, module docstring), diagonal a_ii, warm start p = warm_start * p_prev (SPEC 5: 1/2),
+    and its pressure term pw = P_i of SPEC (8).
 
     (A p)_i depends on p_i through a_i^p (coefficient D_i = -(sum_j m_j grad W_ij + 2 gw_i) / (rho_i^2 Omega_i))
     and through every a_j^p (coefficient +m_i grad W_ij / (rho_i^2 Omega_i)), so
@@ -297,7 +305,16 @@ def iisph_setup(
     c = 1.0 / (rho_i * rho_i * om)
     d_i = -c * (sum_grad + 2.0 * gwi)
     a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + gwi) - c * m[i] * sum_grad2)
-    p[i] = warm_start * p[i]
+    p0 = warm_start * p[i]
+    p[i] = p0
+    pw[i] = pressure_term(p0, rho_i, om)
+
+
+@wp.kernel
+def pressure_term_kernel(p: wp.array(dtype=float), rho: wp.array(dtype=float), omega: wp.array(dtype=float), pw: wp.array(dtype=float)):
+    """pw = P_i of SPEC (8) from p (outside the solve, which keeps pw itself)."""
+    i = wp.tid()
+    pw[i] = pressure_term(p[i], rho[i], omega[i])
 
 
 @wp.kernel
@@ -308,18 +325,20 @@ def pressure_accel(
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
-    rho: wp.array(dtype=float),
-    omega: wp.array(dtype=float),
-    p: wp.array(dtype=float),
+    pw: wp.array(dtype=float),
     gw: wp.array(dtype=wp.vec3),
     fp: FluidParams,
     a_p: wp.array(dtype=wp.vec3),
 ):
-    """SPEC (8) with the walls' mirrored pressure."""
+    """SPEC (8) with the walls' mirrored pressure.
+
+    pw = P_i, kept by iisph_setup and pressure_update: one gather per neighbour where
+    p, rho and Omega would be three.
+    """
     i = wp.tid()
     xi = x[i]
     hi = h[i]
-    Pi = p[i] / (rho[i] * rho[i] * omega[i])
+    Pi = pw[i]
     acc = -2.0 * Pi * gw[i]
     for k in range(nbr_start[i], nbr_end[i]):
         j = nbr[k]
@@ -328,8 +347,7 @@ def pressure_accel(
             r = wp.length(xij)
             hij = pair_support(hi, h[j])
             if r < hij:
-                Pj = p[j] / (rho[j] * rho[j] * omega[j])
-                acc -= m[j] * (Pi + Pj) * kernel_grad_w(xij, r, hij, fp.dim)
+                acc -= m[j] * (Pi + pw[j]) * kernel_grad_w(xij, r, hij, fp.dim)
     a_p[i] = acc
 
 
@@ -353,6 +371,7 @@ def pressure_update(
     kappa: float,
     band: float,
     p: wp.array(dtype=float),
+    pw: wp.array(dtype=float),
     err_sum: wp.array(dtype=wp.float64),
     err_max: wp.array(dtype=float),
 ):
@@ -410,6 +429,7 @@ def pressure_update(
     else:
         pi = 0.0
     p[i] = pi
+    pw[i] = pressure_term(pi, rho[i], omega[i])
 
 
 @wp.kernel
@@ -495,15 +515,40 @@ def pressure_convergence_kernel(
     """
     n = it[0] + 1
     it[0] = n
-    num = wp.float64(0.0)
-    den = wp.float64(0.0)
-    res = wp.float64(0.0)
+    # four independent partial sums: one thread reads every slot, and a single chain of
+    # dependent adds would wait for one load at a time
+    num0 = wp.float64(0.0)
+    num1 = wp.float64(0.0)
+    num2 = wp.float64(0.0)
+    num3 = wp.float64(0.0)
+    den0 = wp.float64(0.0)
+    den1 = wp.float64(0.0)
+    den2 = wp.float64(0.0)
+    den3 = wp.float64(0.0)
+    res0 = wp.float64(0.0)
+    res1 = wp.float64(0.0)
+    res2 = wp.float64(0.0)
+    res3 = wp.float64(0.0)
     emax = float(0.0)
-    for k in range(ERROR_SLOTS):
-        num += err_sum[3 * k]
-        den += err_sum[3 * k + 1]
-        res += err_sum[3 * k + 2]
-        emax = wp.max(emax, err_max[k])
+    for q in range(ERROR_SLOTS // 4):
+        k = 12 * q
+        num0 += err_sum[k]
+        den0 += err_sum[k + 1]
+        res0 += err_sum[k + 2]
+        num1 += err_sum[k + 3]
+        den1 += err_sum[k + 4]
+        res1 += err_sum[k + 5]
+        num2 += err_sum[k + 6]
+        den2 += err_sum[k + 7]
+        res2 += err_sum[k + 8]
+        num3 += err_sum[k + 9]
+        den3 += err_sum[k + 10]
+        res3 += err_sum[k + 11]
+        e = 4 * q
+        emax = wp.max(emax, wp.max(wp.max(err_max[e], err_max[e + 1]), wp.max(err_max[e + 2], err_max[e + 3])))
+    num = (num0 + num1) + (num2 + num3)
+    den = (den0 + den1) + (den2 + den3)
+    res = (res0 + res1) + (res2 + res3)
     avg = float(0.0)
     avg_res = float(0.0)
     if den > wp.float64(0.0):

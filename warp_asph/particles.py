@@ -46,6 +46,7 @@ FIELDS: tuple[Field, ...] = (
     Field("lam", float, "lambda_i: the walls' share of the kernel (boundary.py)", persistent=False),
     Field("rho_adv", float, "density predicted from v_adv (IISPH source term)", persistent=False),
     Field("a_ii", float, "IISPH diagonal", persistent=False),
+    Field("pw", float, "pressure term P_i = p_i / (rho_i^2 Omega_i) of SPEC (8), read by the neighbours", persistent=False),
     Field("m_opt", float, "optimal mass of SPEC (2)", persistent=False),
     Field("n_split", wp.int32, "children requested by a split", persistent=False),
     Field("claim", wp.int32, "one-operation-per-step claim word (0 = free)", persistent=False),

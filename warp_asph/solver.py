@@ -209,7 +209,7 @@ class Solver:
             iisph.iisph_setup,
             dim=state.n,
             inputs=[nl.start, nl.end, nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start, cfg.density_relaxation, self.relaxation_band],
-            outputs=[state.rho_adv, state.a_ii, state.p],
+            outputs=[state.rho_adv, state.a_ii, state.p, state.pw],
             device=m.device,
         )
 
@@ -245,7 +245,7 @@ class Solver:
         wp.launch(
             iisph.pressure_accel,
             dim=n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.pw, state.gw, fp],
             outputs=[state.a_p],
             device=dev,
         )
@@ -255,7 +255,7 @@ class Solver:
             iisph.pressure_update,
             dim=n,
             inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, self.relaxation_band],
-            outputs=[state.p, self.err_sum, self.err_max],
+            outputs=[state.p, state.pw, self.err_sum, self.err_max],
             device=dev,
         )
         wp.launch(
@@ -284,7 +284,7 @@ class Solver:
         wp.launch(
             iisph.pressure_accel,
             dim=n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.p, state.gw, fp],
+            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.pw, state.gw, fp],
             outputs=[state.a_p],
             device=dev,
         )
