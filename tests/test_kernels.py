@@ -150,3 +150,33 @@ def test_initial_density_at_walls_is_rest_density(dim):
     # first layer and corner explicitly
     corner = np.argmin(np.sum(x, axis=1))
     assert abs(rho[corner] / 1000 - 1) < 0.01
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_initial_lattice_fits_walls_at_any_spacing(dim):
+    """A spacing that does not divide the domain: the lattice is fitted (simulation.lattice_spacing), so
+    the outer layers sit half a spacing from both walls and the initial density stays at rest there
+    (anchored at domain_min alone, the last layer stood 0.25 dx from the far wall here)."""
+    from warp_asph import Simulation
+    from warp_asph.scene import parse_scene
+
+    dx = 0.02
+    if dim == 2:
+        lo, hi, top = [0.0, 0.0], [0.415, 0.5], 0.3
+        block = {"min": [0.0, 0.0], "max": [0.415, top]}
+    else:
+        lo, hi, top = [0.0, 0.0, 0.0], [0.215, 0.3, 0.175], 0.2
+        block = {"min": [0.0, 0.0, 0.0], "max": [0.215, top, 0.175]}
+    doc = {"simulation": {"dimension": dim, "domain_min": lo, "domain_max": hi}, "fluid": {"spacing": dx, "block": [block]}}
+    sim = Simulation(parse_scene(doc), device=DEVICE)
+    p = sim.particles()
+    x, rho = p["position"][:, :dim].astype(np.float64), p["density"]
+    for k in range(dim):
+        if k == 1:
+            continue  # the free surface's axis
+        step = (hi[k] - lo[k]) / round((hi[k] - lo[k]) / dx)
+        assert x[:, k].min() - lo[k] == pytest.approx(0.5 * step, rel=1e-4)
+        assert hi[k] - x[:, k].max() == pytest.approx(0.5 * step, rel=1e-4)
+    below_surface = x[:, 1] < top - 3 * dx
+    err = np.abs(rho[below_surface] / 1000.0 - 1.0)
+    assert err.max() < 0.01, f"max initial density error {err.max():.4f}"

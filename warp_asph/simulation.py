@@ -40,14 +40,31 @@ def lattice_density_factor(dim: int, eta: float) -> float:
     return s
 
 
+def lattice_spacing(scene: Scene) -> np.ndarray:
+    """Per-axis spacing of the initial lattice: L_k / round(L_k / dx) over the domain's extent L_k.
+
+    The lattice fits the domain, so its first and last layers sit half a spacing
+    from both walls, where boundary.py's wall integrals give rest density.  One
+    anchored at domain_min alone left the layer at the opposite wall anywhere
+    between 0 and 1 spacing from it (0.36 dx with dx = 0.028 m in a 1.2 m tank),
+    denser than rest there and kicked at the start.  The spacing differs from
+    [fluid] spacing by at most dx / (2 L_k / dx) (0.5 % with 100 spacings).
+    """
+    sim = scene.simulation
+    ext = np.array(sim.domain_max, dtype=np.float64) - np.array(sim.domain_min, dtype=np.float64)
+    cells = np.maximum(1.0, np.round(ext / scene.fluid.spacing))
+    return ext / cells
+
+
 def seed_fluid(scene: Scene) -> dict[str, np.ndarray]:
-    """Regular lattice (anchored half a spacing inside the domain walls) over every fluid shape.
+    """Regular lattice (fitted to the domain walls, lattice_spacing) over every fluid shape.
 
     The lattice is global, so overlapping shapes do not double particles
     (the first shape listed gives the initial velocity).
     """
     sim, fluid = scene.simulation, scene.fluid
-    dim, dx = sim.dimension, fluid.spacing
+    dim = sim.dimension
+    dx = lattice_spacing(scene)
     origin = np.array(sim.domain_min, dtype=np.float64) + 0.5 * dx
     keys, vels = [], []
     for b in fluid.blocks:
@@ -83,7 +100,7 @@ def seed_fluid(scene: Scene) -> dict[str, np.ndarray]:
     pos, vel = pos[keep], vel[keep]
     n = len(pos)
     s = lattice_density_factor(dim, ETA[dim])
-    mass = fluid.rest_density * dx**dim / s
+    mass = fluid.rest_density * float(np.prod(dx)) / s
     h = ETA[dim] * (mass / fluid.rest_density) ** (1.0 / dim)
     x3 = np.zeros((n, 3))
     x3[:, :dim] = pos
