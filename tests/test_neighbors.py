@@ -46,3 +46,23 @@ def test_lists_equal_brute_force_and_are_symmetric(dim, levels):
     order = np.argsort(start)
     assert start[order[0]] == 0 and np.all(start[order[1:]] == end[order[:-1]])
     assert lengths.max() > 3 * lengths.min()
+
+
+def test_overflowing_lists_are_cut_in_bounds_and_counted():
+    """The captured device loop cannot grow the pair capacity mid-step: a fill past it is cut and counted
+    (the solver reads the count once per advance and grows).  The cut lists must stay inside the array:
+    unclamped segments sent every later loop past its end (a diverged run crashed on the CPU)."""
+    model, solver, st, rng = _random_state(3, 700, seed=5)
+    n = st.n
+    solver.neighbours(st)
+    full = int(solver.nl.total.numpy()[0])
+    lengths = solver.nl.end.numpy()[:n] - solver.nl.start.numpy()[:n]
+    solver.nl.reserve(solver.nl.capacity, 1)  # no growth: reserve only enlarges
+    cap = full // 2
+    solver.nl.pair_capacity = cap  # pretend the array holds half the pairs (its real size is larger)
+    solver.nl.overflow.zero_()
+    solver.nl.build(solver.grid, st.x, st.h, n, model.params.h_max, check=False)
+    start, end = solver.nl.start.numpy()[:n], solver.nl.end.numpy()[:n]
+    assert np.all((0 <= start) & (start <= end) & (end <= cap))
+    assert int(solver.nl.overflow.numpy()[0]) == full - int(np.sum(end - start)) > 0
+    assert np.sum(end - start) == cap and np.all(end - start <= lengths)

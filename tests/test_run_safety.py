@@ -197,3 +197,24 @@ def test_progress_bar(tmp_path, capsys):
     assert main(["run", str(scene), "--device", "cpu", "--quiet"]) == 0
     cap = capsys.readouterr()
     assert "%|" not in cap.err and cap.out.splitlines() == [cap.out.splitlines()[0]] and cap.out.startswith("done:")
+
+
+def test_diverged_pressure_solve_stops_the_run(tmp_path, capsys):
+    """A real divergence, not a corrupted state: Jacobi relaxation 0.8 on a tank 20 particles deep blows
+    up in the third step (average density error 7,720 %), after which the walls clamp every particle back
+    into the box, so no NaN and no escape would ever stop the run.  The runner's divergence check does."""
+    scene = tmp_path / "deep.toml"
+    scene.write_text(
+        "[simulation]\ndimension = 2\ndomain_min = [0.0, 0.0]\ndomain_max = [1.2, 0.9]\ngravity = [0.0, -9.81]\n"
+        "end_time = 0.06\nfps = 50\n[fluid]\nspacing = 0.03\nviscosity = 0.3\n"
+        "[[fluid.block]]\nmin = [0.0, 0.0]\nmax = [1.2, 0.6]\n[solver]\nrelaxation = 0.8\n"
+    )
+    rc = main(["run", str(scene), "--device", "cpu", "--quiet"])
+    assert rc == 3
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("Warp")]
+    assert len(err) == 1, err
+    assert "pressure solve diverged" in err[0] and "frame 1," in err[0], err[0]
+    out = tmp_path / "deep"
+    assert [r["frame"] for r in metrics(out)] == [0]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and "diverged" in summary["error"]

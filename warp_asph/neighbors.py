@@ -83,15 +83,20 @@ def grid_pass_kernel(
 @wp.kernel
 def allocate_segments_kernel(
     counts: wp.array(dtype=wp.int32),
+    capacity: int,
     start: wp.array(dtype=wp.int32),
     end: wp.array(dtype=wp.int32),
     total: wp.array(dtype=wp.int32),
 ):
+    """Segment of particle i in ``index``, clamped to the pair capacity: a list cut by an
+    overflow (counted by the fill) must still be read in bounds by every later loop
+    (unclamped, a diverged state with every particle on a wall read past the array and
+    crashed the CPU run)."""
     i = wp.tid()
     c = counts[i]
     s = wp.atomic_add(total, 0, c)
-    start[i] = s
-    end[i] = s + c
+    start[i] = wp.min(s, capacity)
+    end[i] = wp.min(s + c, capacity)
 
 
 @wp.kernel
@@ -214,14 +219,18 @@ class NeighbourLists:
         # segments by atomic allocation, not a prefix scan: the scan's scratch memory is not
         # graph-safe (an illegal access on replay at 1 M particles, H100); the segments'
         # order then varies on the GPU, each particle's own list does not
-        self.total.zero_()
-        wp.launch(allocate_segments_kernel, dim=n, inputs=[self.counts], outputs=[self.start, self.end, self.total], device=dev)
+        self._allocate(n)
         if check:
             total = int(self.total.numpy()[0])
             if total > self.pair_capacity:
                 self.reserve(self.capacity, int(1.25 * total) + 1)
                 tail[2] = self.index
+                self._allocate(n)  # again, clamped to the grown capacity
         wp.launch(kernel, dim=n, inputs=head + [1, self.start, self.pair_capacity] + tail, device=dev)
+
+    def _allocate(self, n: int) -> None:
+        self.total.zero_()
+        wp.launch(allocate_segments_kernel, dim=n, inputs=[self.counts, self.pair_capacity], outputs=[self.start, self.end, self.total], device=self.device)
 
     def totals(self, n: int) -> tuple[int, int]:
         """(candidates tested, neighbours found) by the last build (diagnostic; host reads)."""

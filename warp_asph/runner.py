@@ -9,7 +9,7 @@ Long runs (issue 5):
 - Ctrl-C (SIGINT) stops after the current frame: the frame is written, then a
   checkpoint, then summary.json with ``"status": "interrupted"``
   (``EXIT_INTERRUPTED``); a second Ctrl-C aborts at once;
-- NaN / inf or a particle outside the domain stops the run with
+- NaN / inf, a particle outside the domain or a diverged pressure solve stops the run with
   ``SimulationFailure`` naming frame, time and particle count; the frames already
   written stay readable and summary.json says ``"status": "failed"``;
 - a checkpoint (checkpoint.py) at frame 0, every ``output.checkpoint_every``
@@ -46,6 +46,14 @@ from .usd import LARGE_SINGLE_LAYER_BYTES, FrameWriter, NullWriter, estimated_si
 
 #: exit code of a run stopped by Ctrl-C (128 + SIGINT, the shell's convention)
 EXIT_INTERRUPTED = 130
+
+
+#: a step whose average density error exceeds max(DIVERGED_ERROR, DIVERGED_TOLERANCES x tolerance)
+#: stops the run: no incompressible step ends 10 % compressed on average (the violent geyser of
+#: benchmarks/stability_map.py stays under 1 % where the default holds; a solve that diverged,
+#: relaxation 0.8 on a deep tank, ended one step at 7,720 %)
+DIVERGED_ERROR = 0.1
+DIVERGED_TOLERANCES = 20.0
 
 
 class SimulationFailure(RuntimeError):
@@ -280,12 +288,22 @@ def check_state(sim: Simulation, parts: dict, frame: int, steps=()) -> None:
     pos, vel = parts["position"], parts["velocity"]
     n = len(pos)
     where = f"frame {frame}, time {sim.time:.6g} s, {n} particles"
+    if any(not math.isfinite(s.avg_density_error) for s in steps):
+        raise SimulationFailure(f"NaN or inf in the pressure solve at {where}")
+    tol = sim.scene.solver.tolerance
+    # the solve first: it is the cause where positions went bad after it
+    worst = max((s.avg_density_error for s in steps), default=0.0)
+    if worst > max(DIVERGED_ERROR, DIVERGED_TOLERANCES * tol):
+        # the walls clamp every particle back into the box, so a diverged solve leaves no NaN
+        # and no escape behind, only a collapsed state written as if it were fluid
+        raise SimulationFailure(
+            f"the pressure solve diverged: average density error {100 * worst:.3g} % in a step "
+            f"(tolerance {100 * tol:.3g} %) at {where}; a smaller solver.cfl or solver.relaxation may hold"
+        )
     bad = ~(np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1))
     if np.any(bad):
         first = int(parts["id"][np.argmax(bad)])
         raise SimulationFailure(f"NaN or inf in the positions or velocities of {int(np.sum(bad))} particles (first id {first}) at {where}")
-    if any(not math.isfinite(s.avg_density_error) for s in steps):
-        raise SimulationFailure(f"NaN or inf in the pressure solve at {where}")
     lo, hi = np.array(sc.domain_min), np.array(sc.domain_max)
     out = np.any((pos < lo) | (pos > hi), axis=1)
     if np.any(out):
