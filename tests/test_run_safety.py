@@ -199,6 +199,7 @@ def test_progress_bar(tmp_path, capsys):
     assert "%|" not in cap.err and cap.out.splitlines() == [cap.out.splitlines()[0]] and cap.out.startswith("done:")
 
 
+@pytest.mark.filterwarnings("ignore:neighbour lists overflowed")  # every particle on a wall: expected
 def test_diverged_pressure_solve_stops_the_run(tmp_path, capsys):
     """A real divergence, not a corrupted state: Jacobi relaxation 0.8 on a tank 20 particles deep blows
     up in the third step (average density error 7,720 %), after which the walls clamp every particle back
