@@ -38,7 +38,9 @@ def _random_state(dim, n, seed):
 @pytest.mark.parametrize("dim", [2, 3])
 def test_pressure_forces_sum_to_zero(dim):
     model, solver, st, rng = _random_state(dim, 1500 if dim == 2 else 2000, seed=dim)
-    wp.launch(iisph.pressure_term_kernel, dim=st.n, inputs=[st.p, st.rho, st.omega], outputs=[st.pw], device=DEVICE)
+    pw = st.pw.numpy()
+    pw[: st.n] = st.numpy("p") / (st.numpy("rho") ** 2 * st.numpy("omega"))  # P_i of SPEC (8), as the solve keeps it
+    st.pw.assign(pw)
     wp.launch(
         iisph.pressure_accel,
         dim=st.n,

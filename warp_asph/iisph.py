@@ -311,13 +311,6 @@ def iisph_setup(
 
 
 @wp.kernel
-def pressure_term_kernel(p: wp.array(dtype=float), rho: wp.array(dtype=float), omega: wp.array(dtype=float), pw: wp.array(dtype=float)):
-    """pw = P_i of SPEC (8) from p (outside the solve, which keeps pw itself)."""
-    i = wp.tid()
-    pw[i] = pressure_term(p[i], rho[i], omega[i])
-
-
-@wp.kernel
 def pressure_accel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
@@ -378,7 +371,7 @@ def pressure_update(
     """One relaxed Jacobi sweep: p_i <- max(0, p_i + omega (rho_0 - rho_adv_i - (A p)_i) / a_ii).
 
     Two density errors of the current iterate are accumulated before the update,
-    mass-weighted (err_sum per slot: sum m_i e_i, sum m_i, sum m_i r_i): the real one,
+    mass-weighted (err_sum: sum m_i e_i, sum m_i, sum m_i r_i, each over ERROR_SLOTS slots): the real one,
     e_i = (rho_i + dt drho/dt + (A p)_i - rho_0) / rho_0 (reported, with its maximum), and
     the relaxed system's residual r_i = (rho_adv_i + (A p)_i - rho_0) / rho_0; e_i - r_i is
     the share of the current error left for later steps (module docstring).
@@ -400,12 +393,14 @@ def pressure_update(
                 acc += m[j] * wp.dot(ai - a_p[j], kernel_grad_w(xij, r, hij, fp.dim))
     acc += wp.dot(ai, gw[i])
     dti = dt[0]
-    ap = dti * dti * acc / omega[i]
+    rho_i = rho[i]
+    om = omega[i]
+    ap = dti * dti * acc / om
     rho0 = fp.rest_density
     rho_pred = rho_adv[i] + ap
     pi = p[i]
     res = (rho_pred - rho0) / rho0
-    err = res + (1.0 - kappa) * wp.clamp(rho[i] - rho0, -band, band) / rho0
+    err = res + (1.0 - kappa) * wp.clamp(rho_i - rho0, -band, band) / rho0
     if pi <= 0.0:
         err = wp.max(err, 0.0)
         res = wp.max(res, 0.0)
@@ -416,12 +411,13 @@ def pressure_update(
     # would let the many fine particles hide an unconverged coarse interior
     # spread over ERROR_SLOTS addresses: one address taking every thread's float64 atomics
     # serialises them (pressure_convergence_kernel adds the slots up)
+    # (err_sum: ERROR_SLOTS slots of sum m e, then of sum m, then of sum m r)
     slot = i % ERROR_SLOTS
     mi = wp.float64(m[i])
-    wp.atomic_add(err_sum, 3 * slot, mi * wp.float64(err))
-    wp.atomic_add(err_sum, 3 * slot + 1, mi)
+    wp.atomic_add(err_sum, slot, mi * wp.float64(err))
+    wp.atomic_add(err_sum, ERROR_SLOTS + slot, mi)
     if kappa < 1.0:  # kappa = 1: r = e (the convergence kernel uses e); no third atomic
-        wp.atomic_add(err_sum, 3 * slot + 2, mi * wp.float64(res))
+        wp.atomic_add(err_sum, 2 * ERROR_SLOTS + slot, mi * wp.float64(res))
     wp.atomic_max(err_max, slot, err)
     diag = a_ii[i]
     if wp.abs(diag) > 1.0e-20:
@@ -429,7 +425,7 @@ def pressure_update(
     else:
         pi = 0.0
     p[i] = pi
-    pw[i] = pressure_term(pi, rho[i], omega[i])
+    pw[i] = pressure_term(pi, rho_i, om)
 
 
 @wp.kernel
@@ -491,6 +487,23 @@ def pressure_loop_start_kernel(it: wp.array(dtype=wp.int32), flag: wp.array(dtyp
     flag[0] = 1
 
 
+@wp.func
+def _sum_slots(a: wp.array(dtype=wp.float64), base: int) -> wp.float64:
+    """Sum of a[base : base + ERROR_SLOTS] in four independent chains: the one thread of
+    pressure_convergence_kernel would otherwise wait for one load at a time."""
+    s0 = wp.float64(0.0)
+    s1 = wp.float64(0.0)
+    s2 = wp.float64(0.0)
+    s3 = wp.float64(0.0)
+    for q in range(ERROR_SLOTS // 4):
+        k = base + 4 * q
+        s0 += a[k]
+        s1 += a[k + 1]
+        s2 += a[k + 2]
+        s3 += a[k + 3]
+    return (s0 + s1) + (s2 + s3)
+
+
 @wp.kernel
 def pressure_convergence_kernel(
     err_sum: wp.array(dtype=wp.float64),
@@ -515,40 +528,12 @@ def pressure_convergence_kernel(
     """
     n = it[0] + 1
     it[0] = n
-    # four independent partial sums: one thread reads every slot, and a single chain of
-    # dependent adds would wait for one load at a time
-    num0 = wp.float64(0.0)
-    num1 = wp.float64(0.0)
-    num2 = wp.float64(0.0)
-    num3 = wp.float64(0.0)
-    den0 = wp.float64(0.0)
-    den1 = wp.float64(0.0)
-    den2 = wp.float64(0.0)
-    den3 = wp.float64(0.0)
-    res0 = wp.float64(0.0)
-    res1 = wp.float64(0.0)
-    res2 = wp.float64(0.0)
-    res3 = wp.float64(0.0)
+    num = _sum_slots(err_sum, 0)
+    den = _sum_slots(err_sum, ERROR_SLOTS)
+    res = _sum_slots(err_sum, 2 * ERROR_SLOTS)
     emax = float(0.0)
-    for q in range(ERROR_SLOTS // 4):
-        k = 12 * q
-        num0 += err_sum[k]
-        den0 += err_sum[k + 1]
-        res0 += err_sum[k + 2]
-        num1 += err_sum[k + 3]
-        den1 += err_sum[k + 4]
-        res1 += err_sum[k + 5]
-        num2 += err_sum[k + 6]
-        den2 += err_sum[k + 7]
-        res2 += err_sum[k + 8]
-        num3 += err_sum[k + 9]
-        den3 += err_sum[k + 10]
-        res3 += err_sum[k + 11]
-        e = 4 * q
-        emax = wp.max(emax, wp.max(wp.max(err_max[e], err_max[e + 1]), wp.max(err_max[e + 2], err_max[e + 3])))
-    num = (num0 + num1) + (num2 + num3)
-    den = (den0 + den1) + (den2 + den3)
-    res = (res0 + res1) + (res2 + res3)
+    for k in range(ERROR_SLOTS):
+        emax = wp.max(emax, err_max[k])
     avg = float(0.0)
     avg_res = float(0.0)
     if den > wp.float64(0.0):

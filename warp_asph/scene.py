@@ -133,7 +133,8 @@ class SolverConfig:
     come to rest (docs/performance.md)"""
     density_relaxation: float = 1.0
     """kappa: share of the current density error the pressure removes within one step
-    (source term rho_0 + kappa (rho_i - rho_0) + dt div v, after Asai et al. 2012; iisph.py).
+    (source term rho_i - (1 - kappa) clamp(rho_i - rho_0, +-5 tolerances) + dt div v, after
+    Asai et al. 2012; iisph.py).
     1.0 is the original IISPH source term, the fastest for moving fluid.  Scenes that must
     settle (pools, tanks) want 0.3: with 1.0 a 2-D tank 20 particles deep keeps jittering
     (floor layer at 0.4-0.8 m/s), with 0.3 it is at rest, at about 2.5 x the iterations;

@@ -236,19 +236,24 @@ class Solver:
         return stats
 
     # ------------------------------------------------------------------
+    def _pressure_accel(self, state: ParticleArrays) -> None:
+        """a_p of SPEC (8) from the kept pressure terms pw (each sweep and the final one)."""
+        nl = self.nl
+        wp.launch(
+            iisph.pressure_accel,
+            dim=state.n,
+            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.pw, state.gw, self.model.params],
+            outputs=[state.a_p],
+            device=self.model.device,
+        )
+
     def _pressure_sweep(self, state: ParticleArrays) -> None:
         m = self.model
         cfg = m.scene.solver
         dev = m.device
         n = state.n
         fp = m.params
-        wp.launch(
-            iisph.pressure_accel,
-            dim=n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.pw, state.gw, fp],
-            outputs=[state.a_p],
-            device=dev,
-        )
+        self._pressure_accel(state)
         self.err_sum.zero_()
         self.err_max.zero_()
         wp.launch(
@@ -281,13 +286,7 @@ class Solver:
         dev = m.device
         n = state.n
         fp = m.params
-        wp.launch(
-            iisph.pressure_accel,
-            dim=n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.pw, state.gw, fp],
-            outputs=[state.a_p],
-            device=dev,
-        )
+        self._pressure_accel(state)
         wp.launch(iisph.integrate_kernel, dim=n, inputs=[state.v_adv, state.a_p, self.dt, state.v_o], outputs=[state.beta, state.x, state.v, state.x_old], device=dev)
         wp.launch(
             enforce_walls,
