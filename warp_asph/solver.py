@@ -8,6 +8,8 @@ split / merge / redistribute, compaction) hook in after integration.
 
 from __future__ import annotations
 
+import os
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -123,8 +125,9 @@ class Solver:
         #: CUDA graph of advance_to's step loop, and what it was captured for
         self._graph = None
         self._graph_key = None
-        #: capture the device loop in a CUDA graph (False: run it eagerly, e.g. for debugging)
-        self.use_graph = True
+        #: capture the device loop in a CUDA graph (False: run it eagerly, e.g. for debugging;
+        #: WARP_ASPH_GRAPH=0 in the environment sets False)
+        self.use_graph = os.environ.get("WARP_ASPH_GRAPH", "1") != "0"
         #: sort the particles by grid cell at the start of every advance_to (memory locality
         #: of neighbour reads; the fluid mixes, the seed order decays)
         self.reorder = True
