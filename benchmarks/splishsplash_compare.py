@@ -21,8 +21,9 @@ density error, XSPH viscosity 0.01, CFL 0.4, dt at most 5 ms.  In SPlisHSPlasH
 - walls: the box as an inverted volume map (Bender et al. 2019, its default),
   against warp_asph's exact box-wall integrals; map cells about two support
   radii, at most 64 a side;
-- CFL: its dt = cflFactor 0.4 (2 r) / |v|max; cflFactor = h / dx of warp_asph
-  (h = 2.2 (m / rho_0)^(1/3)) makes both dt = 0.4 h / |v|max; cflMaxTimeStepSize 0.005;
+- CFL: its dt = cflFactor 0.4 (2 r) / |v|max; cflFactor = (cfl / 0.4) h / dx of warp_asph
+  (h = 2.2 (m / rho_0)^(1/3)) makes both dt = cfl h / |v|max (--cfl, default warp_asph's
+  0.2); cflMaxTimeStepSize 0.005;
 - kernel: its 3-D default (precomputed cubic spline, support 4 r = 2 dx) against
   warp_asph's cubic spline of support h = 2.2 dx / S^(1/3) (about 2.2 dx);
 - all cores: OpenMP with OMP_NUM_THREADS = --threads (default: every core).
@@ -294,7 +295,7 @@ def main(argv=None):
     ap.add_argument("--engines", nargs="+", default=["splishsplash", "warp:cuda:0", "warp:cpu"], help="splishsplash, warp:DEVICE")
     ap.add_argument("--particles", type=int, default=100_000)
     ap.add_argument("--tolerance", type=float, default=0.001)
-    ap.add_argument("--cfl", type=float, default=0.4)
+    ap.add_argument("--cfl", type=float, default=0.2)
     ap.add_argument("--xsph", type=float, default=0.01)
     ap.add_argument("--start-time", type=float, default=0.0, help="untimed simulated seconds before the warm-up")
     ap.add_argument("--warmup", type=int, default=5, help="untimed steps (SPlisHSPlasH, warp_asph on CUDA)")

@@ -59,7 +59,7 @@ def base_scene(dim: int) -> dict:
         "obstacle": [{"min": v(0.45, 0.0, 0.1), "max": v(0.5, 0.1, 0.4)}],
         "solver": {
             "tolerance": 0.001, "max_iterations": 100, "min_iterations": 2, "relaxation": 0.5, "warm_start": 0.5,
-            "density_relaxation": 1.0, "cfl": 0.4, "dt_min": 1e-6, "dt_max": 0.005, "velocity_floor": 0.1, "grad_h": False,
+            "density_relaxation": 1.0, "cfl": 0.2, "dt_min": 1e-6, "dt_max": 0.005, "velocity_floor": 0.1, "grad_h": False,
         },
         "adaptivity": {"enabled": dim == 3, "ratio": 16.0, "phi_max": 0.2},
         "output": {"usd": "fluid.usdc", "schema": "both", "preview": True},

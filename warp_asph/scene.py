@@ -140,8 +140,14 @@ class SolverConfig:
     (floor layer at 0.4-0.8 m/s), with 0.3 it is at rest, at about 2.5 x the iterations;
     on the 2-D dam break 0.3 costs 2.2 x the wall time at the same front error and ends
     most steps above the tolerance (docs/validation.md)"""
-    cfl: float = 0.4
-    """CFL factor lambda: dt = lambda min_i h_i / |v_i|"""
+    cfl: float = 0.2
+    """CFL factor lambda: dt = lambda min_i h_i / |v_i| (SPEC 5; h_i the support radius, about
+    2.2 spacings in 3-D and 2.5 in 2-D, so 0.2 moves the fastest particle about 0.45 spacings per
+    step).  0.4 (0.9-1 spacing per step) held at coarse spacings, where dt_max limited the step,
+    but a 3-D column 110 particles tall (spacing 7.2 mm, dt at dt_max = 5 ms: 0.7 spacings
+    per step) clumped at its floor and exploded at t = 0.04 s, as the 500 k and 1 M runs of
+    the GPU suite did; 0.2 held, and on the 2-D dam break example it took 23 % less wall time
+    (fewer iterations per step) at the same front error (docs/validation.md)"""
     dt_min: float = 1.0e-6
     """smallest time step [s]"""
     dt_max: float = 0.005
@@ -453,7 +459,7 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         relaxation=_number(sv, "relaxation", "solver", 0.5, positive=True),
         warm_start=_number(sv, "warm_start", "solver", 0.5, nonneg=True),
         density_relaxation=_number(sv, "density_relaxation", "solver", SolverConfig.density_relaxation, positive=True),
-        cfl=_number(sv, "cfl", "solver", 0.4, positive=True),
+        cfl=_number(sv, "cfl", "solver", SolverConfig.cfl, positive=True),
         dt_min=_number(sv, "dt_min", "solver", 1.0e-6, positive=True),
         dt_max=_number(sv, "dt_max", "solver", 0.005, positive=True),
         velocity_floor=_number(sv, "velocity_floor", "solver", 0.1, positive=True),
