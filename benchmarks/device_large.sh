@@ -12,20 +12,20 @@ sh benchmarks/device_setup.sh 2>&1 | tail -1
 [ -f .gpu/wcache.tar.xz ] && tar xJf .gpu/wcache.tar.xz -C /tmp
 export PYTHONPATH=/tmp/site:$PWD
 el graph500k
-timeout 150 python3 benchmarks/debug_large.py --particles 500000 --mode graph --frames 2 2>&1 | f 6 | tee $OUT/debug.txt
+timeout 120 python3 benchmarks/debug_large.py --particles 500000 --mode graph --frames 2 2>&1 | f 6 | tee $OUT/debug.txt
 if ! grep -q "^ok" $OUT/debug.txt; then
   el eager500k
   timeout 70 python3 benchmarks/debug_large.py --particles 500000 --mode eager --verify --frames 1 2>&1 | f 16 | tee -a $OUT/debug.txt
   grep -q "^ok" $OUT/debug.txt && export WARP_ASPH_GRAPH=0 && echo "suite without CUDA graphs"
 fi
 el suite
-timeout ${SUITE_S:-230} python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform --warmup 3 --steps 12 \
-  --out $OUT/suite_uniform.json --budget-s $(( ${SUITE_S:-230} - 70 )) --run-timeout 70 2>&1 | f 9
+timeout ${SUITE_S:-200} python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform --warmup 3 --steps 12 \
+  --out $OUT/suite_uniform.json --budget-s $(( ${SUITE_S:-200} - 70 )) --run-timeout 60 2>&1 | f 9
 el compare
-timeout ${CMP_S:-60} python3 benchmarks/splishsplash_compare.py --engines splishsplash warp:cuda:0 --particles 100000 \
+timeout ${CMP_S:-50} python3 benchmarks/splishsplash_compare.py --engines splishsplash warp:cuda:0 --particles 100000 \
   --gl-libs .whl/sphlibs --engine-timeout 50 --out $OUT/compare.json 2>&1 | tail -4
 el adaptive
-timeout ${ADAPT_S:-120} python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_adaptive --warmup 3 --steps 10 --out $OUT/suite_adaptive.json \
-  --budget-s $(( ${ADAPT_S:-120} - 45 )) --run-timeout 45 2>&1 | f 7
+timeout ${ADAPT_S:-90} python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_adaptive --warmup 3 --steps 10 --out $OUT/suite_adaptive.json \
+  --budget-s $(( ${ADAPT_S:-90} - 40 )) --run-timeout 40 2>&1 | f 7
 tar cJf $OUT/wcache.tar.xz -C /tmp wcache
 el end
