@@ -148,6 +148,13 @@ class SolverConfig:
     per step) clumped at its floor and exploded at t = 0.04 s, as the 500 k and 1 M runs of
     the GPU suite did; 0.2 held, and on the 2-D dam break example it took 23 % less wall time
     (fewer iterations per step) at the same front error (docs/validation.md)"""
+    gravity_cfl: float = 0.07
+    """C of a second step limit, dt <= C sqrt(h_min / |g|) (h_min: the finest support radius;
+    solver.Solver.dt_max): the CFL condition bounds the motion by the velocity at the start of a
+    step, which is about zero in a fluid at rest or just released, while within the step gravity
+    compresses it by g dt^2.  Measured on a 3-D column (0.4 x 0.8 m, CPU): at spacing 4.6 mm it
+    exploded at t = 0.02 s with dt = 5 ms (C = 0.16) and held with dt = 2 ms (C = 0.06); at
+    12.4 mm dt = 5 ms (C = 0.09) held (docs/validation.md)"""
     dt_min: float = 1.0e-6
     """smallest time step [s]"""
     dt_max: float = 0.005
@@ -451,7 +458,7 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         if min(hi[k] - lo[k] for k in range(dim)) < dx:
             raise SceneError(name, f"smaller than one particle spacing ({dx})")
     sv = _table(doc, "solver")
-    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h"})
+    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h", "gravity_cfl"})
     solver = SolverConfig(
         tolerance=_number(sv, "tolerance", "solver", 0.001, positive=True),
         max_iterations=_number(sv, "max_iterations", "solver", 100, positive=True, integer=True),
@@ -464,6 +471,7 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         dt_max=_number(sv, "dt_max", "solver", 0.005, positive=True),
         velocity_floor=_number(sv, "velocity_floor", "solver", 0.1, positive=True),
         grad_h=_bool(sv, "grad_h", "solver", False),
+        gravity_cfl=_number(sv, "gravity_cfl", "solver", SolverConfig.gravity_cfl, positive=True),
     )
     if solver.min_iterations > solver.max_iterations:
         raise SceneError("solver.min_iterations", f"must not exceed max_iterations ({solver.max_iterations})")

@@ -151,6 +151,18 @@ class Solver:
         self.grid_valid = False
 
     # ------------------------------------------------------------------
+    @property
+    def dt_max(self) -> float:
+        """Largest step [s]: [solver] dt_max, and gravity_cfl sqrt(h / |g|) for the finest support
+        radius h (SPEC 5's CFL bounds the displacement by the velocity at the start of a step;
+        this bounds the compression gravity adds within one, g dt^2 / h, at about 0.005)."""
+        cfg = self.model.scene.solver
+        g = float(np.linalg.norm(np.array(self.model.scene.simulation.gravity, dtype=np.float64)))
+        h = self.model.h_min if self.model.h_min > 0.0 else float(self.model.params.h_max)
+        if g <= 0.0 or h <= 0.0:
+            return cfg.dt_max
+        return min(cfg.dt_max, cfg.gravity_cfl * float(np.sqrt(h / g)))
+
     def compute_dt(self, state: ParticleArrays, dt_limit: float = float("inf")) -> float:
         """CFL time step (SPEC 5) on the device, then fitted to dt_limit (the frame boundary); returns it.
 
@@ -162,7 +174,7 @@ class Solver:
         n = state.n
         self.dt.fill_(1.0e30)
         wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt], device=self.model.device)
-        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[cfg.dt_min, cfg.dt_max], outputs=[self.dt], device=self.model.device)
+        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[cfg.dt_min, self.dt_max], outputs=[self.dt], device=self.model.device)
         dt = float(self.dt.numpy()[0])
         if dt_limit <= dt * 1.0001:
             dt_new = dt_limit
@@ -322,7 +334,7 @@ class Solver:
         n = state.n
         wp.launch(iisph.dt_start_kernel, dim=1, outputs=[self.dt], device=dev)
         wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt], device=dev)
-        wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.t, self.t_end, cfg.dt_min, cfg.dt_max], outputs=[self.dt, self.dt_last], device=dev)
+        wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.t, self.t_end, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_last], device=dev)
         self.neighbours(state, check=False)
         self._predict(state)
         self.pressure_solve(state)
