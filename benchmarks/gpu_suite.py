@@ -438,7 +438,8 @@ def main(argv=None):
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "runs": [],
     }
-    doc["compile_pass_s"] = compile_pass(device)
+    # compile only what the selected runs use (each module's first load compiles it, ~2-10 s on NVRTC)
+    doc["compile_pass_s"] = compile_pass(device, adaptive=any(c["ratio"] > 1 for c in configs), dims=tuple(sorted({c["dim"] for c in configs})) or (2, 3))
     print(f"compile pass {doc['compile_pass_s']:.1f} s on {device} ({device.name})", flush=True)
     write(out, doc)
     for cfg in configs:
