@@ -18,12 +18,14 @@ def spacing_for(n_target: int, dim: int = 3) -> float:
     return float((np.prod(np.subtract(hi, lo)) / n_target) ** (1.0 / dim))
 
 
-def scene_dict(dim: int, spacing: float, ratio: float | None = None, cfl: float | None = None) -> dict:
+def scene_dict(dim: int, spacing: float, ratio: float | None = None, cfl: float | None = None, gravity_cfl: float = 0.07) -> dict:
     col, tank = (COLUMN_3D, TANK_3D) if dim == 3 else (COLUMN_2D, TANK_2D)
     doc = {
         "simulation": {"dimension": dim, "domain_min": tank[0], "domain_max": tank[1], "max_particles": 100_000_000},
         "fluid": {"spacing": float(spacing), "viscosity": 0.01, "block": [{"min": col[0], "max": col[1]}]},
-        "solver": {"tolerance": TOLERANCE},
+        # gravity_cfl: the fine 3-D columns (500 k particles and more) explode without it
+        # (docs/validation.md, "Time step at fine spacings")
+        "solver": {"tolerance": TOLERANCE, "gravity_cfl": gravity_cfl},
     }
     if cfl is not None:
         doc["solver"]["cfl"] = cfl

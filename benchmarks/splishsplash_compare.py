@@ -238,7 +238,8 @@ def worker_warp(args, device: str) -> dict:
     compile_pass(dev, adaptive=False, dims=(3,))  # the kernels of a uniform 3-D run (Warp CPU compiles slowly)
     compile_s = time.perf_counter() - t0
     warmup, steps = (args.warmup, args.steps) if dev.is_cuda else (args.cpu_warmup, args.cpu_steps)
-    cfg = {"name": f"warp_{device}", "dim": 3, "spacing": spacing_for(args.particles), "ratio": 1}
+    cfg = {"name": f"warp_{device}", "dim": 3, "spacing": spacing_for(args.particles), "ratio": 1,
+           "gravity_cfl": 0.0}  # the same step rule as SPlisHSPlasH (CFL and cflMaxTimeStepSize)
     rec = run_3d(cfg, dev, warmup, steps, args.start_time, profile_steps=0)
     rec.update({"engine": f"warp:{device}", "device_name": dev.name, "compile_pass_s": compile_s, "warp": wp.config.version})
     return rec

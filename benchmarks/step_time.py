@@ -27,7 +27,7 @@ def dam_break_3d(n_target: int, density_relaxation: float | None = None):
         {
             "simulation": {"dimension": 3, "domain_min": [0, 0, 0], "domain_max": [1.6, 1.0, 0.6], "gravity": [0, -9.81, 0], "max_particles": 100_000_000},
             "fluid": {"spacing": float(dx), "viscosity": 0.01, "block": [{"min": lo, "max": hi}]},
-            "solver": {"tolerance": 0.001} | ({} if density_relaxation is None else {"density_relaxation": density_relaxation}),
+            "solver": {"tolerance": 0.001, "gravity_cfl": 0.07} | ({} if density_relaxation is None else {"density_relaxation": density_relaxation}),
         }
     )
 

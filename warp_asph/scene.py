@@ -146,15 +146,20 @@ class SolverConfig:
     step).  0.4 (0.9-1 spacing per step) held at coarse spacings, where dt_max limited the step,
     but a 3-D column 110 particles tall (spacing 7.2 mm, dt at dt_max = 5 ms: 0.7 spacings
     per step) clumped at its floor and exploded at t = 0.04 s, as the 500 k and 1 M runs of
-    the GPU suite did; 0.2 held, and on the 2-D dam break example it took 23 % less wall time
-    (fewer iterations per step) at the same front error (docs/validation.md)"""
-    gravity_cfl: float = 0.07
+    the GPU suite crashed; 0.2 held there (finer columns also need gravity_cfl), and on the
+    2-D dam break example it took 25 % less wall time (fewer iterations per step) at the same
+    front error (docs/validation.md)"""
+    gravity_cfl: float = 0.0
     """C of a second step limit, dt <= C sqrt(h_min / |g|) (h_min: the finest support radius;
-    solver.Solver.dt_max): the CFL condition bounds the motion by the velocity at the start of a
-    step, which is about zero in a fluid at rest or just released, while within the step gravity
-    compresses it by g dt^2.  Measured on a 3-D column (0.4 x 0.8 m, CPU): at spacing 4.6 mm it
-    exploded at t = 0.02 s with dt = 5 ms (C = 0.16) and held with dt = 2 ms (C = 0.06); at
-    12.4 mm dt = 5 ms (C = 0.09) held (docs/validation.md)"""
+    0 = off, the default; solver.Solver.dt_max).  The CFL condition bounds the motion by the
+    velocity at the start of a step, about zero in a fluid at rest or just released, while
+    within the step gravity compresses it by g dt^2.  Measured on a 3-D column (0.4 x 0.8 m,
+    CPU): at spacing 4.6 mm it exploded at t = 0.02 s with dt = 5 ms (C = 0.16) and held with
+    C = 0.07; at 12.4 mm, dt = 5 ms (C = 0.09) held (docs/validation.md).  Fine 3-D scenes
+    (spacing under about 8 mm, 500 k particles and more in a 0.8 m column) want 0.07.  It is
+    not the default yet: with it, settled tanks whose step it shortens rest at a
+    step-dependent pressure (a 2-D tank on a mesh floor at 0.70 of rho_0 g d with 2.5 ms steps
+    against 0.99 with 5 ms), an open defect"""
     dt_min: float = 1.0e-6
     """smallest time step [s]"""
     dt_max: float = 0.005
@@ -471,7 +476,7 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         dt_max=_number(sv, "dt_max", "solver", 0.005, positive=True),
         velocity_floor=_number(sv, "velocity_floor", "solver", 0.1, positive=True),
         grad_h=_bool(sv, "grad_h", "solver", False),
-        gravity_cfl=_number(sv, "gravity_cfl", "solver", SolverConfig.gravity_cfl, positive=True),
+        gravity_cfl=_number(sv, "gravity_cfl", "solver", SolverConfig.gravity_cfl, nonneg=True),
     )
     if solver.min_iterations > solver.max_iterations:
         raise SceneError("solver.min_iterations", f"must not exceed max_iterations ({solver.max_iterations})")

@@ -155,13 +155,20 @@ class Solver:
     def dt_max(self) -> float:
         """Largest step [s]: [solver] dt_max, and gravity_cfl sqrt(h / |g|) for the finest support
         radius h (SPEC 5's CFL bounds the displacement by the velocity at the start of a step;
-        this bounds the compression gravity adds within one, g dt^2 / h, at about 0.005)."""
+        this bounds the compression gravity adds within one, g dt^2 / h, at about 0.005; off
+        by default, scene.SolverConfig.gravity_cfl)."""
         cfg = self.model.scene.solver
         g = float(np.linalg.norm(np.array(self.model.scene.simulation.gravity, dtype=np.float64)))
         h = self.model.h_min if self.model.h_min > 0.0 else float(self.model.params.h_max)
-        if g <= 0.0 or h <= 0.0:
+        if cfg.gravity_cfl <= 0.0 or g <= 0.0 or h <= 0.0:
             return cfg.dt_max
-        return min(cfg.dt_max, cfg.gravity_cfl * float(np.sqrt(h / g)))
+        limit = cfg.gravity_cfl * float(np.sqrt(h / g))
+        if limit >= cfg.dt_max:
+            return cfg.dt_max
+        # a whole fraction of dt_max: frames that are whole multiples of dt_max stay whole
+        # multiples of the step (Solver.compute_dt splits a remainder into two half steps, and
+        # IISPH's pressure after such a step differs: p ~ density error / dt^2)
+        return cfg.dt_max / float(np.ceil(cfg.dt_max / limit))
 
     def compute_dt(self, state: ParticleArrays, dt_limit: float = float("inf")) -> float:
         """CFL time step (SPEC 5) on the device, then fitted to dt_limit (the frame boundary); returns it.
