@@ -159,7 +159,8 @@ class SolverConfig:
     (spacing under about 8 mm, 500 k particles and more in a 0.8 m column) want 0.07.  It is
     not the default yet: with it, settled tanks whose step it shortens rest at a
     step-dependent pressure (a 2-D tank on a mesh floor at 0.70 of rho_0 g d with 2.5 ms steps
-    against 0.99 with 5 ms), an open defect"""
+    against 0.99 with 5 ms, 0.97-1.04 at 2.5 ms with tolerance 0.01 %): the density stop
+    criterion admits a pressure error ~ tolerance / dt^2, an open defect"""
     dt_min: float = 1.0e-6
     """smallest time step [s]"""
     dt_max: float = 0.005
