@@ -18,14 +18,16 @@ def spacing_for(n_target: int, dim: int = 3) -> float:
     return float((np.prod(np.subtract(hi, lo)) / n_target) ** (1.0 / dim))
 
 
-def scene_dict(dim: int, spacing: float, ratio: float | None = None, cfl: float | None = None, gravity_cfl: float = 0.07) -> dict:
+def scene_dict(dim: int, spacing: float, ratio: float | None = None, cfl: float | None = None, gravity_cfl: float | None = None) -> dict:
     col, tank = (COLUMN_3D, TANK_3D) if dim == 3 else (COLUMN_2D, TANK_2D)
     doc = {
         "simulation": {"dimension": dim, "domain_min": tank[0], "domain_max": tank[1], "max_particles": 100_000_000},
         "fluid": {"spacing": float(spacing), "viscosity": 0.01, "block": [{"min": col[0], "max": col[1]}]},
-        # gravity_cfl: the fine 3-D columns (500 k particles and more) explode without it
-        # (docs/validation.md, "Time step at fine spacings")
-        "solver": {"tolerance": TOLERANCE, "gravity_cfl": gravity_cfl},
+        # gravity_cfl (default: 0.07 in 3-D, off in 2-D): the fine 3-D columns (500 k particles
+        # and more) explode without it (docs/validation.md, "Time step at fine spacings"); the
+        # 2-D runs hold without it, and with it the 2-D adaptive fronts were 7-11 % off
+        # against 5-6 % (CPU quick suite, session 5)
+        "solver": {"tolerance": TOLERANCE, "gravity_cfl": (0.07 if dim == 3 else 0.0) if gravity_cfl is None else gravity_cfl},
     }
     if cfl is not None:
         doc["solver"]["cfl"] = cfl

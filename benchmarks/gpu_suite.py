@@ -175,7 +175,7 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
     """One 3-D run.  ``loop``: "auto" times the path Simulation.advance takes (the device loop,
     a CUDA graph per frame, where the scene allows it; else step by step from the host), "host"
     forces step-by-step timing."""
-    scene = parse_scene(scene_dict(3, cfg["spacing"], cfg["ratio"], gravity_cfl=cfg.get("gravity_cfl", 0.07)))
+    scene = parse_scene(scene_dict(3, cfg["spacing"], cfg["ratio"], gravity_cfl=cfg.get("gravity_cfl")))
     pool0 = pool_in_use(device)
     t0 = time.perf_counter()
     sim = Simulation(scene, device=device)
