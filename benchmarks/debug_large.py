@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
 
 ap = argparse.ArgumentParser()
@@ -47,7 +48,6 @@ for f in range(args.frames):
     t0 = time.perf_counter()
     st = sim.advance(args.frame)
     wp.synchronize_device(sim.device)
-    import numpy as np
     xs = sim.state.numpy("x")[: sim.particle_count]
     print(f"  nan {int(np.isnan(xs).any(axis=1).sum())}, x range {np.nanmin(xs, axis=0)} {np.nanmax(xs, axis=0)}", flush=True)
     print(f"frame {f}: {len(st)} steps, its {[s.iterations for s in st]}, err {max(s.avg_density_error for s in st):.5f}, "

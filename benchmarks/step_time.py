@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import warp as wp
@@ -18,18 +20,16 @@ import warp as wp
 from warp_asph import Simulation
 from warp_asph.scene import parse_scene
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from dam_break_scenes import scene_dict, spacing_for  # noqa: E402
+
 
 def dam_break_3d(n_target: int, density_relaxation: float | None = None):
-    lo, hi = [0.0, 0.0, 0.0], [0.4, 0.8, 0.6]
-    vol = np.prod(np.subtract(hi, lo))
-    dx = (vol / n_target) ** (1.0 / 3.0)
-    return parse_scene(
-        {
-            "simulation": {"dimension": 3, "domain_min": [0, 0, 0], "domain_max": [1.6, 1.0, 0.6], "gravity": [0, -9.81, 0], "max_particles": 100_000_000},
-            "fluid": {"spacing": float(dx), "viscosity": 0.01, "block": [{"min": lo, "max": hi}]},
-            "solver": {"tolerance": 0.001, "gravity_cfl": 0.07} | ({} if density_relaxation is None else {"density_relaxation": density_relaxation}),
-        }
-    )
+    """The suite's 3-D dam break (benchmarks/dam_break_scenes.py) at about n_target particles."""
+    doc = scene_dict(3, spacing_for(n_target))
+    if density_relaxation is not None:
+        doc["solver"]["density_relaxation"] = density_relaxation
+    return parse_scene(doc)
 
 
 def measure(scene, device, warmup: int, steps: int, host_loop: bool = False, frame: float = 0.01) -> dict:

@@ -504,6 +504,22 @@ def _sum_slots(a: wp.array(dtype=wp.float64), base: int) -> wp.float64:
     return (s0 + s1) + (s2 + s3)
 
 
+@wp.func
+def _max_slots(a: wp.array(dtype=float)) -> float:
+    """Largest of a[0 : ERROR_SLOTS], in four independent chains as _sum_slots."""
+    m0 = float(0.0)
+    m1 = float(0.0)
+    m2 = float(0.0)
+    m3 = float(0.0)
+    for q in range(ERROR_SLOTS // 4):
+        k = 4 * q
+        m0 = wp.max(m0, a[k])
+        m1 = wp.max(m1, a[k + 1])
+        m2 = wp.max(m2, a[k + 2])
+        m3 = wp.max(m3, a[k + 3])
+    return wp.max(wp.max(m0, m1), wp.max(m2, m3))
+
+
 @wp.kernel
 def pressure_convergence_kernel(
     err_sum: wp.array(dtype=wp.float64),
@@ -531,9 +547,7 @@ def pressure_convergence_kernel(
     num = _sum_slots(err_sum, 0)
     den = _sum_slots(err_sum, ERROR_SLOTS)
     res = _sum_slots(err_sum, 2 * ERROR_SLOTS)
-    emax = float(0.0)
-    for k in range(ERROR_SLOTS):
-        emax = wp.max(emax, err_max[k])
+    emax = _max_slots(err_max)
     avg = float(0.0)
     avg_res = float(0.0)
     if den > wp.float64(0.0):

@@ -383,7 +383,8 @@ class Solver:
             self.rec_count.zero_()
             self.step_flag.fill_(1)
             if dev.is_cuda and self.use_graph:
-                key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), float(self._eps),
+                # dt_max is baked into the captured step (gravity_cfl makes it depend on h)
+                key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), self.dt_max, float(self._eps),
                        self.nl.index.ptr, self.nl.pair_capacity, self.nl.start.ptr, self.nl.end.ptr)
                 if self._graph is None or self._graph_key != key:
                     self.grid.reserve(state.capacity)
