@@ -1,9 +1,15 @@
 #!/bin/bash
-# Device call for the 3-D suite at every size (carry .gpu/payload, .whl/pysplishsplash-2.18.1-*.whl,
-# .whl/sphlibs): 500 k on the CUDA-graph path first (2 frames; if it fails, the eager device loop
-# with every launch checked, which names a failing kernel, and the suite without graphs); the
-# 3-D uniform suite 100 k - 4 M with the kernel profile; SPlisHSPlasH against warp_asph on the GPU;
-# the 3-D adaptive suite.  DEBUG=0, CMP_S=0, ADAPT_S=0 skip parts.  Returns the kernel cache ($OUT/wcache.tar.xz) for later calls.
+# Device call for issue 4 (carry .gpu/payload, .whl/pysplishsplash-2.18.1-*.whl, .whl/sphlibs):
+#   1. the 3-D uniform dam break at 1 M, 100 k, 4 M, 500 k, 2 M, each size in its own process
+#      (a CUDA fault kills the context: one size's failure must not lose the others); 1 M and
+#      100 k also with WARP_ASPH_PAIR_GRAD=0 (sweeps without the kept pair gradients: the A/B);
+#   2. SPlisHSPlasH against warp_asph on the GPU (100 k, same scene and tolerance);
+#   3. the 3-D adaptive suite (1:10, 1:100, 1:1000 at the 1 M finest spacing);
+#   4. the 2-D dam break variants (front error against Martin & Moyce: the chart's points);
+#   5. only if a 3-D size failed: 500 k on the eager device loop with every launch checked
+#      (names the failing kernel).
+# CMP_S=0, ADAPT_S=0, TWOD_S=0 skip parts; SIZES overrides the sizes (in thousands).
+# benchmarks/merge_suite.py joins the per-size JSON files afterwards.
 set -o pipefail
 export PYTHONUNBUFFERED=1 WARP_CACHE_PATH=/tmp/wcache WARP_ASPH_QUIET=1
 t0=$(date +%s); el() { echo "== $1 at $(( $(date +%s) - t0 )) s"; }
@@ -11,18 +17,18 @@ f() { grep -v "release_now\|^Module\|^   \|^Warp 1\|Warning\|warn" | tail -${1:-
 sh benchmarks/device_setup.sh 2>&1 | tail -1
 [ -f .gpu/wcache.tar.xz ] && tar xJf .gpu/wcache.tar.xz -C /tmp
 export PYTHONPATH=/tmp/site:$PWD
-if [ "${DEBUG:-1}" = 1 ]; then
-el graph500k
-timeout 120 python3 benchmarks/debug_large.py --particles 500000 --mode graph --frames 2 2>&1 | f 6 | tee $OUT/debug.txt
-if ! grep -q "^ok" $OUT/debug.txt; then
-  el eager500k
-  timeout 70 python3 benchmarks/debug_large.py --particles 500000 --mode eager --verify --frames 1 2>&1 | f 16 | tee -a $OUT/debug.txt
-  grep -q "^ok" $OUT/debug.txt && export WARP_ASPH_GRAPH=0 && echo "suite without CUDA graphs"
-fi
-fi
-el suite
-timeout ${SUITE_S:-200} python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform --warmup 3 --steps 12 \
-  --out $OUT/suite_uniform.json --budget-s $(( ${SUITE_S:-200} - 70 )) --run-timeout 60 2>&1 | f 9
+nvidia-smi --query-gpu=name,clocks.max.sm,memory.total --format=csv,noheader
+mkdir -p /tmp/u; failed=0; extra=100  # the first process compiles every kernel (~80 s on a cold machine)
+# SIZE[:0]: ":0" runs that size with WARP_ASPH_PAIR_GRAD=0 (the sweeps re-evaluate the kernel gradient: the A/B)
+for e in ${SIZES:-1000 1000:0 100 100:0 4000 500 2000}; do
+  k=${e%%:*}; pg=1; [ "$e" != "$k" ] && pg=${e#*:}; tag=${k}k; [ "$pg" = 0 ] && tag=${k}k_nopairs
+  el "uniform $tag"
+  WARP_ASPH_PAIR_GRAD=$pg timeout $(( ${RUN_S:-75} + extra )) python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform_${k}k --warmup 3 --steps 12 \
+    --out /tmp/u/u$tag.json --run-timeout $(( ${RUN_S:-75} - 5 )) 2>&1 | f 3 || failed=1
+  grep -q '"status": "ok"' /tmp/u/u$tag.json 2>/dev/null || failed=1
+  python3 benchmarks/merge_suite.py $OUT/suite_uniform.json $(ls -tr /tmp/u/*.json) >/dev/null  # at most 8 files come back
+  extra=0
+done
 if [ "${CMP_S:-50}" != 0 ]; then
 el compare
 timeout ${CMP_S:-50} python3 benchmarks/splishsplash_compare.py --engines splishsplash warp:cuda:0 --particles 100000 \
@@ -30,8 +36,16 @@ timeout ${CMP_S:-50} python3 benchmarks/splishsplash_compare.py --engines splish
 fi
 if [ "${ADAPT_S:-90}" != 0 ]; then
 el adaptive
-timeout ${ADAPT_S:-90} python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_adaptive --warmup 3 --steps 10 --out $OUT/suite_adaptive.json \
-  --budget-s $(( ${ADAPT_S:-90} - 40 )) --run-timeout 40 2>&1 | f 7
+timeout ${ADAPT_S:-90} python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_adaptive --warmup 3 --steps 10 --out $OUT/adaptive.json \
+  --budget-s $(( ${ADAPT_S:-90} - 40 )) --run-timeout 40 2>&1 | f 5
 fi
-[ "${TAR:-1}" = 1 ] && tar cJf $OUT/wcache.tar.xz -C /tmp wcache
+if [ "${TWOD_S:-100}" != 0 ]; then
+el 2d
+timeout ${TWOD_S:-100} python3 benchmarks/gpu_suite.py --device cuda:0 --only 2d_ --out $OUT/suite_2d.json \
+  --budget-s $(( ${TWOD_S:-100} - 25 )) --run-timeout 30 2>&1 | f 12
+fi
+if [ "$failed" = 1 ] && [ "${DEBUG:-1}" = 1 ]; then
+el eager500k
+timeout ${DEBUG_S:-70} python3 benchmarks/debug_large.py --particles 500000 --mode eager --verify --frames 1 2>&1 | f 16 | tee $OUT/debug.txt
+fi
 el end

@@ -108,13 +108,16 @@ def test_hydrostatic_tank(settled):
 def test_hydrostatic_near_surface_layers(settled, request):
     """The issue asks for 5 % below the first layer; checked here for the layers between h and 2 h.
 
-    3-D: expected to fail (strict): the layer at 1.1 h is 5.7 % under rho g d on the 0.5 s
-    average (0.90-0.97 over the snapshots): SPH's kernel truncated at the free surface.
+    3-D: expected to fail, not strictly: the layer at 1.1 h is 4.7-5.7 % under rho g d on
+    the 0.5 s average (0.90-0.97 over the snapshots), on the 5 % line itself: which side it
+    lands on depends on float32 rounding (the pair-gradient sweeps, the same system summed
+    with another rounding, settle the start lattice into another packing: 0.947-0.953 over
+    four 0.5 s windows against 0.943-0.947; docs/validation.md).  SPH's kernel truncated at the free surface.
     2-D holds (its low layers, 8 % and 4 % under, lie above h: reported by test_hydrostatic_tank).
     """
     dim, scene, sim, H, steps, snaps = settled
     if dim == 3:
-        request.node.add_marker(pytest.mark.xfail(strict=True, reason="3-D layer at 1.1 h is 5.7 % under rho g d; docs/validation.md"))
+        request.node.add_marker(pytest.mark.xfail(strict=False, reason="3-D layer at 1.1 h is 4.7-5.7 % under rho g d, on the 5 % line; docs/validation.md"))
     h = sim.state.numpy("h").max()
     rows = _layer_ratios(scene, sim, H, snaps)
     near = [(d, r) for d, r, _, _ in rows if h < d <= 2 * h]

@@ -268,6 +268,7 @@ def iisph_setup(
     a_ii: wp.array(dtype=float),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
+    pair_grad: wp.array(dtype=wp.vec3),
 ):
     """Source term rho_adv (relaxed by kappa, module docstring), diagonal a_ii, warm start p = warm_start * p_prev (SPEC 5: 1/2),
     and its pressure term pw = P_i of SPEC (8).
@@ -286,15 +287,19 @@ def iisph_setup(
     div = float(0.0)
     for k in range(nbr_start[i], nbr_end[i]):
         j = nbr[k]
+        mg = wp.vec3(0.0)
         if j != i:
             xij = xi - x[j]
             r = wp.length(xij)
             hij = pair_support(hi, h[j])
             if r < hij:
                 g = kernel_grad_w(xij, r, hij, dim)
-                sum_grad += m[j] * g
+                mg = m[j] * g
+                sum_grad += mg
                 sum_grad2 += m[j] * wp.dot(g, g)
                 div += m[j] * wp.dot(vi - v_adv[j], g)
+        # kept for the sweeps (pressure_accel_pairs, pressure_update_pairs): zero for i itself
+        pair_grad[k] = mg
     gwi = gw[i]
     div += wp.dot(vi, gwi)
     om = omega[i]
@@ -342,6 +347,63 @@ def pressure_accel(
             if r < hij:
                 acc -= m[j] * (Pi + pw[j]) * kernel_grad_w(xij, r, hij, fp.dim)
     a_p[i] = acc
+
+
+@wp.func
+def jacobi_finish(
+    i: int,
+    acc: float,
+    m: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
+    omega: wp.array(dtype=float),
+    rho_adv: wp.array(dtype=float),
+    a_ii: wp.array(dtype=float),
+    fp: FluidParams,
+    dt: wp.array(dtype=float),
+    relaxation: float,
+    kappa: float,
+    band: float,
+    p: wp.array(dtype=float),
+    pw: wp.array(dtype=float),
+    err_sum: wp.array(dtype=wp.float64),
+    err_max: wp.array(dtype=float),
+):
+    """The Jacobi update of particle i from acc = sum_j m_j (a_i - a_j) . grad W_ij + a_i . gw_i
+    (its (A p)_i = dt^2 acc / Omega_i, SPEC 8), and its two density errors (pressure_update)."""
+    dti = dt[0]
+    rho_i = rho[i]
+    om = omega[i]
+    ap = dti * dti * acc / om
+    rho0 = fp.rest_density
+    rho_pred = rho_adv[i] + ap
+    pi = p[i]
+    res = (rho_pred - rho0) / rho0
+    err = res + (1.0 - kappa) * wp.clamp(rho_i - rho0, -band, band) / rho0
+    if pi <= 0.0:
+        err = wp.max(err, 0.0)
+        res = wp.max(res, 0.0)
+    else:
+        err = wp.abs(err)
+        res = wp.abs(res)
+    # mass-weighted (= volume-weighted) average: with adaptive sizes a per-particle average
+    # would let the many fine particles hide an unconverged coarse interior
+    # spread over ERROR_SLOTS addresses: one address taking every thread's float64 atomics
+    # serialises them (pressure_convergence_kernel adds the slots up)
+    # (err_sum: ERROR_SLOTS slots of sum m e, then of sum m, then of sum m r)
+    slot = i % ERROR_SLOTS
+    mi = wp.float64(m[i])
+    wp.atomic_add(err_sum, slot, mi * wp.float64(err))
+    wp.atomic_add(err_sum, ERROR_SLOTS + slot, mi)
+    if kappa < 1.0:  # kappa = 1: r = e (the convergence kernel uses e); no third atomic
+        wp.atomic_add(err_sum, 2 * ERROR_SLOTS + slot, mi * wp.float64(res))
+    wp.atomic_max(err_max, slot, err)
+    diag = a_ii[i]
+    if wp.abs(diag) > 1.0e-20:
+        pi = wp.max(pi + relaxation * (rho0 - rho_pred) / diag, 0.0)
+    else:
+        pi = 0.0
+    p[i] = pi
+    pw[i] = pressure_term(pi, rho_i, om)
 
 
 @wp.kernel
@@ -392,40 +454,63 @@ def pressure_update(
             if r < hij:
                 acc += m[j] * wp.dot(ai - a_p[j], kernel_grad_w(xij, r, hij, fp.dim))
     acc += wp.dot(ai, gw[i])
-    dti = dt[0]
-    rho_i = rho[i]
-    om = omega[i]
-    ap = dti * dti * acc / om
-    rho0 = fp.rest_density
-    rho_pred = rho_adv[i] + ap
-    pi = p[i]
-    res = (rho_pred - rho0) / rho0
-    err = res + (1.0 - kappa) * wp.clamp(rho_i - rho0, -band, band) / rho0
-    if pi <= 0.0:
-        err = wp.max(err, 0.0)
-        res = wp.max(res, 0.0)
-    else:
-        err = wp.abs(err)
-        res = wp.abs(res)
-    # mass-weighted (= volume-weighted) average: with adaptive sizes a per-particle average
-    # would let the many fine particles hide an unconverged coarse interior
-    # spread over ERROR_SLOTS addresses: one address taking every thread's float64 atomics
-    # serialises them (pressure_convergence_kernel adds the slots up)
-    # (err_sum: ERROR_SLOTS slots of sum m e, then of sum m, then of sum m r)
-    slot = i % ERROR_SLOTS
-    mi = wp.float64(m[i])
-    wp.atomic_add(err_sum, slot, mi * wp.float64(err))
-    wp.atomic_add(err_sum, ERROR_SLOTS + slot, mi)
-    if kappa < 1.0:  # kappa = 1: r = e (the convergence kernel uses e); no third atomic
-        wp.atomic_add(err_sum, 2 * ERROR_SLOTS + slot, mi * wp.float64(res))
-    wp.atomic_max(err_max, slot, err)
-    diag = a_ii[i]
-    if wp.abs(diag) > 1.0e-20:
-        pi = wp.max(pi + relaxation * (rho0 - rho_pred) / diag, 0.0)
-    else:
-        pi = 0.0
-    p[i] = pi
-    pw[i] = pressure_term(pi, rho_i, om)
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, kappa, band, p, pw, err_sum, err_max)
+
+
+@wp.kernel
+def pressure_accel_pairs(
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    pair_grad: wp.array(dtype=wp.vec3),
+    pw: wp.array(dtype=float),
+    gw: wp.array(dtype=wp.vec3),
+    a_p: wp.array(dtype=wp.vec3),
+):
+    """pressure_accel from the pair gradients m_j grad W_ij that iisph_setup kept.
+
+    Per neighbour one gather (pw[j]) and one streamed vec3, where pressure_accel gathers
+    x, h, m and pw and evaluates the kernel gradient again in every sweep.
+    """
+    i = wp.tid()
+    Pi = pw[i]
+    acc = -2.0 * Pi * gw[i]
+    for k in range(nbr_start[i], nbr_end[i]):
+        acc -= (Pi + pw[nbr[k]]) * pair_grad[k]
+    a_p[i] = acc
+
+
+@wp.kernel
+def pressure_update_pairs(
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    pair_grad: wp.array(dtype=wp.vec3),
+    m: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
+    omega: wp.array(dtype=float),
+    gw: wp.array(dtype=wp.vec3),
+    a_p: wp.array(dtype=wp.vec3),
+    rho_adv: wp.array(dtype=float),
+    a_ii: wp.array(dtype=float),
+    fp: FluidParams,
+    dt: wp.array(dtype=float),
+    relaxation: float,
+    kappa: float,
+    band: float,
+    p: wp.array(dtype=float),
+    pw: wp.array(dtype=float),
+    err_sum: wp.array(dtype=wp.float64),
+    err_max: wp.array(dtype=float),
+):
+    """pressure_update from the kept pair gradients (the sweep and its errors are the same)."""
+    i = wp.tid()
+    ai = a_p[i]
+    acc = float(0.0)
+    for k in range(nbr_start[i], nbr_end[i]):
+        acc += wp.dot(ai - a_p[nbr[k]], pair_grad[k])
+    acc += wp.dot(ai, gw[i])
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, kappa, band, p, pw, err_sum, err_max)
 
 
 @wp.kernel

@@ -201,6 +201,9 @@ class NeighbourLists:
         if pair_capacity > self.pair_capacity:
             self.pair_capacity = int(pair_capacity)
             self.index = wp.zeros(self.pair_capacity, dtype=wp.int32, device=self.device)
+            #: m_j grad W_ij of each listed pair, written by iisph.iisph_setup and read by every
+            #: pressure sweep (positions, masses and radii do not change within the solve)
+            self.grad = wp.zeros(self.pair_capacity, dtype=wp.vec3, device=self.device)
 
     def build(self, grid: wp.HashGrid, x, h, n: int, h_max: float, check: bool, levels: LevelGrids | None = None) -> None:
         """Count, allocate segments, fill.  ``check``: read the total on the host and grow first (host step).

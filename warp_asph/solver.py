@@ -128,6 +128,9 @@ class Solver:
         #: capture the device loop in a CUDA graph (False: run it eagerly, e.g. for debugging;
         #: WARP_ASPH_GRAPH=0 in the environment sets False)
         self.use_graph = os.environ.get("WARP_ASPH_GRAPH", "1") != "0"
+        #: pressure sweeps from the pair gradients kept by iisph_setup (iisph.pressure_accel_pairs);
+        #: WARP_ASPH_PAIR_GRAD=0 re-evaluates the kernel gradient in every sweep (benchmark A/B)
+        self.pair_gradients = os.environ.get("WARP_ASPH_PAIR_GRAD", "1") != "0"
         #: sort the particles by grid cell at the start of every advance_to (memory locality
         #: of neighbour reads; the fluid mixes, the seed order decays)
         self.reorder = True
@@ -231,7 +234,7 @@ class Solver:
             iisph.iisph_setup,
             dim=state.n,
             inputs=[nl.start, nl.end, nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start, cfg.density_relaxation, self.relaxation_band],
-            outputs=[state.rho_adv, state.a_ii, state.p, state.pw],
+            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.grad],
             device=m.device,
         )
 
@@ -261,6 +264,9 @@ class Solver:
     def _pressure_accel(self, state: ParticleArrays) -> None:
         """a_p of SPEC (8) from the kept pressure terms pw (each sweep and the final one)."""
         nl = self.nl
+        if self.pair_gradients:
+            wp.launch(iisph.pressure_accel_pairs, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.grad, state.pw, state.gw], outputs=[state.a_p], device=self.model.device)
+            return
         wp.launch(
             iisph.pressure_accel,
             dim=state.n,
@@ -278,13 +284,13 @@ class Solver:
         self._pressure_accel(state)
         self.err_sum.zero_()
         self.err_max.zero_()
-        wp.launch(
-            iisph.pressure_update,
-            dim=n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, self.relaxation_band],
-            outputs=[state.p, state.pw, self.err_sum, self.err_max],
-            device=dev,
-        )
+        nl = self.nl
+        sweep_args = [state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, self.relaxation_band]
+        if self.pair_gradients:
+            kernel, head = iisph.pressure_update_pairs, [nl.start, nl.end, nl.index, nl.grad, state.m]
+        else:
+            kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
+        wp.launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max], device=dev)
         wp.launch(
             iisph.pressure_convergence_kernel,
             dim=1,
@@ -385,7 +391,7 @@ class Solver:
             if dev.is_cuda and self.use_graph:
                 # dt_max is baked into the captured step (gravity_cfl makes it depend on h)
                 key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), self.dt_max, float(self._eps),
-                       self.nl.index.ptr, self.nl.pair_capacity, self.nl.start.ptr, self.nl.end.ptr)
+                       self.nl.index.ptr, self.nl.grad.ptr, self.nl.pair_capacity, self.nl.start.ptr, self.nl.end.ptr)
                 if self._graph is None or self._graph_key != key:
                     self.grid.reserve(state.capacity)
                     # one step per graph: the hash-grid sort and the list scan allocate scratch
