@@ -612,6 +612,8 @@ def pressure_convergence_kernel(
     min_iterations: int,
     max_iterations: int,
     tolerance: float,
+    accel_tolerance: float,
+    dt: wp.array(dtype=float),
     kappa: float,
     it: wp.array(dtype=wp.int32),
     avg_out: wp.array(dtype=float),
@@ -626,7 +628,17 @@ def pressure_convergence_kernel(
     error (a splash): its real error cannot drop below (1 - kappa) e_0 within the step, and
     at the fixed point of the relaxed update (e = (1 - kappa) e + r) it is r / kappa, the
     tolerance.
+
+    accel_tolerance (> 0: [solver] gravity_tolerance |g| / h_min) caps the tolerance at
+    accel_tolerance dt^2: a pressure whose acceleration is off by da leaves a density error of
+    about da dt^2 / h after the step, so a fixed density tolerance admits an acceleration
+    error ~ tolerance h / dt^2, of the order of g at short steps (a settled tank then rests
+    at 0.1-3 x rho_0 g d, docs/validation.md); the cap bounds it at gravity_tolerance |g|.
     """
+    tol = tolerance
+    if accel_tolerance > 0.0:
+        dti = dt[0]
+        tol = wp.min(tol, accel_tolerance * dti * dti)
     n = it[0] + 1
     it[0] = n
     num = _sum_slots(err_sum, 0)
@@ -645,7 +657,7 @@ def pressure_convergence_kernel(
     go = 1
     if n >= max_iterations:
         go = 0
-    elif n >= min_iterations and (avg <= tolerance or avg_res <= kappa * tolerance):
+    elif n >= min_iterations and (avg <= tol or avg_res <= kappa * tol):
         go = 0
     flag[0] = go
 

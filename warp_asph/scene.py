@@ -160,7 +160,18 @@ class SolverConfig:
     not the default yet: with it, settled tanks whose step it shortens rest at a
     step-dependent pressure (a 2-D tank on a mesh floor at 0.70 of rho_0 g d with 2.5 ms steps
     against 0.99 with 5 ms, 0.97-1.04 at 2.5 ms with tolerance 0.01 %): the density stop
-    criterion admits a pressure error ~ tolerance / dt^2, an open defect"""
+    criterion admits a pressure error ~ tolerance / dt^2; gravity_tolerance caps it"""
+    gravity_tolerance: float = 0.0
+    """alpha of a cap on the stop criterion: the tolerance becomes min(tolerance, alpha |g| dt^2 /
+    h_min) (0 = off, the default).  A pressure whose acceleration is off by da leaves a density
+    error of about da dt^2 / h, so the density tolerance alone admits an acceleration error of
+    about tolerance h / dt^2, which at short steps is of the order of g: a settled 2-D tank on a
+    mesh floor with 2.5 ms steps swung between 0.62 and 1.69 of rho_0 g d from one snapshot to
+    the next (3.4 iterations per step), with alpha = 0.2 between 0.93 and 1.10 (11.8 iterations,
+    as with 5 ms steps), and with density_relaxation 0.3 as well 0.96-1.05.  Off by default: on
+    the 2-D dam break example (steps of 1-2 ms, CFL-limited) it cost 2.5 x the wall time for
+    the same front.  Settling scenes with short steps (gravity_cfl, a small dt_max) want it
+    (docs/validation.md; tests/test_stop_criterion.py)"""
     dt_min: float = 1.0e-6
     """smallest time step [s]"""
     dt_max: float = 0.005
@@ -464,7 +475,7 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         if min(hi[k] - lo[k] for k in range(dim)) < dx:
             raise SceneError(name, f"smaller than one particle spacing ({dx})")
     sv = _table(doc, "solver")
-    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h", "gravity_cfl"})
+    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h", "gravity_cfl", "gravity_tolerance"})
     solver = SolverConfig(
         tolerance=_number(sv, "tolerance", "solver", 0.001, positive=True),
         max_iterations=_number(sv, "max_iterations", "solver", 100, positive=True, integer=True),
@@ -478,6 +489,7 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         velocity_floor=_number(sv, "velocity_floor", "solver", 0.1, positive=True),
         grad_h=_bool(sv, "grad_h", "solver", False),
         gravity_cfl=_number(sv, "gravity_cfl", "solver", SolverConfig.gravity_cfl, nonneg=True),
+        gravity_tolerance=_number(sv, "gravity_tolerance", "solver", SolverConfig.gravity_tolerance, nonneg=True),
     )
     if solver.min_iterations > solver.max_iterations:
         raise SceneError("solver.min_iterations", f"must not exceed max_iterations ({solver.max_iterations})")

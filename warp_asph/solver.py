@@ -173,6 +173,17 @@ class Solver:
         # IISPH's pressure after such a step differs: p ~ density error / dt^2)
         return cfg.dt_max / float(np.ceil(cfg.dt_max / limit))
 
+    @property
+    def accel_tolerance(self) -> float:
+        """gravity_tolerance |g| / h_min [1/s^2] (0: off): the stop criterion's tolerance is at most
+        this times dt^2 (iisph.pressure_convergence_kernel; scene.SolverConfig.gravity_tolerance)."""
+        cfg = self.model.scene.solver
+        g = float(np.linalg.norm(np.array(self.model.scene.simulation.gravity, dtype=np.float64)))
+        h = self.model.h_min if self.model.h_min > 0.0 else float(self.model.params.h_max)
+        if cfg.gravity_tolerance <= 0.0 or g <= 0.0 or h <= 0.0:
+            return 0.0
+        return cfg.gravity_tolerance * g / h
+
     def compute_dt(self, state: ParticleArrays, dt_limit: float = float("inf")) -> float:
         """CFL time step (SPEC 5) on the device, then fitted to dt_limit (the frame boundary); returns it.
 
@@ -294,7 +305,7 @@ class Solver:
         wp.launch(
             iisph.pressure_convergence_kernel,
             dim=1,
-            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, cfg.density_relaxation],
+            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt, cfg.density_relaxation],
             outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag],
             device=dev,
         )
@@ -390,7 +401,7 @@ class Solver:
             self.step_flag.fill_(1)
             if dev.is_cuda and self.use_graph:
                 # dt_max is baked into the captured step (gravity_cfl makes it depend on h)
-                key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), self.dt_max, float(self._eps),
+                key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), self.dt_max, self.accel_tolerance, float(self._eps),
                        self.nl.index.ptr, self.nl.grad.ptr, self.nl.pair_capacity, self.nl.start.ptr, self.nl.end.ptr)
                 if self._graph is None or self._graph_key != key:
                     self.grid.reserve(state.capacity)
