@@ -2,7 +2,7 @@
 # Device call for issue 4 (carry .gpu/payload, .whl/pysplishsplash-2.18.1-*.whl, .whl/sphlibs):
 #   1. the 3-D uniform dam break at 1 M, 100 k, 4 M, 500 k, 2 M, each size in its own process
 #      (a CUDA fault kills the context: one size's failure must not lose the others); 1 M and
-#      100 k also with WARP_ASPH_PAIR_GRAD=0 (sweeps without the kept pair gradients: the A/B);
+#      100 k also with WARP_ASPH_PAIR_GRAD=2 and 0 (scalar pair coefficients; nothing kept: the A/B/C);
 #   2. SPlisHSPlasH against warp_asph on the GPU (100 k, same scene and tolerance);
 #   3. the 3-D adaptive suite (1:10, 1:100, 1:1000 at the 1 M finest spacing);
 #   4. the 2-D dam break variants (front error against Martin & Moyce: the chart's points);
@@ -19,9 +19,10 @@ sh benchmarks/device_setup.sh 2>&1 | tail -1
 export PYTHONPATH=/tmp/site:$PWD
 nvidia-smi --query-gpu=name,clocks.max.sm,memory.total --format=csv,noheader
 mkdir -p /tmp/u; failed=0; extra=100  # the first process compiles every kernel (~80 s on a cold machine)
-# SIZE[:0]: ":0" runs that size with WARP_ASPH_PAIR_GRAD=0 (the sweeps re-evaluate the kernel gradient: the A/B)
-for e in ${SIZES:-1000 1000:0 100 100:0 4000 500 2000}; do
-  k=${e%%:*}; pg=1; [ "$e" != "$k" ] && pg=${e#*:}; tag=${k}k; [ "$pg" = 0 ] && tag=${k}k_nopairs
+# SIZE[:MODE]: WARP_ASPH_PAIR_GRAD=MODE for that run (default 1, the vec3 pair gradients; 2 the
+# scalar pair coefficients; 0 the sweeps re-evaluate the kernel gradient): the A/B/C
+for e in ${SIZES:-1000 1000:2 1000:0 100 100:2 100:0 4000 500 2000}; do
+  k=${e%%:*}; pg=1; [ "$e" != "$k" ] && pg=${e#*:}; tag=${k}k; [ "$pg" = 0 ] && tag=${k}k_nopairs; [ "$pg" = 2 ] && tag=${k}k_coef
   el "uniform $tag"
   WARP_ASPH_PAIR_GRAD=$pg timeout $(( ${RUN_S:-75} + extra )) python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform_${k}k --warmup 3 --steps 12 \
     --out /tmp/u/u$tag.json --run-timeout $(( ${RUN_S:-75} - 5 )) 2>&1 | f 3 || failed=1

@@ -1,5 +1,6 @@
 """The pressure sweeps from kept pair gradients (iisph.pressure_accel_pairs / pressure_update_pairs)
-against the sweeps that evaluate the kernel gradient again (iisph.pressure_accel / pressure_update):
+and from kept pair scalars (pressure_accel_coef / pressure_update_coef) against the sweeps that
+evaluate the kernel gradient again (iisph.pressure_accel / pressure_update):
 the same linear system, summed in the same order, so the same pressure to float32 rounding.
 Mixed sizes (an adaptive 2-D dam break at 1:100 and a 3-D one at 1:10) and walls."""
 
@@ -24,15 +25,16 @@ def _scene(dim: int) -> dict:
 def _run(monkeypatch, dim: int, flag: str):
     monkeypatch.setenv("WARP_ASPH_PAIR_GRAD", flag)
     sim = Simulation(parse_scene(_scene(dim)), device=DEVICE)
-    assert sim.solver.pair_gradients is (flag == "1")
+    assert sim.solver.pair_mode == int(flag)
     sim.advance(0.02)
     return sim.particles()
 
 
+@pytest.mark.parametrize("mode", ["1", "2"])
 @pytest.mark.parametrize("dim", [2, 3])
-def test_pair_gradient_sweeps_match_reevaluated_ones(monkeypatch, dim):
+def test_pair_gradient_sweeps_match_reevaluated_ones(monkeypatch, dim, mode):
     a = _run(monkeypatch, dim, "0")
-    b = _run(monkeypatch, dim, "1")
+    b = _run(monkeypatch, dim, mode)
     assert len(a["mass"]) == len(b["mass"]) and np.ptp(a["mass"]) > 0  # mixed sizes
     order_a, order_b = np.argsort(a["id"]), np.argsort(b["id"])
     pa, pb = a["pressure"][order_a].astype(np.float64), b["pressure"][order_b].astype(np.float64)

@@ -42,7 +42,7 @@ import warp as wp
 
 from .boundary import BoundaryTables
 from .mesh_boundary import MeshWalls, walls_density, walls_density_dh
-from .kernels import kernel_dw_dh, kernel_grad_w, kernel_w, pair_support
+from .kernels import kernel_dw_dh, kernel_grad_coef, kernel_grad_w, kernel_w, pair_support
 
 CLASS_L = 3  # class l of SPEC (3): "too heavy, redistributes" (Omega uses the self term only)
 #: partial sums of the pressure solve's error measure (contention of the atomics)
@@ -264,11 +264,13 @@ def iisph_setup(
     warm_start: float,
     kappa: float,
     band: float,
+    pair_mode: int,
     rho_adv: wp.array(dtype=float),
     a_ii: wp.array(dtype=float),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
     pair_grad: wp.array(dtype=wp.vec3),
+    pair_coef: wp.array(dtype=float),
 ):
     """Source term rho_adv (relaxed by kappa, module docstring), diagonal a_ii, warm start p = warm_start * p_prev (SPEC 5: 1/2),
     and its pressure term pw = P_i of SPEC (8).
@@ -288,6 +290,7 @@ def iisph_setup(
     for k in range(nbr_start[i], nbr_end[i]):
         j = nbr[k]
         mg = wp.vec3(0.0)
+        cf = float(0.0)
         if j != i:
             xij = xi - x[j]
             r = wp.length(xij)
@@ -295,11 +298,16 @@ def iisph_setup(
             if r < hij:
                 g = kernel_grad_w(xij, r, hij, dim)
                 mg = m[j] * g
+                cf = m[j] * kernel_grad_coef(r, hij, dim)
                 sum_grad += mg
                 sum_grad2 += m[j] * wp.dot(g, g)
                 div += m[j] * wp.dot(vi - v_adv[j], g)
-        # kept for the sweeps (pressure_accel_pairs, pressure_update_pairs): zero for i itself
-        pair_grad[k] = mg
+        # kept for the sweeps (pair_mode 1: m_j grad W_ij, pressure_*_pairs; 2: m_j (dW/dr) / r,
+        # pressure_*_coef, which rebuild the gradient from x_j): zero for i itself
+        if pair_mode == 1:
+            pair_grad[k] = mg
+        elif pair_mode == 2:
+            pair_coef[k] = cf
     gwi = gw[i]
     div += wp.dot(vi, gwi)
     om = omega[i]
@@ -509,6 +517,68 @@ def pressure_update_pairs(
     acc = float(0.0)
     for k in range(nbr_start[i], nbr_end[i]):
         acc += wp.dot(ai - a_p[nbr[k]], pair_grad[k])
+    acc += wp.dot(ai, gw[i])
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, kappa, band, p, pw, err_sum, err_max)
+
+
+@wp.kernel
+def pressure_accel_coef(
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    pair_coef: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    pw: wp.array(dtype=float),
+    gw: wp.array(dtype=wp.vec3),
+    a_p: wp.array(dtype=wp.vec3),
+):
+    """pressure_accel from the kept scalars m_j (dW/dr) / r: m_j grad W_ij = (x_i - x_j) c_ij.
+
+    4 B streamed per pair instead of pressure_accel_pairs' 12, and x_j gathered (from L2
+    once the particles are sorted) instead of pressure_accel's x, h and m and its spline.
+    """
+    i = wp.tid()
+    xi = x[i]
+    Pi = pw[i]
+    acc = -2.0 * Pi * gw[i]
+    for k in range(nbr_start[i], nbr_end[i]):
+        j = nbr[k]
+        acc -= ((Pi + pw[j]) * pair_coef[k]) * (xi - x[j])
+    a_p[i] = acc
+
+
+@wp.kernel
+def pressure_update_coef(
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    pair_coef: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    m: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
+    omega: wp.array(dtype=float),
+    gw: wp.array(dtype=wp.vec3),
+    a_p: wp.array(dtype=wp.vec3),
+    rho_adv: wp.array(dtype=float),
+    a_ii: wp.array(dtype=float),
+    fp: FluidParams,
+    dt: wp.array(dtype=float),
+    relaxation: float,
+    kappa: float,
+    band: float,
+    p: wp.array(dtype=float),
+    pw: wp.array(dtype=float),
+    err_sum: wp.array(dtype=wp.float64),
+    err_max: wp.array(dtype=float),
+):
+    """pressure_update from the kept scalars (pressure_accel_coef)."""
+    i = wp.tid()
+    xi = x[i]
+    ai = a_p[i]
+    acc = float(0.0)
+    for k in range(nbr_start[i], nbr_end[i]):
+        j = nbr[k]
+        acc += pair_coef[k] * wp.dot(ai - a_p[j], xi - x[j])
     acc += wp.dot(ai, gw[i])
     jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, kappa, band, p, pw, err_sum, err_max)
 

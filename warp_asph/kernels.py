@@ -82,6 +82,14 @@ def kernel_grad_w(xij: wp.vec3, r: float, h: float, dim: int) -> wp.vec3:
 
 
 @wp.func
+def kernel_grad_coef(r: float, h: float, dim: int) -> float:
+    """(dW/dr) / r: grad_i W = xij * kernel_grad_coef(r, h, dim) (the scalar the sweeps may keep per pair)."""
+    if r < 1.0e-9 * h or r >= h:
+        return 0.0
+    return kernel_sigma(dim) / (kernel_hpow(h, dim) * h) * _df(r / h) / r
+
+
+@wp.func
 def kernel_dw_dh(r: float, h: float, dim: int) -> float:
     """Partial derivative of W(r, h) with respect to the support radius h."""
     q = r / h

@@ -182,10 +182,13 @@ class LevelGrids:
 class NeighbourLists:
     """CSR neighbour lists of one particle set (see the module docstring)."""
 
-    def __init__(self, device, capacity: int, pairs_per_particle: int):
+    def __init__(self, device, capacity: int, pairs_per_particle: int, pair_mode: int = 1):
         self.device = device
         self.capacity = 0
         self.pair_capacity = 0
+        #: what the pressure sweeps keep per pair (solver.Solver.pair_mode): 1 the vec3 ``grad``,
+        #: 2 the scalar ``coef``, 0 nothing (the unused array is a one-element placeholder)
+        self.pair_mode = int(pair_mode)
         self.pairs_per_particle = int(pairs_per_particle)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=device)
         self.total = wp.zeros(1, dtype=wp.int32, device=device)
@@ -201,9 +204,11 @@ class NeighbourLists:
         if pair_capacity > self.pair_capacity:
             self.pair_capacity = int(pair_capacity)
             self.index = wp.zeros(self.pair_capacity, dtype=wp.int32, device=self.device)
-            #: m_j grad W_ij of each listed pair, written by iisph.iisph_setup and read by every
-            #: pressure sweep (positions, masses and radii do not change within the solve)
-            self.grad = wp.zeros(self.pair_capacity, dtype=wp.vec3, device=self.device)
+            #: m_j grad W_ij (pair_mode 1) or m_j (dW/dr) / r (pair_mode 2) of each listed pair,
+            #: written by iisph.iisph_setup and read by every pressure sweep (positions, masses
+            #: and radii do not change within the solve)
+            self.grad = wp.zeros(self.pair_capacity if self.pair_mode == 1 else 1, dtype=wp.vec3, device=self.device)
+            self.coef = wp.zeros(self.pair_capacity if self.pair_mode == 2 else 1, dtype=float, device=self.device)
 
     def build(self, grid: wp.HashGrid, x, h, n: int, h_max: float, check: bool, levels: LevelGrids | None = None) -> None:
         """Count, allocate segments, fill.  ``check``: read the total on the host and grow first (host step).

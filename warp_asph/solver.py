@@ -128,9 +128,6 @@ class Solver:
         #: capture the device loop in a CUDA graph (False: run it eagerly, e.g. for debugging;
         #: WARP_ASPH_GRAPH=0 in the environment sets False)
         self.use_graph = os.environ.get("WARP_ASPH_GRAPH", "1") != "0"
-        #: pressure sweeps from the pair gradients kept by iisph_setup (iisph.pressure_accel_pairs);
-        #: WARP_ASPH_PAIR_GRAD=0 re-evaluates the kernel gradient in every sweep (benchmark A/B)
-        self.pair_gradients = os.environ.get("WARP_ASPH_PAIR_GRAD", "1") != "0"
         #: sort the particles by grid cell at the start of every advance_to (memory locality
         #: of neighbour reads; the fluid mixes, the seed order decays)
         self.reorder = True
@@ -143,7 +140,14 @@ class Solver:
         #: (4/3 pi eta^3) 3-D, plus the particle itself) with 2x headroom
         eta = ETA[model.dim]
         per = (np.pi * eta**2 if model.dim == 2 else 4.0 / 3.0 * np.pi * eta**3) + 1.0
-        self.nl = NeighbourLists(dev, 1, int(2 * per) + 1)
+        #: what the pressure sweeps keep per pair from iisph_setup: 1 = m_j grad W_ij
+        #: (iisph.pressure_accel_pairs), 2 = the scalar m_j (dW/dr) / r (pressure_accel_coef),
+        #: 0 = nothing, the kernel gradient evaluated again in every sweep (pressure_accel);
+        #: WARP_ASPH_PAIR_GRAD=0/1/2 (benchmark A/B, docs/performance.md)
+        self.pair_mode = int(os.environ.get("WARP_ASPH_PAIR_GRAD", "1"))
+        if self.pair_mode not in (0, 1, 2):
+            raise ValueError(f"WARP_ASPH_PAIR_GRAD must be 0, 1 or 2, got {self.pair_mode}")
+        self.nl = NeighbourLists(dev, 1, int(2 * per) + 1, self.pair_mode)
         #: per-size-level grids for the list build when sizes vary by more than 2 (neighbors.py)
         self.levels = LevelGrids(dev, dims)
         #: neighbour lists cut in the device loop since the last read (must stay 0)
@@ -244,8 +248,8 @@ class Solver:
         wp.launch(
             iisph.iisph_setup,
             dim=state.n,
-            inputs=[nl.start, nl.end, nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start, cfg.density_relaxation, self.relaxation_band],
-            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.grad],
+            inputs=[nl.start, nl.end, nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start, cfg.density_relaxation, self.relaxation_band, self.pair_mode],
+            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.grad, nl.coef],
             device=m.device,
         )
 
@@ -275,8 +279,11 @@ class Solver:
     def _pressure_accel(self, state: ParticleArrays) -> None:
         """a_p of SPEC (8) from the kept pressure terms pw (each sweep and the final one)."""
         nl = self.nl
-        if self.pair_gradients:
+        if self.pair_mode == 1:
             wp.launch(iisph.pressure_accel_pairs, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.grad, state.pw, state.gw], outputs=[state.a_p], device=self.model.device)
+            return
+        if self.pair_mode == 2:
+            wp.launch(iisph.pressure_accel_coef, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.x, state.pw, state.gw], outputs=[state.a_p], device=self.model.device)
             return
         wp.launch(
             iisph.pressure_accel,
@@ -297,8 +304,10 @@ class Solver:
         self.err_max.zero_()
         nl = self.nl
         sweep_args = [state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, self.relaxation_band]
-        if self.pair_gradients:
+        if self.pair_mode == 1:
             kernel, head = iisph.pressure_update_pairs, [nl.start, nl.end, nl.index, nl.grad, state.m]
+        elif self.pair_mode == 2:
+            kernel, head = iisph.pressure_update_coef, [nl.start, nl.end, nl.index, nl.coef, state.x, state.m]
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
         wp.launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max], device=dev)
@@ -402,7 +411,7 @@ class Solver:
             if dev.is_cuda and self.use_graph:
                 # dt_max is baked into the captured step (gravity_cfl makes it depend on h)
                 key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), self.dt_max, self.accel_tolerance, float(self._eps),
-                       self.nl.index.ptr, self.nl.grad.ptr, self.nl.pair_capacity, self.nl.start.ptr, self.nl.end.ptr)
+                       self.nl.index.ptr, self.nl.grad.ptr, self.nl.coef.ptr, self.nl.pair_capacity, self.nl.start.ptr, self.nl.end.ptr)
                 if self._graph is None or self._graph_key != key:
                     self.grid.reserve(state.capacity)
                     # one step per graph: the hash-grid sort and the list scan allocate scratch
