@@ -158,13 +158,14 @@ def cone_cos(ri: float, rj: float, r: float) -> float:
 
 @wp.kernel
 def surface_detect_kernel(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
     rest_density: float,
     dim: int,
-    h_max: float,
     domain_lo: wp.vec3,
     domain_hi: wp.vec3,
     obstacles_lo: wp.array(dtype=wp.vec3),
@@ -187,9 +188,8 @@ def surface_detect_kernel(
     # pass 1: n_i and the neighbour count
     s = wp.vec3(0.0)
     count = int(0)
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
+    for k in range(nbr_start[i], nbr_end[i]):
+        j = nbr[k]
         if j != i:
             xij = xi - x[j]
             r = wp.length(xij)
@@ -220,9 +220,8 @@ def surface_detect_kernel(
 
     # pass 2: is any neighbour (fluid or wall) inside the cone around n?
     interior = int(0)
-    query2 = wp.hash_grid_query(grid, xi, 0.5 * (hi + h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query2, j):
+    for k in range(nbr_start[i], nbr_end[i]):
+        j = nbr[k]
         if interior == 0 and j != i:
             xji = x[j] - xi
             r = wp.length(xji)
@@ -279,10 +278,11 @@ def distance_warm_kernel(
 
 @wp.kernel
 def distance_sweep_kernel(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     h: wp.array(dtype=float),
-    h_max: float,
     surf: wp.array(dtype=wp.int32),
     phi_max: float,
     d_in: wp.array(dtype=float),
@@ -296,9 +296,8 @@ def distance_sweep_kernel(
         xi = x[i]
         hi = h[i]
         best = phi_max
-        query = wp.hash_grid_query(grid, xi, 0.5 * (hi + h_max))
-        j = int(0)
-        while wp.hash_grid_query_next(query, j):
+        for k in range(nbr_start[i], nbr_end[i]):
+            j = nbr[k]
             if j != i:
                 r = wp.length(xi - x[j])
                 if r < pair_support(hi, h[j]):
@@ -310,13 +309,14 @@ def distance_sweep_kernel(
 
 @wp.kernel
 def distance_smooth_kernel(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
     rest_density: float,
     dim: int,
-    h_max: float,
     d: wp.array(dtype=float),
     surf: wp.array(dtype=wp.int32),
     phi_max: float,
@@ -333,9 +333,8 @@ def distance_smooth_kernel(
         hi = h[i]
         num = float(0.0)
         den = float(0.0)
-        query = wp.hash_grid_query(grid, xi, 0.5 * (hi + h_max))
-        j = int(0)
-        while wp.hash_grid_query_next(query, j):
+        for k in range(nbr_start[i], nbr_end[i]):
+            j = nbr[k]
             r = wp.length(xi - x[j])
             hij = pair_support(hi, h[j])
             if r < hij:
@@ -379,7 +378,7 @@ class SurfaceDistance:
 
     def update(
         self,
-        grid_id,
+        lists,
         n,
         x,
         m,
@@ -403,7 +402,10 @@ class SurfaceDistance:
     ) -> None:
         """Update phi[:n] in place (warm start from its contents unless ``initial``).
 
-        grid_id: a hash grid on x[:n] with cell size >= h_max (``solver.grid.id``).
+        lists: the CSR neighbour lists of x[:n] (``solver.nl``, neighbors.NeighbourLists, built on the
+        current positions and radii): every kernel here visits exactly the pairs within h_ij,
+        which a hash-grid query of radius (h_i + h_max) / 2 finds among many more candidates when
+        sizes vary (the level grids' point); h_max is then unused.
         tables: ``boundary.BoundaryTables``, accepted for a uniform wall interface;
         the walls are sampled geometrically (module docstring) and need no tables.
         surface_flag: optional int32 array (length >= n), written 1 = surface, 0 = interior.
@@ -431,7 +433,7 @@ class SurfaceDistance:
         wp.launch(
             surface_detect_kernel,
             dim=n,
-            inputs=[grid_id, x, m, h, rho0, dim, h_max, domain_lo, domain_hi, obstacles_lo, obstacles_hi],
+            inputs=[lists.start, lists.end, lists.index, x, m, h, rho0, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi],
             outputs=[surf],
             device=dev,
         )
@@ -453,7 +455,7 @@ class SurfaceDistance:
             wp.launch(
                 distance_sweep_kernel,
                 dim=n,
-                inputs=[grid_id, x, h, h_max, surf, phi_max, src],
+                inputs=[lists.start, lists.end, lists.index, x, h, surf, phi_max, src],
                 outputs=[dst, self.changed],
                 device=dev,
             )
@@ -476,7 +478,7 @@ class SurfaceDistance:
         wp.launch(
             distance_smooth_kernel,
             dim=n,
-            inputs=[grid_id, x, m, h, rho0, dim, h_max, src, surf, phi_max, 1 if smooth_surface else 0, 0 if initial else 1],
+            inputs=[lists.start, lists.end, lists.index, x, m, h, rho0, dim, src, surf, phi_max, 1 if smooth_surface else 0, 0 if initial else 1],
             outputs=[phi],
             device=dev,
         )
