@@ -3,12 +3,14 @@
 #   1. the 3-D uniform dam break at 1 M, 100 k, 4 M, 500 k, 2 M, each size in its own process
 #      (a CUDA fault kills the context: one size's failure must not lose the others); 1 M and
 #      100 k also with WARP_ASPH_PAIR_GRAD=2 and 0 (scalar pair coefficients; nothing kept: the A/B/C);
-#   2. SPlisHSPlasH against warp_asph on the GPU (100 k, same scene and tolerance);
-#   3. the 3-D adaptive suite (1:10, 1:100, 1:1000 at the 1 M finest spacing);
+#   2. the 3-D adaptive suite (1:10, 1:100, 1:1000 at the 1 M finest spacing; its first ~40 s
+#      compile the adaptivity kernels);
+#   3. SPlisHSPlasH against warp_asph on the GPU (100 k, same scene and tolerance);
 #   4. the 2-D dam break variants (front error against Martin & Moyce: the chart's points);
 #   5. only if a 3-D size failed: 500 k on the eager device loop with every launch checked
 #      (names the failing kernel).
-# CMP_S=0, ADAPT_S=0, TWOD_S=0 skip parts; SIZES overrides the sizes (in thousands).
+# CMP_S=0, ADAPT_S=0, TWOD_S=0 skip parts; ADAPT_ONLY picks adaptive runs (e.g. 3d_adaptive_1to1000); SIZES overrides the sizes (in thousands), SIZES2 adds
+# sizes run after the comparison and the adaptive suite.
 # benchmarks/merge_suite.py joins the per-size JSON files afterwards.
 set -o pipefail
 export PYTHONUNBUFFERED=1 WARP_CACHE_PATH=/tmp/wcache WARP_ASPH_QUIET=1
@@ -21,7 +23,8 @@ nvidia-smi --query-gpu=name,clocks.max.sm,memory.total --format=csv,noheader
 mkdir -p /tmp/u; failed=0; extra=100  # the first process compiles every kernel (~80 s on a cold machine)
 # SIZE[:MODE]: WARP_ASPH_PAIR_GRAD=MODE for that run (default 1, the vec3 pair gradients; 2 the
 # scalar pair coefficients; 0 the sweeps re-evaluate the kernel gradient): the A/B/C
-for e in ${SIZES:-1000 1000:2 1000:0 100 100:2 100:0 4000 500 2000}; do
+sizes() {
+for e in "$@"; do
   k=${e%%:*}; pg=1; [ "$e" != "$k" ] && pg=${e#*:}; tag=${k}k; [ "$pg" = 0 ] && tag=${k}k_nopairs; [ "$pg" = 2 ] && tag=${k}k_coef
   el "uniform $tag"
   WARP_ASPH_PAIR_GRAD=$pg timeout $(( ${RUN_S:-75} + extra )) python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform_${k}k --warmup 3 --steps 12 \
@@ -30,21 +33,24 @@ for e in ${SIZES:-1000 1000:2 1000:0 100 100:2 100:0 4000 500 2000}; do
   python3 benchmarks/merge_suite.py $OUT/suite_uniform.json $(ls -tr /tmp/u/*.json) >/dev/null  # at most 8 files come back
   extra=0
 done
+}
+sizes ${SIZES:-1000 1000:2 1000:0 100 100:2 100:0 4000 500 2000}
+if [ "${ADAPT_S:-120}" != 0 ]; then
+el adaptive
+timeout ${ADAPT_S:-120} python3 benchmarks/gpu_suite.py --device cuda:0 --only ${ADAPT_ONLY:-3d_adaptive} --warmup 3 --steps 10 --out $OUT/adaptive.json \
+  --budget-s $(( ${ADAPT_S:-120} - 40 )) --run-timeout 40 2>&1 | f 5
+fi
 if [ "${CMP_S:-50}" != 0 ]; then
 el compare
 timeout ${CMP_S:-50} python3 benchmarks/splishsplash_compare.py --engines splishsplash warp:cuda:0 --particles 100000 \
   --gl-libs .whl/sphlibs --engine-timeout 50 --out $OUT/compare.json 2>&1 | tail -4
-fi
-if [ "${ADAPT_S:-90}" != 0 ]; then
-el adaptive
-timeout ${ADAPT_S:-90} python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_adaptive --warmup 3 --steps 10 --out $OUT/adaptive.json \
-  --budget-s $(( ${ADAPT_S:-90} - 40 )) --run-timeout 40 2>&1 | f 5
 fi
 if [ "${TWOD_S:-100}" != 0 ]; then
 el 2d
 timeout ${TWOD_S:-100} python3 benchmarks/gpu_suite.py --device cuda:0 --only 2d_ --out $OUT/suite_2d.json \
   --budget-s $(( ${TWOD_S:-100} - 25 )) --run-timeout 30 2>&1 | f 12
 fi
+[ -n "$SIZES2" ] && sizes $SIZES2  # sizes after the comparison and the adaptive suite
 if [ "$failed" = 1 ] && [ "${DEBUG:-1}" = 1 ]; then
 el eager500k
 timeout ${DEBUG_S:-70} python3 benchmarks/debug_large.py --particles 500000 --mode eager --verify --frames 1 2>&1 | f 16 | tee $OUT/debug.txt
