@@ -126,7 +126,8 @@ class SolverConfig:
     relaxation: float = 0.5
     """Jacobi relaxation omega (Ihmsen et al.'s 0.5).  Larger values can make the sweep
     diverge: on a 2-D tank 20 particles deep 0.6 and 0.7 held, 0.8 diverged in the third
-    step (the run then stops, runner.DIVERGED_ERROR)"""
+    step (the run then stops, runner.DIVERGED_ERROR); the 2-D dam break example (CFL 0.2)
+    blew up with 0.6 (front 112 % ahead at T = 1.63) and 0.7 (T = 1.19), session 6"""
     warm_start: float = 0.5
     """initial pressure of a step as a fraction of the previous step's (SPEC 5, Ihmsen et al.).
     1.0 takes 31 % fewer iterations on the dam break but the hydrostatic tanks no longer
