@@ -35,6 +35,10 @@ for e in "$@"; do
 done
 }
 sizes ${SIZES:-1000 1000:2 1000:0 100 100:2 100:0 4000 500 2000}
+if [ -n "$TESTS" ]; then  # physics tests on CUDA, e.g. TESTS="tests/test_surface_distance.py tests/test_pair_gradients.py"
+el tests
+WARP_ASPH_TEST_DEVICE=cuda:0 timeout ${TEST_S:-60} python3 -m pytest -q -p no:cacheprovider -rfEx $TESTS 2>&1 | tee $OUT/pytest_cuda.txt | tail -4
+fi
 if [ "${ADAPT_S:-120}" != 0 ]; then
 el adaptive
 timeout ${ADAPT_S:-120} python3 benchmarks/gpu_suite.py --device cuda:0 --only ${ADAPT_ONLY:-3d_adaptive} --warmup 3 --steps 10 --out $OUT/adaptive.json \
