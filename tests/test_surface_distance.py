@@ -34,7 +34,7 @@ def _state(doc, jitter=0.0, seed=0):
 def _update(sd, model, solver, st, phi_max, flag=None, **kw):
     p = model.params
     sd.update(
-        solver.nl, st.n, st.x, st.m, st.h, model.rest_density, model.dim, p.h_max,
+        solver.nl, st.n, st.x, st.m, st.h, model.rest_density, model.dim,
         p.domain_lo, p.domain_hi, model.obstacles_lo, model.obstacles_hi, model.tables,
         phi_max, st.phi, surface_flag=flag, **kw,
     )  # fmt: skip

@@ -296,9 +296,10 @@ def iisph_setup(
             r = wp.length(xij)
             hij = pair_support(hi, h[j])
             if r < hij:
-                g = kernel_grad_w(xij, r, hij, dim)
+                c = kernel_grad_coef(r, hij, dim)
+                g = xij * c  # kernel_grad_w, with the scalar kept for pair_mode 2
                 mg = m[j] * g
-                cf = m[j] * kernel_grad_coef(r, hij, dim)
+                cf = m[j] * c
                 sum_grad += mg
                 sum_grad2 += m[j] * wp.dot(g, g)
                 div += m[j] * wp.dot(vi - v_adv[j], g)

@@ -73,20 +73,17 @@ def kernel_w(r: float, h: float, dim: int) -> float:
 
 
 @wp.func
-def kernel_grad_w(xij: wp.vec3, r: float, h: float, dim: int) -> wp.vec3:
-    """grad_i W(|x_i - x_j|, h) for xij = x_i - x_j, r = |xij|."""
-    if r < 1.0e-9 * h or r >= h:
-        return wp.vec3(0.0)
-    dwdr = kernel_sigma(dim) / (kernel_hpow(h, dim) * h) * _df(r / h)
-    return xij * (dwdr / r)
-
-
-@wp.func
 def kernel_grad_coef(r: float, h: float, dim: int) -> float:
-    """(dW/dr) / r: grad_i W = xij * kernel_grad_coef(r, h, dim) (the scalar the sweeps may keep per pair)."""
+    """(dW/dr) / r, so that grad_i W = xij * kernel_grad_coef(r, h, dim) (also the scalar the sweeps may keep per pair)."""
     if r < 1.0e-9 * h or r >= h:
         return 0.0
     return kernel_sigma(dim) / (kernel_hpow(h, dim) * h) * _df(r / h) / r
+
+
+@wp.func
+def kernel_grad_w(xij: wp.vec3, r: float, h: float, dim: int) -> wp.vec3:
+    """grad_i W(|x_i - x_j|, h) for xij = x_i - x_j, r = |xij|."""
+    return xij * kernel_grad_coef(r, h, dim)
 
 
 @wp.func

@@ -144,10 +144,10 @@ class Solver:
         #: (iisph.pressure_accel_pairs), 2 = the scalar m_j (dW/dr) / r (pressure_accel_coef),
         #: 0 = nothing, the kernel gradient evaluated again in every sweep (pressure_accel);
         #: WARP_ASPH_PAIR_GRAD=0/1/2 (benchmark A/B, docs/performance.md)
-        self.pair_mode = int(os.environ.get("WARP_ASPH_PAIR_GRAD", "1"))
-        if self.pair_mode not in (0, 1, 2):
-            raise ValueError(f"WARP_ASPH_PAIR_GRAD must be 0, 1 or 2, got {self.pair_mode}")
-        self.nl = NeighbourLists(dev, 1, int(2 * per) + 1, self.pair_mode)
+        pair_mode = int(os.environ.get("WARP_ASPH_PAIR_GRAD", "1"))
+        if pair_mode not in (0, 1, 2):
+            raise ValueError(f"WARP_ASPH_PAIR_GRAD must be 0, 1 or 2, got {pair_mode}")
+        self.nl = NeighbourLists(dev, 1, int(2 * per) + 1, pair_mode)
         #: per-size-level grids for the list build when sizes vary by more than 2 (neighbors.py)
         self.levels = LevelGrids(dev, dims)
         #: neighbour lists cut in the device loop since the last read (must stay 0)
@@ -159,14 +159,25 @@ class Solver:
 
     # ------------------------------------------------------------------
     @property
+    def pair_mode(self) -> int:
+        """What the pressure sweeps keep per pair (the neighbour lists allocate for it; see __init__)."""
+        return self.nl.pair_mode
+
+    def _gravity_and_h_min(self) -> tuple[float, float]:
+        """|g| [m/s^2] and the finest support radius [m] (h_max while the finest is unknown):
+        the scales of gravity_cfl and gravity_tolerance."""
+        g = float(np.linalg.norm(np.array(self.model.scene.simulation.gravity, dtype=np.float64)))
+        h = self.model.h_min if self.model.h_min > 0.0 else float(self.model.params.h_max)
+        return g, h
+
+    @property
     def dt_max(self) -> float:
         """Largest step [s]: [solver] dt_max, and gravity_cfl sqrt(h / |g|) for the finest support
         radius h (SPEC 5's CFL bounds the displacement by the velocity at the start of a step;
         this bounds the compression gravity adds within one, g dt^2 / h, at about 0.005; off
         by default, scene.SolverConfig.gravity_cfl)."""
         cfg = self.model.scene.solver
-        g = float(np.linalg.norm(np.array(self.model.scene.simulation.gravity, dtype=np.float64)))
-        h = self.model.h_min if self.model.h_min > 0.0 else float(self.model.params.h_max)
+        g, h = self._gravity_and_h_min()
         if cfg.gravity_cfl <= 0.0 or g <= 0.0 or h <= 0.0:
             return cfg.dt_max
         limit = cfg.gravity_cfl * float(np.sqrt(h / g))
@@ -182,8 +193,7 @@ class Solver:
         """gravity_tolerance |g| / h_min [1/s^2] (0: off): the stop criterion's tolerance is at most
         this times dt^2 (iisph.pressure_convergence_kernel; scene.SolverConfig.gravity_tolerance)."""
         cfg = self.model.scene.solver
-        g = float(np.linalg.norm(np.array(self.model.scene.simulation.gravity, dtype=np.float64)))
-        h = self.model.h_min if self.model.h_min > 0.0 else float(self.model.params.h_max)
+        g, h = self._gravity_and_h_min()
         if cfg.gravity_tolerance <= 0.0 or g <= 0.0 or h <= 0.0:
             return 0.0
         return cfg.gravity_tolerance * g / h

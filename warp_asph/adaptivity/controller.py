@@ -114,7 +114,7 @@ class Adaptivity:
     def surface_distance(self, solver, state: ParticleArrays, initial: bool = False) -> None:
         m = self.model
         self.surface.update(
-            solver.nl, state.n, state.x, state.m, state.h, m.rest_density, m.dim, m.params.h_max,
+            solver.nl, state.n, state.x, state.m, state.h, m.rest_density, m.dim,
             m.params.domain_lo, m.params.domain_hi, m.obstacles_lo, m.obstacles_hi, m.tables,
             self.phi_max, state.phi, sweeps=4, initial=initial,
         )  # fmt: skip

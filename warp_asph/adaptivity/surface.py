@@ -385,7 +385,6 @@ class SurfaceDistance:
         h,
         rest_density,
         dim,
-        h_max,
         domain_lo,
         domain_hi,
         obstacles_lo,
@@ -405,7 +404,7 @@ class SurfaceDistance:
         lists: the CSR neighbour lists of x[:n] (``solver.nl``, neighbors.NeighbourLists, built on the
         current positions and radii): every kernel here visits exactly the pairs within h_ij,
         which a hash-grid query of radius (h_i + h_max) / 2 finds among many more candidates when
-        sizes vary (the level grids' point); h_max is then unused.
+        sizes vary (the level grids' point).
         tables: ``boundary.BoundaryTables``, accepted for a uniform wall interface;
         the walls are sampled geometrically (module docstring) and need no tables.
         surface_flag: optional int32 array (length >= n), written 1 = surface, 0 = interior.
@@ -427,7 +426,6 @@ class SurfaceDistance:
         dev = self.device
         dim = int(dim)
         rho0 = float(rest_density)
-        h_max = float(h_max)
         phi_max = float(phi_max)
         surf = surface_flag if surface_flag is not None else self.surf
         wp.launch(
