@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     ap.add_argument("archive", help="output .tar.xz")
     ap.add_argument("--arch", type=int, default=90, help="CUDA architecture (90: Hopper)")
     ap.add_argument("--device", default=None, help="compile for this device instead (e.g. cpu: to check the hashes match a normal load)")
-    ap.add_argument("--cache", default=None, help="cache directory to fill (default: a temporary one)")
+    ap.add_argument("--cache", default=None, help="cache directory to fill (default: a temporary one; a reused one compiles only what changed)")
     args = ap.parse_args(argv)
 
     cache = args.cache or tempfile.mkdtemp(prefix="wcache_")
@@ -46,6 +46,7 @@ def main(argv=None) -> int:
     from warp._src.context import user_modules
 
     t_all = time.perf_counter()
+    keep = []  # the cache folders of the modules as they are now (a reused cache may hold stale ones)
     for mod in list(user_modules.values()):
         if not mod.name.startswith("warp_asph") or not mod.kernels:
             continue
@@ -54,11 +55,14 @@ def main(argv=None) -> int:
             wp.compile_aot_module(mod, device=args.device)
         else:
             wp.compile_aot_module(mod, arch=args.arch, use_ptx=False)
+        block_dim = 1 if args.device and wp.get_device(args.device).is_cpu else None  # CPU launches use 1
+        keep.append(f"wp_{mod.name}_{mod.get_module_hash(block_dim).hex()[:7]}")
         print(f"{mod.name}: {time.perf_counter() - t:.1f} s", flush=True)
     root = wp.config.kernel_cache_dir
     with lzma.open(args.archive, "wb", preset=9 | lzma.PRESET_EXTREME) as f, tarfile.open(fileobj=f, mode="w") as tar:
-        for dirpath, _, files in os.walk(root):
-            for name in files:
+        for folder in keep:
+            dirpath = os.path.join(root, folder)
+            for name in sorted(os.listdir(dirpath)):
                 if name.endswith((".cu", ".cpp")):  # sources: not needed to load
                     continue
                 p = os.path.join(dirpath, name)

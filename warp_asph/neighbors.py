@@ -8,13 +8,17 @@ reads exactly its neighbours (mixed sizes: pair support h_ij = (h_i + h_j) / 2, 
 
 Layout: ``start[i] .. end[i]`` indexes ``index``; particle i's own index is in its
 list (the density's self term), the other kernels skip it.  Built by count -> segment
-allocation (atomic) -> fill on the device.  The pair capacity is sized on the host; in the host step it
+allocation (atomic) -> fill on the device; the count pass keeps each list of up to
+``stride`` neighbours in a scratch row, which the fill copies (one grid query per particle
+instead of two, except for long lists).  The pair capacity is sized on the host; in the host step it
 is checked every step (one integer read), in the captured device loop a fill past the
 capacity is cut and counted in ``overflow``, which the solver reads once per advance_to and
 answers by growing the capacity (warning printed: a frame with cut lists).
 """
 
 from __future__ import annotations
+
+import os
 
 import warp as wp
 
@@ -36,16 +40,42 @@ def visit_candidate(
     capacity: int,
     index: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
+    row: int,
+    stride: int,
+    scratch: wp.array(dtype=wp.int32),
 ) -> int:
-    """One hash-grid candidate: if inside the pair support, count it (and in the fill pass store it at k)."""
+    """One hash-grid candidate: if inside the pair support, count it; the count pass keeps the
+    first ``stride`` neighbours in ``scratch`` (row ``row``), the fill pass stores it at k."""
     if wp.length(xi - x[j]) < pair_support(hi, h[j]):
         if fill == 1:
             if k < capacity:
                 index[k] = j
             else:
                 wp.atomic_add(overflow, 0, 1)
+        elif k < stride:
+            scratch[row + k] = j
         return k + 1
     return k
+
+
+@wp.func
+def copy_kept(
+    i: int,
+    k0: int,
+    c: int,
+    capacity: int,
+    row: int,
+    scratch: wp.array(dtype=wp.int32),
+    index: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """Fill pass of a list the count pass kept whole: copy it (the same order as a query)."""
+    for q in range(c):
+        k = k0 + q
+        if k < capacity:
+            index[k] = scratch[row + q]
+        else:
+            wp.atomic_add(overflow, 0, 1)
 
 
 @wp.kernel
@@ -61,20 +91,27 @@ def grid_pass_kernel(
     candidates: wp.array(dtype=wp.int32),
     index: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
+    stride: int,
+    scratch: wp.array(dtype=wp.int32),
 ):
-    """One grid of cell h_max, query radius (h_i + h_max) / 2.  fill = 0: count; 1: store."""
+    """One grid of cell h_max, query radius (h_i + h_max) / 2.  fill = 0: count (keeping lists of
+    up to ``stride`` neighbours in ``scratch``); 1: store (copying the kept ones)."""
     i = wp.tid()
     xi = x[i]
     hi = h[i]
+    row = i * stride
     k = int(0)
     if fill == 1:
         k = start[i]
+        if counts[i] <= stride:
+            copy_kept(i, k, counts[i], capacity, row, scratch, index, overflow)
+            return
     cand = int(0)
     query = wp.hash_grid_query(grid, xi, 0.5 * (hi + h_max))
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         cand += 1
-        k = visit_candidate(j, xi, hi, x, h, fill, k, capacity, index, overflow)
+        k = visit_candidate(j, xi, hi, x, h, fill, k, capacity, index, overflow, row, stride, scratch)
     if fill == 0:
         counts[i] = k
         candidates[i] = cand
@@ -121,6 +158,8 @@ def levels_pass_kernel(
     candidates: wp.array(dtype=wp.int32),
     index: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
+    stride: int,
+    scratch: wp.array(dtype=wp.int32),
 ):
     """As grid_pass_kernel, level by level: level L holds the particles with
     h in [h_min 2^L, h_min 2^(L+1)) in a grid of that cell size, queried (group L) with
@@ -128,16 +167,20 @@ def levels_pass_kernel(
     i = wp.tid()
     xi = x[i]
     hi = h[i]
+    row = i * stride
     k = int(0)
     if fill == 1:
         k = start[i]
+        if counts[i] <= stride:
+            copy_kept(i, k, counts[i], capacity, row, scratch, index, overflow)
+            return
     cand = int(0)
     for L in range(n_levels):
         query = wp.hash_grid_query(grids[L], xi, 0.5 * (hi + cell[L]), L)
         j = int(0)
         while wp.hash_grid_query_next(query, j):
             cand += 1
-            k = visit_candidate(j, xi, hi, x, h, fill, k, capacity, index, overflow)
+            k = visit_candidate(j, xi, hi, x, h, fill, k, capacity, index, overflow, row, stride, scratch)
     if fill == 0:
         counts[i] = k
         candidates[i] = cand
@@ -201,6 +244,14 @@ class NeighbourLists:
             self.start = wp.zeros(self.capacity, dtype=wp.int32, device=self.device)
             self.end = wp.zeros(self.capacity, dtype=wp.int32, device=self.device)
             self.candidates = wp.zeros(self.capacity, dtype=wp.int32, device=self.device)
+            #: the count pass keeps lists of up to ``stride`` neighbours here (row i: i x stride ..),
+            #: so the fill pass copies them instead of querying the grid a second time; longer
+            #: lists (coarse particles among fine ones) are queried again.  Rows are int32
+            #: offsets: beyond 2^31 entries nothing is kept.  WARP_ASPH_KEEP_LISTS=0 keeps nothing
+            #: (every list queried twice: the benchmark A/B, docs/performance.md session 7).
+            keep = os.environ.get("WARP_ASPH_KEEP_LISTS", "1") != "0"
+            self.stride = self.pairs_per_particle if keep and self.capacity * self.pairs_per_particle < 2**31 else 0
+            self.scratch = wp.zeros(max(self.capacity * self.stride, 1), dtype=wp.int32, device=self.device)
         if pair_capacity > self.pair_capacity:
             self.pair_capacity = int(pair_capacity)
             self.index = wp.zeros(self.pair_capacity, dtype=wp.int32, device=self.device)
@@ -222,7 +273,7 @@ class NeighbourLists:
             kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, x, h]
         else:
             kernel, head = grid_pass_kernel, [grid.id, x, h, float(h_max)]
-        tail = [self.counts, self.candidates, self.index, self.overflow]
+        tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch]
         wp.launch(kernel, dim=n, inputs=head + [0, self.start, self.pair_capacity] + tail, device=dev)
         # segments by atomic allocation, not a prefix scan: the scan's scratch memory is not
         # graph-safe (an illegal access on replay at 1 M particles, H100); the segments'
