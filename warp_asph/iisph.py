@@ -628,8 +628,31 @@ def cfl_kernel(
 
 
 @wp.kernel
-def clamp_dt_kernel(dt_min: float, dt_max: float, dt: wp.array(dtype=float)):
-    dt[0] = wp.clamp(dt[0], dt_min, dt_max)
+def clamp_dt_kernel(dt_min: float, dt_max: float, dt: wp.array(dtype=float), dt_cap: wp.array(dtype=float)):
+    """The CFL step, at most the step control's cap (dt_control_kernel), clamped to [dt_min, dt_max].
+
+    dt_cap then holds this step before any fitting to a frame end: the next step's growth
+    is measured from it, so a step split at a frame boundary does not slow the next frame."""
+    d = wp.clamp(wp.min(dt[0], dt_cap[0]), dt_min, dt_max)
+    dt[0] = d
+    dt_cap[0] = d
+
+
+@wp.kernel
+def dt_control_kernel(it: wp.array(dtype=wp.int32), max_iterations: int, growth: float, dt: wp.array(dtype=float), dt_cap: wp.array(dtype=float)):
+    """After the pressure solve: the cap on the next step (SPEC 5's CFL bounds the motion by the
+    velocity at the start of a step, not the compression the step builds).
+
+    A solve that ended at max_iterations did not meet the stop criterion: the next step is at
+    most half this one.  Otherwise the step may grow by ``growth`` over the unfitted step
+    (dt_cap, written by clamp_dt_kernel / fit_dt_kernel).  With the small first step of
+    Solver.dt_start, a column released from rest builds its hydrostatic pressure over steps
+    that its Jacobi sweeps can follow (docs/validation.md, session 7: the 2-D dam break at
+    2.5 mm exploded in its second 5 ms step)."""
+    if it[0] >= max_iterations:
+        dt_cap[0] = 0.5 * dt[0]
+    else:
+        dt_cap[0] = growth * dt_cap[0]
 
 
 # ----------------------------------------------------------------------------
@@ -683,6 +706,7 @@ def pressure_convergence_kernel(
     min_iterations: int,
     max_iterations: int,
     tolerance: float,
+    max_tolerance: float,
     accel_tolerance: float,
     dt: wp.array(dtype=float),
     kappa: float,
@@ -728,7 +752,7 @@ def pressure_convergence_kernel(
     go = 1
     if n >= max_iterations:
         go = 0
-    elif n >= min_iterations and (avg <= tol or avg_res <= kappa * tol):
+    elif n >= min_iterations and (avg <= tol or avg_res <= kappa * tol) and (max_tolerance <= 0.0 or emax <= max_tolerance):
         go = 0
     flag[0] = go
 
@@ -746,14 +770,17 @@ def fit_dt_kernel(
     dt_max: float,
     dt: wp.array(dtype=float),
     last: wp.array(dtype=wp.int32),
+    dt_cap: wp.array(dtype=float),
 ):
-    """Clamp the CFL step to [dt_min, dt_max], then fit it to the frame end (as Solver.compute_dt).
+    """Clamp the CFL step to the step control's cap and [dt_min, dt_max] (as clamp_dt_kernel),
+    then fit it to the frame end (as Solver.compute_dt).
 
     Near the end the remaining time is split rather than clipped: a sliver of a step is
     dangerous in IISPH, whose pressure corrects the remaining density error within one
     step (velocity ~ error / dt).  ``last`` = 1 when this step lands on t_end.
     """
-    d = wp.clamp(dt[0], dt_min, dt_max)
+    d = wp.clamp(wp.min(dt[0], dt_cap[0]), dt_min, dt_max)
+    dt_cap[0] = d
     rem = float(t_end[0] - t[0])
     lst = 0
     if rem <= d * 1.0001:

@@ -119,8 +119,20 @@ class FluidConfig:
 class SolverConfig:
     tolerance: float = 0.001
     """IISPH stop criterion: average density error, as a fraction of rho_0"""
+    max_tolerance: float = 0.0
+    """IISPH stop criterion, second part: the largest density error a step may end with, as a
+    fraction of rho_0 (0: off; the average alone decides)"""
     max_iterations: int = 100
     """upper bound on pressure iterations per step"""
+    dt_growth: float = 1.1
+    """largest ratio of a step to the one before (>= 1); a solve that ends at max_iterations halves
+    the next step instead (iisph.dt_control_kernel)"""
+    dt_start: float = 0.0
+    """largest first step [s] (0: dt_max).  Columns more than about 100 particles tall released
+    from rest want 0.01 sqrt(h_min / |g|) (0.24 ms at spacing 2.5 mm): their first steps at
+    dt_max compress the floor layers beyond what the solve, stopping on the average error,
+    removes, and the run explodes (docs/validation.md, "Step control").  Not the default: a
+    settling adaptive tank started that way sloshed at 2 m/s (p99) for its first 0.3 s."""
     min_iterations: int = 2
     """lower bound on pressure iterations per step"""
     relaxation: float = 0.5
@@ -476,9 +488,10 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         if min(hi[k] - lo[k] for k in range(dim)) < dx:
             raise SceneError(name, f"smaller than one particle spacing ({dx})")
     sv = _table(doc, "solver")
-    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h", "gravity_cfl", "gravity_tolerance"})
+    _no_unknown(sv, "solver", {"tolerance", "max_tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h", "gravity_cfl", "gravity_tolerance", "dt_growth", "dt_start"})
     solver = SolverConfig(
         tolerance=_number(sv, "tolerance", "solver", 0.001, positive=True),
+        max_tolerance=_number(sv, "max_tolerance", "solver", SolverConfig.max_tolerance, nonneg=True),
         max_iterations=_number(sv, "max_iterations", "solver", 100, positive=True, integer=True),
         min_iterations=_number(sv, "min_iterations", "solver", 2, positive=True, integer=True),
         relaxation=_number(sv, "relaxation", "solver", 0.5, positive=True),
@@ -491,7 +504,11 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         grad_h=_bool(sv, "grad_h", "solver", False),
         gravity_cfl=_number(sv, "gravity_cfl", "solver", SolverConfig.gravity_cfl, nonneg=True),
         gravity_tolerance=_number(sv, "gravity_tolerance", "solver", SolverConfig.gravity_tolerance, nonneg=True),
+        dt_growth=_number(sv, "dt_growth", "solver", SolverConfig.dt_growth, positive=True),
+        dt_start=_number(sv, "dt_start", "solver", SolverConfig.dt_start, nonneg=True),
     )
+    if solver.dt_growth < 1.0:
+        raise SceneError("solver.dt_growth", f"must be at least 1, got {solver.dt_growth}")
     if solver.min_iterations > solver.max_iterations:
         raise SceneError("solver.min_iterations", f"must not exceed max_iterations ({solver.max_iterations})")
     if solver.dt_min > solver.dt_max:

@@ -192,8 +192,8 @@ class Simulation:
 
         Every persistent field of the ``particles.FIELDS`` registry (n rows each),
         the id counter, time and step count, the hash-grid cell size h_max, whether
-        the hash grid is current (the adaptivity stage leaves it so) and the
-        adaptivity controller's counters (the split rotations are seeded from
+        the hash grid is current (the adaptivity stage leaves it so), the step
+        control's cap on the next step, and the adaptivity controller's counters (the split rotations are seeded from
         ``seed`` and ``step_index``).  ``Simulation(scene, device, saved=d)``
         continues from it as if never interrupted.
         """
@@ -204,6 +204,7 @@ class Simulation:
         out["model.h_max"] = np.array(self.model.params.h_max, dtype=np.float32)
         out["model.h_min"] = np.array(self.model.h_min, dtype=np.float64)
         out["solver.grid_valid"] = np.array(bool(self.solver.grid_valid))
+        out["solver.dt_cap"] = self.solver.dt_cap.numpy().copy()  # the step control's next cap
         out["dimension"] = np.array(self.dim, dtype=np.int64)
         out["adaptive"] = np.array(self.adaptive)
         ad = self.solver.adaptivity
@@ -232,6 +233,8 @@ class Simulation:
             ad.params.h_max = float(saved["adaptivity.h_max"])
         if self.sources is not None and "emitters.next_layer" in saved:
             self.sources.next_layer[:] = np.asarray(saved["emitters.next_layer"], dtype=np.int64)
+        if "solver.dt_cap" in saved:  # (checkpoints from before the step control: it starts again)
+            self.solver.dt_cap.assign(np.asarray(saved["solver.dt_cap"], dtype=np.float32))
         if bool(saved["solver.grid_valid"]):
             # the same build on the same positions and cell size as at the end of the saved step
             self.solver.neighbours(self.state)

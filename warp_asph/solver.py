@@ -116,6 +116,8 @@ class Solver:
         self.t = wp.zeros(1, dtype=wp.float64, device=dev)
         self.t_end = wp.zeros(1, dtype=wp.float64, device=dev)
         self.dt_last = wp.zeros(1, dtype=wp.int32, device=dev)
+        #: the step control's cap on the next step [s] (iisph.dt_control_kernel), from dt_start
+        self.dt_cap = wp.array([self.dt_start], dtype=float, device=dev)
         self.step_flag = wp.zeros(1, dtype=wp.int32, device=dev)
         self.rec_count = wp.zeros(1, dtype=wp.int32, device=dev)
         self.rec_dt = wp.zeros(RECORD_CAPACITY, dtype=float, device=dev)
@@ -171,6 +173,22 @@ class Solver:
         return g, h
 
     @property
+    def dt_start(self) -> float:
+        """Largest first step [s]: [solver] dt_start, at most dt_max; 0 (the default): dt_max, the
+        first step is the CFL step.  Later steps grow by at most [solver] dt_growth each
+        (iisph.dt_control_kernel)."""
+        cfg = self.model.scene.solver
+        if cfg.dt_start > 0.0:
+            return min(cfg.dt_start, self.dt_max)
+        return self.dt_max
+
+    def dt_start_for_tall_columns(self) -> float:
+        """0.01 sqrt(h_min / |g|) [s] (h_min the finest support radius): the first step that holds
+        a column 320 particles tall released from rest (docs/validation.md, "Step control")."""
+        g, h = self._gravity_and_h_min()
+        return min(0.01 * float(np.sqrt(h / g)), self.dt_max) if g > 0.0 and h > 0.0 else self.dt_max
+
+    @property
     def dt_max(self) -> float:
         """Largest step [s]: [solver] dt_max, and gravity_cfl sqrt(h / |g|) for the finest support
         radius h (SPEC 5's CFL bounds the displacement by the velocity at the start of a step;
@@ -209,7 +227,7 @@ class Solver:
         n = state.n
         self.dt.fill_(1.0e30)
         wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt], device=self.model.device)
-        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[cfg.dt_min, self.dt_max], outputs=[self.dt], device=self.model.device)
+        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=self.model.device)
         dt = float(self.dt.numpy()[0])
         if dt_limit <= dt * 1.0001:
             dt_new = dt_limit
@@ -324,7 +342,7 @@ class Solver:
         wp.launch(
             iisph.pressure_convergence_kernel,
             dim=1,
-            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt, cfg.density_relaxation],
+            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, cfg.max_tolerance, self.accel_tolerance, self.dt, cfg.density_relaxation],
             outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag],
             device=dev,
         )
@@ -345,6 +363,7 @@ class Solver:
         n = state.n
         fp = m.params
         self._pressure_accel(state)
+        wp.launch(iisph.dt_control_kernel, dim=1, inputs=[self.it, m.scene.solver.max_iterations, m.scene.solver.dt_growth, self.dt], outputs=[self.dt_cap], device=dev)
         wp.launch(iisph.integrate_kernel, dim=n, inputs=[state.v_adv, state.a_p, self.dt, state.v_o], outputs=[state.beta, state.x, state.v, state.x_old], device=dev)
         wp.launch(
             enforce_walls,
@@ -377,7 +396,7 @@ class Solver:
         n = state.n
         wp.launch(iisph.dt_start_kernel, dim=1, outputs=[self.dt], device=dev)
         wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt], device=dev)
-        wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.t, self.t_end, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_last], device=dev)
+        wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.t, self.t_end, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_last, self.dt_cap], device=dev)
         self.neighbours(state, check=False)
         self._predict(state)
         self.pressure_solve(state)

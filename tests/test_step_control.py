@@ -1,0 +1,79 @@
+"""Step control (iisph.dt_control_kernel): [solver] dt_start (a small first step, for tall
+columns), growth by at most [solver] dt_growth per step, and half the step after a solve that
+ended at max_iterations.
+
+SPEC 5's CFL step bounds the motion by the velocity at the start of a step.  A column released
+from rest has none, so the first steps ran at dt_max (5 ms); a column 320 particles tall
+(2.5 mm spacing) compressed its floor layers by 6.5 % in the first step, which the pressure
+solve, stopping on the average error of all 25,600 particles after 2 iterations, left in
+place, and the second step exploded (65 m/s at t = 0.02 s; docs/validation.md, session 7).
+The same column at 10 mm spacing (80 particles tall) held with 5 ms steps."""
+
+import numpy as np
+import pytest
+
+from conftest import DEVICE
+from warp_asph import Simulation
+from warp_asph.kernels import ETA
+from warp_asph.scene import parse_scene
+
+G = 9.81
+H = 0.8  # column height [m]
+
+
+def _column(dx, width, solver=None):
+    return parse_scene(
+        {
+            "simulation": {"dimension": 2, "domain_min": [0.0, 0.0], "domain_max": [0.4, 1.0], "gravity": [0.0, -G]},
+            "fluid": {"spacing": dx, "block": [{"min": [0.0, 0.0], "max": [width, H]}]},
+            "solver": solver or {},
+        }
+    )
+
+
+def _max_speed(sim):
+    return float(np.linalg.norm(sim.particles()["velocity"], axis=1).max())
+
+
+def _start(dx):
+    """0.01 sqrt(h / g), Solver.dt_start_for_tall_columns (2-D: support radius h = 2.5 spacings)."""
+    return 0.01 * np.sqrt(ETA[2] * dx / G)
+
+
+def test_tall_column_released_from_rest_holds():
+    """No particle may be faster than a fall from the top of the column, sqrt(2 g H)."""
+    sim = Simulation(_column(0.0025, 0.2, {"dt_start": _start(0.0025)}), device=DEVICE)
+    assert sim.solver.dt_start == pytest.approx(sim.solver.dt_start_for_tall_columns(), rel=1e-3)
+    assert sim.particle_count == 25_600
+    steps = []
+    for _ in range(4):
+        steps += sim.advance(0.01)
+        assert _max_speed(sim) < np.sqrt(2 * G * H), f"t = {sim.time:.2f} s"
+    assert steps[0].dt == pytest.approx(sim.solver.dt_start, rel=1e-5)
+    # the pressure solve still meets its tolerance on average
+    assert np.mean([s.avg_density_error for s in steps]) <= sim.scene.solver.tolerance * 1.05
+
+
+def test_tall_column_explodes_with_the_default_first_step():
+    """The same column with the first step at dt_max (the default): the check above catches it."""
+    sim = Simulation(_column(0.0025, 0.2), device=DEVICE)
+    sim.advance(0.02)
+    assert _max_speed(sim) > 5 * np.sqrt(2 * G * H)
+
+
+def test_step_starts_small_and_grows_by_at_most_dt_growth():
+    sim = Simulation(_column(0.02, 0.2, {"dt_growth": 1.2, "dt_start": _start(0.02)}), device=DEVICE)
+    dts = [sim.step().dt for _ in range(30)]  # host steps: no frame end to fit
+    assert dts[0] == pytest.approx(_start(0.02), rel=1e-5)
+    ratio = np.array(dts[1:]) / np.array(dts[:-1])
+    assert np.all(ratio <= 1.2 * (1 + 1e-5))
+    assert ratio.max() == pytest.approx(1.2, rel=1e-5)  # it does grow while the solves converge
+    assert max(dts) == pytest.approx(sim.scene.solver.dt_max, rel=1e-5)  # up to dt_max (CFL: v_floor)
+
+
+def test_unconverged_solve_halves_the_next_step():
+    """A solve that ends at max_iterations (here: 2 iterations, an unreachable tolerance)."""
+    sim = Simulation(_column(0.02, 0.2, {"dt_start": 0.004, "tolerance": 1e-9, "min_iterations": 2, "max_iterations": 2}), device=DEVICE)
+    steps = [sim.step() for _ in range(4)]
+    assert all(s.iterations == 2 for s in steps)
+    assert [s.dt for s in steps] == pytest.approx([0.004, 0.002, 0.001, 0.0005], rel=1e-5)
