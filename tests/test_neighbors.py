@@ -1,15 +1,67 @@
-"""CSR neighbour lists (neighbors.py) against brute force, for mixed sizes (SPEC 1: h_ij = (h_i + h_j) / 2)."""
+"""Sliced CSR neighbour lists (neighbors.py) against brute force, for mixed sizes (SPEC 1: h_ij = (h_i + h_j) / 2)."""
 
 from conftest import DEVICE
 import numpy as np
 import pytest
 
 from test_pressure_forces import _random_state
+from warp_asph.neighbors import LIST_SLICE, NeighbourLists
+
+#: slice widths of the layout tests: the plain CSR layout and a warp's width (the default)
+WIDTHS = sorted({1, 32, int(LIST_SLICE)})
 
 
+def _lists(model, solver, st, width, levels=None):
+    """The solver's lists if ``width`` is its slice width, else lists of that width built on the
+    solver's grids (the consumer kernels step by LIST_SLICE, so only the layout is tested there).
+    ``levels``: None as the solver chooses, False the one grid (rebuilt, also for the solver's)."""
+    nl = solver.nl if width == solver.nl.slice else NeighbourLists(DEVICE, st.capacity, solver.nl.pairs_per_particle, solver.nl.pair_mode, slice_width=width)
+    h_min, h_max = model.h_min, model.params.h_max
+    lv = solver.levels if levels is None and 0.0 < h_min < 0.5 * h_max else None
+    if nl is not solver.nl or levels is not None:
+        nl.build(solver.grid, st.x, st.h, st.n, h_max, True, levels=lv)
+    return nl
+
+
+def _layout(nl, n, cap=None):
+    """start, end, the lists (positions in ``index``, in order) and counts, asserting the slice layout:
+    lane l of slice s starts at the block base + l and steps by W; end - start is W x the count.
+    ``cap``: lists cut at that capacity, where a start past it is clamped to it."""
+    W = nl.slice
+    start, end = nl.start.numpy()[:n].astype(np.int64), nl.end.numpy()[:n].astype(np.int64)
+    assert np.all(start <= end) and np.all((end - start) % W == 0)
+    counts = (end - start) // W
+    for s0 in range(0, n, W):
+        lanes = np.arange(s0, min(s0 + W, n))
+        expect = start[s0] + (lanes - s0)
+        assert np.all(start[lanes] == (expect if cap is None else np.minimum(expect, cap))), f"slice {s0 // W}"
+    positions = [np.arange(start[i], end[i], W) for i in range(n)]
+    return start, end, positions, counts
+
+
+def _blocks_tile(nl, n, start, counts, limit, cap=None):
+    """The slices' blocks (W x the slice's longest list, from its base) tile [0, limit) without overlap.
+    ``cap``: lists cut at that capacity, where only the blocks from below it are seen (the others'
+    bases are clamped to it): those tile [0, past cap)."""
+    W = nl.slice
+    base = start[0:n:W]
+    size = np.array([W * counts[s0 : s0 + W].max() for s0 in range(0, n, W)])
+    if cap is not None:
+        assert np.all(base <= cap)
+        seen = base < cap
+        base, size = base[seen], size[seen]
+    order = np.lexsort((size, base))
+    assert base[order[0]] == 0 and np.all(base[order[1:]] == base[order[:-1]] + size[order[:-1]])
+    if cap is None:
+        assert base[order[-1]] + size[order[-1]] == limit
+    else:
+        assert cap <= base[order[-1]] + size[order[-1]] <= limit
+
+
+@pytest.mark.parametrize("width", WIDTHS, ids=lambda w: f"W{w}")
 @pytest.mark.parametrize("levels", [False, True], ids=["one-grid", "level-grids"])
 @pytest.mark.parametrize("dim", [2, 3])
-def test_lists_equal_brute_force_and_are_symmetric(dim, levels):
+def test_lists_equal_brute_force_and_are_symmetric(dim, levels, width):
     model, solver, st, rng = _random_state(dim, 700, seed=20 + dim)
     n = st.n
     h_all = st.numpy("h")
@@ -17,14 +69,16 @@ def test_lists_equal_brute_force_and_are_symmetric(dim, levels):
         model.set_h_max(float(h_all.max()), float(h_all.min()))
         solver.neighbours(st)
         assert solver.levels.n_levels >= 3
-    cpn = solver.nl.candidates_per_neighbour(n)
-    print(f"{dim}-D, {'level grids' if levels else 'one grid'}: {cpn:.2f} candidates per neighbour")
+    nl = _lists(model, solver, st, width)
+    assert nl.slice == width
+    cpn = nl.candidates_per_neighbour(n)
+    print(f"{dim}-D, {'level grids' if levels else 'one grid'}, W = {width}: {cpn:.2f} candidates per neighbour, padding {nl.padding(n):.3f}")
     x = st.numpy("x").astype(np.float64)
     h = st.numpy("h").astype(np.float64)
-    start = solver.nl.start.numpy()[:n]
-    end = solver.nl.end.numpy()[:n]
-    index = solver.nl.index.numpy()
-    lists = [set(index[start[i] : end[i]].tolist()) for i in range(n)]
+    start, end, positions, counts = _layout(nl, n)
+    index = nl.index.numpy()
+    lists = [set(index[p].tolist()) for p in positions]
+    assert np.array_equal(index[start[5] : end[5] : width], index[positions[5]])  # how consumers slice it
     r = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)
     hij = 0.5 * (h[:, None] + h[None, :])
     inside = r < hij
@@ -35,34 +89,57 @@ def test_lists_equal_brute_force_and_are_symmetric(dim, levels):
         unsure = set(np.nonzero(~sure[i])[0].tolist())
         assert expect <= lists[i] <= expect | unsure, f"particle {i}"
         assert i in lists[i]  # the density's self term
-        assert len(lists[i]) == end[i] - start[i]  # no duplicates
+        assert len(lists[i]) == counts[i]  # no duplicates
     for i in range(n):
         for j in lists[i]:
             assert i in lists[j] or j in set(np.nonzero(~sure[i])[0].tolist())
     assert int(solver.nl.overflow.numpy()[0]) == 0
+    # nothing cut: the lists are the counts the count pass found, the diagnostics count them
+    assert np.array_equal(counts, nl.counts.numpy()[:n])
+    assert nl.totals(n)[1] == int(counts.sum())
     # mixed sizes: the list lengths spread widely (masses over 1:100)
-    lengths = end - start
-    # segments tile [0, total) without overlap
-    order = np.argsort(start)
-    assert start[order[0]] == 0 and np.all(start[order[1:]] == end[order[:-1]])
+    lengths = counts
+    # the slices' blocks tile [0, total) without overlap (W = 1: the segments tile it), and the
+    # lanes' entries are disjoint inside them
+    total = int(nl.total.numpy()[0])
+    _blocks_tile(nl, n, start, counts, total)
+    every = np.concatenate(positions)
+    assert every.size == np.unique(every).size and every.min() == 0 and every.max() < total
+    assert nl.padding(n) == pytest.approx(total / counts.sum()) and (width > 1 or total == counts.sum())
     assert lengths.max() > 3 * lengths.min()
 
 
-def test_overflowing_lists_are_cut_in_bounds_and_counted():
+@pytest.mark.parametrize("width", WIDTHS, ids=lambda w: f"W{w}")
+def test_overflowing_lists_are_cut_in_bounds_and_counted(width):
     """The captured device loop cannot grow the pair capacity mid-step: a fill past it is cut and counted
     (the solver reads the count once per advance and grows).  The cut lists must stay inside the array:
-    unclamped segments sent every later loop past its end (a diverged run crashed on the CPU)."""
+    unclamped segments sent every later loop past its end (a diverged run crashed on the CPU).  Sliced,
+    every entry a loop visits (start + W q) must be below the capacity."""
     model, solver, st, rng = _random_state(3, 700, seed=5)
     n = st.n
     solver.neighbours(st)
-    full = int(solver.nl.total.numpy()[0])
-    lengths = solver.nl.end.numpy()[:n] - solver.nl.start.numpy()[:n]
-    solver.nl.reserve(solver.nl.capacity, 1)  # no growth: reserve only enlarges
+    nl = _lists(model, solver, st, width, levels=False)
+    full = int(nl.total.numpy()[0])
+    found = nl.counts.numpy()[:n].astype(np.int64)
+    start0, end0, pos0, lengths = _layout(nl, n)
+    index0 = nl.index.numpy().copy()
+    nl.reserve(nl.capacity, 1)  # no growth: reserve only enlarges
     cap = full // 2
-    solver.nl.pair_capacity = cap  # pretend the array holds half the pairs (its real size is larger)
-    solver.nl.overflow.zero_()
-    solver.nl.build(solver.grid, st.x, st.h, n, model.params.h_max, check=False)
-    start, end = solver.nl.start.numpy()[:n], solver.nl.end.numpy()[:n]
-    assert np.all((0 <= start) & (start <= end) & (end <= cap))
-    assert int(solver.nl.overflow.numpy()[0]) == full - int(np.sum(end - start)) > 0
-    assert np.sum(end - start) == cap and np.all(end - start <= lengths)
+    nl.pair_capacity = cap  # pretend the array holds half the pairs (its real size is larger)
+    nl.overflow.zero_()
+    nl.build(solver.grid, st.x, st.h, n, model.params.h_max, check=False)
+    start, end, positions, kept = _layout(nl, n, cap)
+    assert np.all((0 <= start) & (start <= cap) & (kept <= lengths))
+    assert all(p.size == 0 or p[-1] < cap for p in positions)
+    # cut exactly at the capacity: every entry start + W q < cap kept, none beyond
+    assert np.array_equal(kept, np.minimum(found, np.maximum(cap - start + width - 1, 0) // width))
+    assert np.array_equal(nl.counts.numpy()[:n], found) and int(nl.total.numpy()[0]) == full
+    assert int(nl.overflow.numpy()[0]) == int(found.sum()) - int(kept.sum()) > 0
+    # what is kept is each list's beginning (same order as the uncut build)
+    index = nl.index.numpy()
+    for i in range(n):
+        assert np.array_equal(index[positions[i]], index0[pos0[i]][: kept[i]]), f"particle {i}"
+    # the allocation is not cut, only the lists: the blocks from below the capacity still tile it
+    _blocks_tile(nl, n, start, lengths, full, cap)
+    if width == 1:  # contiguous segments: the kept entries fill the capacity exactly
+        assert np.sum(kept) == cap

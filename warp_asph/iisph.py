@@ -43,6 +43,7 @@ import warp as wp
 from .boundary import BoundaryTables
 from .mesh_boundary import MeshWalls, walls_density, walls_density_dh
 from .kernels import kernel_dw_dh, kernel_grad_coef, kernel_grad_w, kernel_w, pair_support
+from .neighbors import LIST_SLICE
 
 CLASS_L = 3  # class l of SPEC (3): "too heavy, redistributes" (Omega uses the self term only)
 #: partial sums of the pressure solve's error measure (contention of the atomics)
@@ -161,7 +162,7 @@ def density_kernel(
     # noise drove the bottom layer along the floor at 0.5 m/s.
     gh = wp.vec3(0.0)
     tr = float(0.0)
-    for k in range(nbr_start[i], nbr_end[i]):
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         xij = xi - x[j]
         r = wp.length(xij)
@@ -229,7 +230,7 @@ def advect_kernel(
     hi = h[i]
     vi = v[i]
     dv = wp.vec3(0.0)
-    for k in range(nbr_start[i], nbr_end[i]):
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         if j != i:
             xij = xi - x[j]
@@ -287,7 +288,7 @@ def iisph_setup(
     sum_grad = wp.vec3(0.0)
     sum_grad2 = float(0.0)
     div = float(0.0)
-    for k in range(nbr_start[i], nbr_end[i]):
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         mg = wp.vec3(0.0)
         cf = float(0.0)
@@ -347,7 +348,7 @@ def pressure_accel(
     hi = h[i]
     Pi = pw[i]
     acc = -2.0 * Pi * gw[i]
-    for k in range(nbr_start[i], nbr_end[i]):
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         if j != i:
             xij = xi - x[j]
@@ -454,7 +455,7 @@ def pressure_update(
     hi = h[i]
     ai = a_p[i]
     acc = float(0.0)
-    for k in range(nbr_start[i], nbr_end[i]):
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         if j != i:
             xij = xi - x[j]
@@ -484,7 +485,7 @@ def pressure_accel_pairs(
     i = wp.tid()
     Pi = pw[i]
     acc = -2.0 * Pi * gw[i]
-    for k in range(nbr_start[i], nbr_end[i]):
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         acc -= (Pi + pw[nbr[k]]) * pair_grad[k]
     a_p[i] = acc
 
@@ -516,7 +517,7 @@ def pressure_update_pairs(
     i = wp.tid()
     ai = a_p[i]
     acc = float(0.0)
-    for k in range(nbr_start[i], nbr_end[i]):
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         acc += wp.dot(ai - a_p[nbr[k]], pair_grad[k])
     acc += wp.dot(ai, gw[i])
     jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, kappa, band, p, pw, err_sum, err_max)
@@ -542,7 +543,7 @@ def pressure_accel_coef(
     xi = x[i]
     Pi = pw[i]
     acc = -2.0 * Pi * gw[i]
-    for k in range(nbr_start[i], nbr_end[i]):
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         acc -= ((Pi + pw[j]) * pair_coef[k]) * (xi - x[j])
     a_p[i] = acc
@@ -577,7 +578,7 @@ def pressure_update_coef(
     xi = x[i]
     ai = a_p[i]
     acc = float(0.0)
-    for k in range(nbr_start[i], nbr_end[i]):
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         acc += pair_coef[k] * wp.dot(ai - a_p[j], xi - x[j])
     acc += wp.dot(ai, gw[i])

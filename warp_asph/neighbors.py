@@ -6,9 +6,24 @@ hash grid in each of them tests every candidate of 27 cells against the pair sup
 each time; with the lists the candidates are tested once per step and every later loop
 reads exactly its neighbours (mixed sizes: pair support h_ij = (h_i + h_j) / 2, SPEC 1).
 
-Layout: ``start[i] .. end[i]`` indexes ``index``; particle i's own index is in its
-list (the density's self term), the other kernels skip it.  Built by count -> segment
-allocation (atomic) -> fill on the device; the count pass keeps each list of up to
+Layout ("sliced" CSR): particles are grouped in slices of W = ``LIST_SLICE`` consecutive
+indices (slice s = i // W, lane i % W).  A slice owns one block of W x c_s entries of
+``index``, c_s the longest list among its particles, interleaved by lane: entry q of
+particle i is ``index[start[i] + W q]``, with ``start[i]`` = block base + lane and
+``end[i] = start[i] + W count_i``, so every loop reads ``range(start[i], end[i], LIST_SLICE)``.
+Why: on the GPU the 32 threads of a warp are 32 consecutive particles, and with
+contiguous per-particle segments each loop iteration read 32 unrelated addresses (the
+pressure sweeps ran 4-8x above the DRAM floor at 1 M particles, H200); interleaved, the
+warp reads 32 consecutive entries of ``index`` and of the per-pair ``grad`` / ``coef``.
+The price is padding (lanes shorter than the slice's longest list), small when
+neighbouring indices are neighbouring particles (Solver.reorder_particles);
+``NeighbourLists.padding`` reports it (2-D dam breaks at 0.1 s: 1.06 uniform, reordered
+by the device loop; 1.25 adaptive, stepped from the host without reordering).  W = 1 (``WARP_ASPH_LIST_SLICE=1``) is the plain
+CSR layout of contiguous segments.
+
+Particle i's own index is in its list (the density's self term), the other kernels skip
+it.  Built by count -> block allocation (atomic, one per slice) -> fill on the device;
+the count pass keeps each list of up to
 ``stride`` neighbours in a scratch row, which the fill copies (one grid query per particle
 instead of two, except for long lists).  The pair capacity is sized on the host; in the host step it
 is checked every step (one integer read), in the captured device loop a fill past the
@@ -27,6 +42,15 @@ from .kernels import pair_support
 #: most size levels of the multi-level build (h from h_min to h_min 2^MAX_LEVELS)
 MAX_LEVELS = 12
 
+#: particles per slice of the list layout (module docstring): a warp's width, so a warp's
+#: loads of one loop iteration are consecutive; a compile-time constant so that the
+#: consumers' loop step costs nothing.  1 = contiguous segments (the plain CSR layout).
+#: The build kernels take the width as an argument instead, so that the layout tests can
+#: build both widths in one process (NeighbourLists ``slice_width``).
+LIST_SLICE = wp.constant(int(os.environ.get("WARP_ASPH_LIST_SLICE", "32")))
+if LIST_SLICE < 1:
+    raise ValueError(f"WARP_ASPH_LIST_SLICE must be >= 1, got {LIST_SLICE}")
+
 
 @wp.func
 def visit_candidate(
@@ -43,16 +67,19 @@ def visit_candidate(
     row: int,
     stride: int,
     scratch: wp.array(dtype=wp.int32),
+    width: int,
 ) -> int:
     """One hash-grid candidate: if inside the pair support, count it; the count pass keeps the
-    first ``stride`` neighbours in ``scratch`` (row ``row``), the fill pass stores it at k."""
+    first ``stride`` neighbours in ``scratch`` (row ``row``; k counts them), the fill pass stores
+    it at k (``index`` position; the next entry of the same particle is ``width`` further)."""
     if wp.length(xi - x[j]) < pair_support(hi, h[j]):
         if fill == 1:
             if k < capacity:
                 index[k] = j
             else:
                 wp.atomic_add(overflow, 0, 1)
-        elif k < stride:
+            return k + width
+        if k < stride:
             scratch[row + k] = j
         return k + 1
     return k
@@ -68,10 +95,11 @@ def copy_kept(
     scratch: wp.array(dtype=wp.int32),
     index: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
+    width: int,
 ):
     """Fill pass of a list the count pass kept whole: copy it (the same order as a query)."""
     for q in range(c):
-        k = k0 + q
+        k = k0 + width * q
         if k < capacity:
             index[k] = scratch[row + q]
         else:
@@ -93,6 +121,7 @@ def grid_pass_kernel(
     overflow: wp.array(dtype=wp.int32),
     stride: int,
     scratch: wp.array(dtype=wp.int32),
+    width: int,
 ):
     """One grid of cell h_max, query radius (h_i + h_max) / 2.  fill = 0: count (keeping lists of
     up to ``stride`` neighbours in ``scratch``); 1: store (copying the kept ones)."""
@@ -104,36 +133,51 @@ def grid_pass_kernel(
     if fill == 1:
         k = start[i]
         if counts[i] <= stride:
-            copy_kept(i, k, counts[i], capacity, row, scratch, index, overflow)
+            copy_kept(i, k, counts[i], capacity, row, scratch, index, overflow, width)
             return
     cand = int(0)
     query = wp.hash_grid_query(grid, xi, 0.5 * (hi + h_max))
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         cand += 1
-        k = visit_candidate(j, xi, hi, x, h, fill, k, capacity, index, overflow, row, stride, scratch)
+        k = visit_candidate(j, xi, hi, x, h, fill, k, capacity, index, overflow, row, stride, scratch, width)
     if fill == 0:
         counts[i] = k
         candidates[i] = cand
 
 
 @wp.kernel
-def allocate_segments_kernel(
+def allocate_slices_kernel(
     counts: wp.array(dtype=wp.int32),
+    n: int,
+    width: int,
     capacity: int,
     start: wp.array(dtype=wp.int32),
     end: wp.array(dtype=wp.int32),
     total: wp.array(dtype=wp.int32),
 ):
-    """Segment of particle i in ``index``, clamped to the pair capacity: a list cut by an
-    overflow (counted by the fill) must still be read in bounds by every later loop
-    (unclamped, a diverged state with every particle on a wall read past the array and
-    crashed the CPU run)."""
-    i = wp.tid()
-    c = counts[i]
-    s = wp.atomic_add(total, 0, c)
-    start[i] = wp.min(s, capacity)
-    end[i] = wp.min(s + c, capacity)
+    """Block of slice s (particles s W .. s W + W - 1) in ``index``: W x its longest list, lanes
+    interleaved (module docstring).  Each list is clamped to the pair capacity: a list cut by an
+    overflow (counted by the fill) must still be read in bounds by every later loop (unclamped, a
+    diverged state with every particle on a wall read past the array and crashed the CPU run), so
+    only the entries start + W q < capacity are kept and start <= capacity."""
+    s = wp.tid()
+    i0 = s * width
+    i1 = wp.min(i0 + width, n)
+    c_max = int(0)
+    for i in range(i0, i1):
+        c_max = wp.max(c_max, counts[i])
+    base = wp.atomic_add(total, 0, width * c_max)
+    for i in range(i0, i1):
+        b = base + (i - i0)
+        c = counts[i]
+        if b >= capacity:
+            b = capacity
+            c = 0
+        else:
+            c = wp.min(c, (capacity - b + width - 1) // width)
+        start[i] = b
+        end[i] = b + width * c
 
 
 @wp.kernel
@@ -160,6 +204,7 @@ def levels_pass_kernel(
     overflow: wp.array(dtype=wp.int32),
     stride: int,
     scratch: wp.array(dtype=wp.int32),
+    width: int,
 ):
     """As grid_pass_kernel, level by level: level L holds the particles with
     h in [h_min 2^L, h_min 2^(L+1)) in a grid of that cell size, queried (group L) with
@@ -172,7 +217,7 @@ def levels_pass_kernel(
     if fill == 1:
         k = start[i]
         if counts[i] <= stride:
-            copy_kept(i, k, counts[i], capacity, row, scratch, index, overflow)
+            copy_kept(i, k, counts[i], capacity, row, scratch, index, overflow, width)
             return
     cand = int(0)
     for L in range(n_levels):
@@ -180,7 +225,7 @@ def levels_pass_kernel(
         j = int(0)
         while wp.hash_grid_query_next(query, j):
             cand += 1
-            k = visit_candidate(j, xi, hi, x, h, fill, k, capacity, index, overflow, row, stride, scratch)
+            k = visit_candidate(j, xi, hi, x, h, fill, k, capacity, index, overflow, row, stride, scratch, width)
     if fill == 0:
         counts[i] = k
         candidates[i] = cand
@@ -223,10 +268,18 @@ class LevelGrids:
 
 
 class NeighbourLists:
-    """CSR neighbour lists of one particle set (see the module docstring)."""
+    """Sliced CSR neighbour lists of one particle set (see the module docstring).
 
-    def __init__(self, device, capacity: int, pairs_per_particle: int, pair_mode: int = 1):
+    ``slice_width``: W of the layout.  Every consumer loop steps by the compile-time
+    ``LIST_SLICE``, so the solver's lists must use the default; another width is for tests
+    of the layout itself (W = 1 and 32 in one process, without reloading the modules).
+    """
+
+    def __init__(self, device, capacity: int, pairs_per_particle: int, pair_mode: int = 1, slice_width: int | None = None):
         self.device = device
+        self.slice = int(LIST_SLICE if slice_width is None else slice_width)
+        if self.slice < 1:
+            raise ValueError(f"slice_width must be >= 1, got {self.slice}")
         self.capacity = 0
         self.pair_capacity = 0
         #: what the pressure sweeps keep per pair (solver.Solver.pair_mode): 1 the vec3 ``grad``,
@@ -234,6 +287,8 @@ class NeighbourLists:
         self.pair_mode = int(pair_mode)
         self.pairs_per_particle = int(pairs_per_particle)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=device)
+        #: entries of ``index`` allocated by the last build, the slices' padding included (what
+        #: the pair capacity must hold; the neighbours found are ``counts``' sum, see ``totals``)
         self.total = wp.zeros(1, dtype=wp.int32, device=device)
         self.reserve(capacity, capacity * self.pairs_per_particle)
 
@@ -262,7 +317,7 @@ class NeighbourLists:
             self.coef = wp.zeros(self.pair_capacity if self.pair_mode == 2 else 1, dtype=float, device=self.device)
 
     def build(self, grid: wp.HashGrid, x, h, n: int, h_max: float, check: bool, levels: LevelGrids | None = None) -> None:
-        """Count, allocate segments, fill.  ``check``: read the total on the host and grow first (host step).
+        """Count, allocate slice blocks, fill.  ``check``: read the total on the host and grow first (host step).
 
         ``levels``: query the level grids instead of the one grid of cell h_max.
         """
@@ -273,10 +328,10 @@ class NeighbourLists:
             kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, x, h]
         else:
             kernel, head = grid_pass_kernel, [grid.id, x, h, float(h_max)]
-        tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch]
+        tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch, self.slice]
         wp.launch(kernel, dim=n, inputs=head + [0, self.start, self.pair_capacity] + tail, device=dev)
-        # segments by atomic allocation, not a prefix scan: the scan's scratch memory is not
-        # graph-safe (an illegal access on replay at 1 M particles, H100); the segments'
+        # blocks by atomic allocation, not a prefix scan: the scan's scratch memory is not
+        # graph-safe (an illegal access on replay at 1 M particles, H100); the blocks'
         # order then varies on the GPU, each particle's own list does not
         self._allocate(n)
         if check:
@@ -289,13 +344,22 @@ class NeighbourLists:
 
     def _allocate(self, n: int) -> None:
         self.total.zero_()
-        wp.launch(allocate_segments_kernel, dim=n, inputs=[self.counts, self.pair_capacity], outputs=[self.start, self.end, self.total], device=self.device)
+        slices = (n + self.slice - 1) // self.slice
+        wp.launch(allocate_slices_kernel, dim=slices, inputs=[self.counts, n, self.slice, self.pair_capacity], outputs=[self.start, self.end, self.total], device=self.device)
 
     def totals(self, n: int) -> tuple[int, int]:
-        """(candidates tested, neighbours found) by the last build (diagnostic; host reads)."""
-        return int(self.candidates.numpy()[:n].astype("int64").sum()), int(self.total.numpy()[0])
+        """(candidates tested, neighbours found) by the last build (diagnostic; host reads).
+
+        Neighbours are the real list entries (the counts), not the allocated ones (``total``,
+        padding included), so the ratios stay comparable across slice widths."""
+        return int(self.candidates.numpy()[:n].astype("int64").sum()), int(self.counts.numpy()[:n].astype("int64").sum())
 
     def candidates_per_neighbour(self, n: int) -> float:
         """Candidates the last build tested per neighbour found (diagnostic; reads two sums)."""
         c, k = self.totals(n)
         return float(c) / max(k, 1)
+
+    def padding(self, n: int) -> float:
+        """Entries allocated by the last build per neighbour found (1 = no padding; benchmark
+        diagnostic, host reads): the extra memory and traffic the sliced layout costs."""
+        return int(self.total.numpy()[0]) / max(self.totals(n)[1], 1)

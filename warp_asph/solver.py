@@ -135,7 +135,7 @@ class Solver:
         self._sort_values = None
         dims = (256, 256, 1) if model.dim == 2 else (128, 128, 128)
         self.grid = wp.HashGrid(*dims, device=dev)
-        #: CSR neighbour lists of the current positions (neighbors.py), rebuilt with the grid;
+        #: sliced CSR neighbour lists of the current positions (neighbors.py), rebuilt with the grid;
         #: pair capacity from the rest-state neighbour count (SPEC 1: (pi eta^2) 2-D,
         #: (4/3 pi eta^3) 3-D, plus the particle itself) with 2x headroom
         eta = ETA[model.dim]

@@ -70,6 +70,7 @@ import warp as wp
 
 from ..boundary import inside_box
 from ..kernels import kernel_w, pair_support
+from ..neighbors import LIST_SLICE
 
 #: half-angle of the cone of the surface test (30 degrees) and its cosine
 CONE_ANGLE = 0.5235987755982988
@@ -188,7 +189,7 @@ def surface_detect_kernel(
     # pass 1: n_i and the neighbour count
     s = wp.vec3(0.0)
     count = int(0)
-    for k in range(nbr_start[i], nbr_end[i]):
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         if j != i:
             xij = xi - x[j]
@@ -220,7 +221,7 @@ def surface_detect_kernel(
 
     # pass 2: is any neighbour (fluid or wall) inside the cone around n?
     interior = int(0)
-    for k in range(nbr_start[i], nbr_end[i]):
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         if interior == 0 and j != i:
             xji = x[j] - xi
@@ -296,7 +297,7 @@ def distance_sweep_kernel(
         xi = x[i]
         hi = h[i]
         best = phi_max
-        for k in range(nbr_start[i], nbr_end[i]):
+        for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
             j = nbr[k]
             if j != i:
                 r = wp.length(xi - x[j])
@@ -333,7 +334,7 @@ def distance_smooth_kernel(
         hi = h[i]
         num = float(0.0)
         den = float(0.0)
-        for k in range(nbr_start[i], nbr_end[i]):
+        for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
             j = nbr[k]
             r = wp.length(xi - x[j])
             hij = pair_support(hi, h[j])
@@ -401,7 +402,7 @@ class SurfaceDistance:
     ) -> None:
         """Update phi[:n] in place (warm start from its contents unless ``initial``).
 
-        lists: the CSR neighbour lists of x[:n] (``solver.nl``, neighbors.NeighbourLists, built on the
+        lists: the sliced CSR neighbour lists of x[:n] (``solver.nl``, neighbors.NeighbourLists, built on the
         current positions and radii): every kernel here visits exactly the pairs within h_ij,
         which a hash-grid query of radius (h_i + h_max) / 2 finds among many more candidates when
         sizes vary (the level grids' point).
