@@ -31,6 +31,7 @@ def main(argv=None) -> int:
     ap.add_argument("--arch", type=int, default=90, help="CUDA architecture (90: Hopper)")
     ap.add_argument("--device", default=None, help="compile for this device instead (e.g. cpu: to check the hashes match a normal load)")
     ap.add_argument("--cache", default=None, help="cache directory to fill (default: a temporary one; a reused one compiles only what changed)")
+    ap.add_argument("--keep-all", action="store_true", help="pack every module folder of the cache (e.g. after runs with other WARP_ASPH_LIST_SLICE values)")
     args = ap.parse_args(argv)
 
     cache = args.cache or tempfile.mkdtemp(prefix="wcache_")
@@ -59,6 +60,8 @@ def main(argv=None) -> int:
         keep.append(f"wp_{mod.name}_{mod.get_module_hash(block_dim).hex()[:7]}")
         print(f"{mod.name}: {time.perf_counter() - t:.1f} s", flush=True)
     root = wp.config.kernel_cache_dir
+    if args.keep_all:
+        keep = sorted(d for d in os.listdir(root) if d.startswith("wp_warp_asph"))
     with lzma.open(args.archive, "wb", preset=9 | lzma.PRESET_EXTREME) as f, tarfile.open(fileobj=f, mode="w") as tar:
         for folder in keep:
             dirpath = os.path.join(root, folder)

@@ -25,13 +25,14 @@ python3 -c "import warp as wp; wp.config.log_level = 20; wp.init(); import warp_
 mkdir -p /tmp/u; failed=0; extra=100  # the first process compiles every kernel (~80 s on a cold machine)
 # SIZE[:MODE[:KEEP]]: WARP_ASPH_PAIR_GRAD=MODE for that run (default 1, the vec3 pair gradients; 2 the
 # scalar pair coefficients; 0 the sweeps re-evaluate the kernel gradient): the A/B/C;
-# KEEP=0: WARP_ASPH_KEEP_LISTS=0, the list build queries the grid twice (session 7's A/B)
+# KEEP=0: WARP_ASPH_KEEP_LISTS=0, the list build queries the grid twice (session 7's A/B);
+# SLICE: WARP_ASPH_LIST_SLICE, the lists' slice width (default 32; 1 = plain CSR, before session 7)
 sizes() {
 for e in "$@"; do
-  IFS=: read -r k pg kp <<< "$e"; pg=${pg:-1}; kp=${kp:-1}
-  tag=${k}k; [ "$pg" = 0 ] && tag=${tag}_nopairs; [ "$pg" = 2 ] && tag=${tag}_coef; [ "$kp" = 0 ] && tag=${tag}_nokeep
+  IFS=: read -r k pg kp sl <<< "$e"; pg=${pg:-1}; kp=${kp:-1}; sl=${sl:-32}
+  tag=${k}k; [ "$pg" = 0 ] && tag=${tag}_nopairs; [ "$pg" = 2 ] && tag=${tag}_coef; [ "$kp" = 0 ] && tag=${tag}_nokeep; [ "$sl" != 32 ] && tag=${tag}_w$sl
   el "uniform $tag"
-  WARP_ASPH_KEEP_LISTS=$kp WARP_ASPH_PAIR_GRAD=$pg timeout $(( ${RUN_S:-75} + extra )) python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform_${k}k --warmup 3 --steps 12 \
+  WARP_ASPH_LIST_SLICE=$sl WARP_ASPH_KEEP_LISTS=$kp WARP_ASPH_PAIR_GRAD=$pg timeout $(( ${RUN_S:-75} + extra )) python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform_${k}k --warmup 3 --steps 12 \
     --out /tmp/u/u$tag.json --run-timeout $(( ${RUN_S:-75} - 5 )) 2>&1 | f 3 || failed=1
   grep -q '"status": "ok"' /tmp/u/u$tag.json 2>/dev/null || failed=1
   python3 benchmarks/merge_suite.py $OUT/suite_uniform.json $(ls -tr /tmp/u/*.json) >/dev/null  # at most 8 files come back

@@ -33,11 +33,17 @@ def neighbour_statistics(solver, state, iterations: float | None = None) -> dict
         "candidates_per_neighbour_build": cand / nbr if nbr else float("nan"),
         "neighbours_mean": nbr / n if n else 0.0,
         "candidates_mean": cand / n if n else 0.0,
+        # the sliced layout's width and its padding (allocated entries per neighbour)
+        "list_slice": int(getattr(solver.nl, "slice", 1)),
+        "list_padding": solver.nl.padding(n),
     }
     if iterations is not None:
         loops = 5.0 + 2.0 * float(iterations)
         out["neighbour_loops_per_step"] = loops
-        out["candidates_per_neighbour"] = (2.0 * cand + loops * nbr) / (loops * nbr) if nbr else float("nan")
+        # the grid is queried twice per build, or once where the count pass kept the list
+        # (all but lists longer than NeighbourLists.stride, which are queried again: not counted)
+        passes = 1.0 if getattr(solver.nl, "stride", 0) > 0 else 2.0
+        out["candidates_per_neighbour"] = (passes * cand + loops * nbr) / (loops * nbr) if nbr else float("nan")
     else:
         out["candidates_per_neighbour"] = out["candidates_per_neighbour_build"]
     return out
