@@ -39,6 +39,7 @@ CASES = [
     ("bad_schema", scene_text(extra='[output]\nschema = "mesh"\n'), "output.schema", "one of"),
     ("too_many_particles", scene_text(fluid="spacing = 0.00001\n[[fluid.block]]\nmin = [0.0, 0.0]\nmax = [0.3, 0.3]\n"), "fluid.spacing", "max_particles"),
     ("bad_tolerance", scene_text(extra="[solver]\ntolerance = -0.1\n"), "solver.tolerance", "> 0"),
+    ("shrinking_steps", scene_text(extra="[solver]\ndt_growth = 0.5\n"), "solver.dt_growth", "at least 1"),
     ("bad_enabled", scene_text(extra="[adaptivity]\nenabled = 1\n"), "adaptivity.enabled", "true or false"),
 ]
 
