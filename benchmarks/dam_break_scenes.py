@@ -33,7 +33,7 @@ def scene_dict(dim: int, spacing: float, ratio: float | None = None, cfl: float 
         # against 5-6 % (CPU quick suite, session 5)
         "solver": {"tolerance": TOLERANCE, "gravity_cfl": (0.07 if dim == 3 else 0.0) if gravity_cfl is None else gravity_cfl},
     }
-    # the first step 0.01 sqrt(h / g) (Solver.dt_start_for_tall_columns), growing 1.1 x per step:
+    # the first step 0.01 sqrt(h / g) (scene.SolverConfig.dt_start), growing 1.1 x per step:
     # the column is 80 (a/40) to 640 particles tall, and from 320 its first 5 ms steps explode
     # (the GPU suite's 2-D runs at 2.5 mm, session 7; docs/validation.md, "Step control")
     doc["solver"]["dt_start"] = 0.01 * (ETA[dim] * float(spacing) / 9.81) ** 0.5

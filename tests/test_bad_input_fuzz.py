@@ -60,7 +60,7 @@ def base_scene(dim: int) -> dict:
         "solver": {
             "tolerance": 0.001, "max_iterations": 100, "min_iterations": 2, "relaxation": 0.5, "warm_start": 0.5,
             "density_relaxation": 1.0, "cfl": 0.2, "dt_min": 1e-6, "dt_max": 0.005, "velocity_floor": 0.1, "grad_h": False,
-            "dt_growth": 1.1, "dt_start": 0.0, "max_tolerance": 0.0,
+            "dt_growth": 1.1, "dt_start": 0.0,
         },
         "adaptivity": {"enabled": dim == 3, "ratio": 16.0, "phi_max": 0.2},
         "output": {"usd": "fluid.usdc", "schema": "both", "preview": True},
@@ -126,7 +126,7 @@ POSITIVE = ["simulation.end_time", "simulation.fps", "simulation.max_particles",
             "fluid.sphere[0].radius", "solver.tolerance", "solver.max_iterations", "solver.min_iterations",
             "solver.relaxation", "solver.density_relaxation", "solver.cfl", "solver.dt_min", "solver.dt_max", "solver.velocity_floor",
             "solver.dt_growth", "adaptivity.ratio", "adaptivity.phi_max"]
-NONNEG = ["fluid.viscosity", "solver.warm_start", "solver.dt_start", "solver.max_tolerance"]
+NONNEG = ["fluid.viscosity", "solver.warm_start", "solver.dt_start"]
 NUMBERS = POSITIVE + NONNEG
 BOOLS = ["solver.grad_h", "adaptivity.enabled", "output.preview"]
 STRINGS = ["output.usd", "output.schema"]

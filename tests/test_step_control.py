@@ -36,14 +36,14 @@ def _max_speed(sim):
 
 
 def _start(dx):
-    """0.01 sqrt(h / g), Solver.dt_start_for_tall_columns (2-D: support radius h = 2.5 spacings)."""
+    """0.01 sqrt(h / g), scene.SolverConfig.dt_start for tall columns (2-D: support radius h = 2.5 spacings)."""
     return 0.01 * np.sqrt(ETA[2] * dx / G)
 
 
 def test_tall_column_released_from_rest_holds():
     """No particle may be faster than a fall from the top of the column, sqrt(2 g H)."""
     sim = Simulation(_column(0.0025, 0.2, {"dt_start": _start(0.0025)}), device=DEVICE)
-    assert sim.solver.dt_start == pytest.approx(sim.solver.dt_start_for_tall_columns(), rel=1e-3)
+    assert sim.solver.dt_start == pytest.approx(0.01 * np.sqrt(sim.model.params.h_max / G), rel=1e-3)
     assert sim.particle_count == 25_600
     steps = []
     for _ in range(4):

@@ -34,7 +34,7 @@ def neighbour_statistics(solver, state, iterations: float | None = None) -> dict
         "neighbours_mean": nbr / n if n else 0.0,
         "candidates_mean": cand / n if n else 0.0,
         # the sliced layout's width and its padding (allocated entries per neighbour)
-        "list_slice": int(getattr(solver.nl, "slice", 1)),
+        "list_slice": solver.nl.slice,
         "list_padding": solver.nl.padding(n),
     }
     if iterations is not None:
@@ -42,7 +42,7 @@ def neighbour_statistics(solver, state, iterations: float | None = None) -> dict
         out["neighbour_loops_per_step"] = loops
         # the grid is queried twice per build, or once where the count pass kept the list
         # (all but lists longer than NeighbourLists.stride, which are queried again: not counted)
-        passes = 1.0 if getattr(solver.nl, "stride", 0) > 0 else 2.0
+        passes = 1.0 if solver.nl.stride > 0 else 2.0
         out["candidates_per_neighbour"] = (passes * cand + loops * nbr) / (loops * nbr) if nbr else float("nan")
     else:
         out["candidates_per_neighbour"] = out["candidates_per_neighbour_build"]

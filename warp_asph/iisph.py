@@ -628,15 +628,21 @@ def cfl_kernel(
     wp.atomic_min(dt_out, 0, cfl * h[i] / s)
 
 
+@wp.func
+def capped_step(dt_min: float, dt_max: float, dt: wp.array(dtype=float), dt_cap: wp.array(dtype=float)) -> float:
+    """The CFL step dt[0], at most the step control's cap (dt_control_kernel), clamped to
+    [dt_min, dt_max].  dt_cap then holds this step before any fitting to a frame end: the next
+    step's growth is measured from it, so a step split at a frame boundary does not slow the
+    next frame."""
+    d = wp.clamp(wp.min(dt[0], dt_cap[0]), dt_min, dt_max)
+    dt_cap[0] = d
+    return d
+
+
 @wp.kernel
 def clamp_dt_kernel(dt_min: float, dt_max: float, dt: wp.array(dtype=float), dt_cap: wp.array(dtype=float)):
-    """The CFL step, at most the step control's cap (dt_control_kernel), clamped to [dt_min, dt_max].
-
-    dt_cap then holds this step before any fitting to a frame end: the next step's growth
-    is measured from it, so a step split at a frame boundary does not slow the next frame."""
-    d = wp.clamp(wp.min(dt[0], dt_cap[0]), dt_min, dt_max)
-    dt[0] = d
-    dt_cap[0] = d
+    """capped_step for the host step (Solver.compute_dt fits it to the frame on the host)."""
+    dt[0] = capped_step(dt_min, dt_max, dt, dt_cap)
 
 
 @wp.kernel
@@ -707,7 +713,6 @@ def pressure_convergence_kernel(
     min_iterations: int,
     max_iterations: int,
     tolerance: float,
-    max_tolerance: float,
     accel_tolerance: float,
     dt: wp.array(dtype=float),
     kappa: float,
@@ -753,7 +758,7 @@ def pressure_convergence_kernel(
     go = 1
     if n >= max_iterations:
         go = 0
-    elif n >= min_iterations and (avg <= tol or avg_res <= kappa * tol) and (max_tolerance <= 0.0 or emax <= max_tolerance):
+    elif n >= min_iterations and (avg <= tol or avg_res <= kappa * tol):
         go = 0
     flag[0] = go
 
@@ -773,15 +778,13 @@ def fit_dt_kernel(
     last: wp.array(dtype=wp.int32),
     dt_cap: wp.array(dtype=float),
 ):
-    """Clamp the CFL step to the step control's cap and [dt_min, dt_max] (as clamp_dt_kernel),
-    then fit it to the frame end (as Solver.compute_dt).
+    """capped_step, then fitted to the frame end (as Solver.compute_dt).
 
     Near the end the remaining time is split rather than clipped: a sliver of a step is
     dangerous in IISPH, whose pressure corrects the remaining density error within one
     step (velocity ~ error / dt).  ``last`` = 1 when this step lands on t_end.
     """
-    d = wp.clamp(wp.min(dt[0], dt_cap[0]), dt_min, dt_max)
-    dt_cap[0] = d
+    d = capped_step(dt_min, dt_max, dt, dt_cap)
     rem = float(t_end[0] - t[0])
     lst = 0
     if rem <= d * 1.0001:

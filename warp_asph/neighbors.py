@@ -86,24 +86,35 @@ def visit_candidate(
 
 
 @wp.func
-def copy_kept(
+def fill_kept(
     i: int,
-    k0: int,
-    c: int,
+    fill: int,
+    start: wp.array(dtype=wp.int32),
+    counts: wp.array(dtype=wp.int32),
     capacity: int,
-    row: int,
+    stride: int,
     scratch: wp.array(dtype=wp.int32),
     index: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
     width: int,
-):
-    """Fill pass of a list the count pass kept whole: copy it (the same order as a query)."""
+) -> int:
+    """Fill pass of a list the count pass kept whole (at most ``stride`` entries): copy it from
+    its scratch row into its slice lanes (the same order as a query) and return 1; else 0 (count
+    pass, or a longer list: the caller queries the grid)."""
+    if fill == 0:
+        return 0
+    c = counts[i]
+    if c > stride:
+        return 0
+    k0 = start[i]
+    row = i * stride
     for q in range(c):
         k = k0 + width * q
         if k < capacity:
             index[k] = scratch[row + q]
         else:
             wp.atomic_add(overflow, 0, 1)
+    return 1
 
 
 @wp.kernel
@@ -128,13 +139,12 @@ def grid_pass_kernel(
     i = wp.tid()
     xi = x[i]
     hi = h[i]
+    if fill_kept(i, fill, start, counts, capacity, stride, scratch, index, overflow, width) == 1:
+        return
     row = i * stride
     k = int(0)
     if fill == 1:
         k = start[i]
-        if counts[i] <= stride:
-            copy_kept(i, k, counts[i], capacity, row, scratch, index, overflow, width)
-            return
     cand = int(0)
     query = wp.hash_grid_query(grid, xi, 0.5 * (hi + h_max))
     j = int(0)
@@ -212,13 +222,12 @@ def levels_pass_kernel(
     i = wp.tid()
     xi = x[i]
     hi = h[i]
+    if fill_kept(i, fill, start, counts, capacity, stride, scratch, index, overflow, width) == 1:
+        return
     row = i * stride
     k = int(0)
     if fill == 1:
         k = start[i]
-        if counts[i] <= stride:
-            copy_kept(i, k, counts[i], capacity, row, scratch, index, overflow, width)
-            return
     cand = int(0)
     for L in range(n_levels):
         query = wp.hash_grid_query(grids[L], xi, 0.5 * (hi + cell[L]), L)

@@ -119,9 +119,6 @@ class FluidConfig:
 class SolverConfig:
     tolerance: float = 0.001
     """IISPH stop criterion: average density error, as a fraction of rho_0"""
-    max_tolerance: float = 0.0
-    """IISPH stop criterion, second part: the largest density error a step may end with, as a
-    fraction of rho_0 (0: off; the average alone decides)"""
     max_iterations: int = 100
     """upper bound on pressure iterations per step"""
     dt_growth: float = 1.1
@@ -488,10 +485,9 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         if min(hi[k] - lo[k] for k in range(dim)) < dx:
             raise SceneError(name, f"smaller than one particle spacing ({dx})")
     sv = _table(doc, "solver")
-    _no_unknown(sv, "solver", {"tolerance", "max_tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h", "gravity_cfl", "gravity_tolerance", "dt_growth", "dt_start"})
+    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h", "gravity_cfl", "gravity_tolerance", "dt_growth", "dt_start"})
     solver = SolverConfig(
         tolerance=_number(sv, "tolerance", "solver", 0.001, positive=True),
-        max_tolerance=_number(sv, "max_tolerance", "solver", SolverConfig.max_tolerance, nonneg=True),
         max_iterations=_number(sv, "max_iterations", "solver", 100, positive=True, integer=True),
         min_iterations=_number(sv, "min_iterations", "solver", 2, positive=True, integer=True),
         relaxation=_number(sv, "relaxation", "solver", 0.5, positive=True),

@@ -182,12 +182,6 @@ class Solver:
             return min(cfg.dt_start, self.dt_max)
         return self.dt_max
 
-    def dt_start_for_tall_columns(self) -> float:
-        """0.01 sqrt(h_min / |g|) [s] (h_min the finest support radius): the first step that holds
-        a column 320 particles tall released from rest (docs/validation.md, "Step control")."""
-        g, h = self._gravity_and_h_min()
-        return min(0.01 * float(np.sqrt(h / g)), self.dt_max) if g > 0.0 and h > 0.0 else self.dt_max
-
     @property
     def dt_max(self) -> float:
         """Largest step [s]: [solver] dt_max, and gravity_cfl sqrt(h / |g|) for the finest support
@@ -342,7 +336,7 @@ class Solver:
         wp.launch(
             iisph.pressure_convergence_kernel,
             dim=1,
-            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, cfg.max_tolerance, self.accel_tolerance, self.dt, cfg.density_relaxation],
+            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt, cfg.density_relaxation],
             outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag],
             device=dev,
         )
