@@ -18,9 +18,6 @@ def spacing_for(n_target: int, dim: int = 3) -> float:
     return float((np.prod(np.subtract(hi, lo)) / n_target) ** (1.0 / dim))
 
 
-#: support radius / spacing, as warp_asph.kernels.ETA (not imported: no Warp here)
-ETA = {2: 2.5, 3: 2.2}
-
 
 def scene_dict(dim: int, spacing: float, ratio: float | None = None, cfl: float | None = None, gravity_cfl: float | None = None) -> dict:
     col, tank = (COLUMN_3D, TANK_3D) if dim == 3 else (COLUMN_2D, TANK_2D)
@@ -33,10 +30,9 @@ def scene_dict(dim: int, spacing: float, ratio: float | None = None, cfl: float 
         # against 5-6 % (CPU quick suite, session 5)
         "solver": {"tolerance": TOLERANCE, "gravity_cfl": (0.07 if dim == 3 else 0.0) if gravity_cfl is None else gravity_cfl},
     }
-    # the first step 0.01 sqrt(h / g) (scene.SolverConfig.dt_start), growing 1.1 x per step:
-    # the column is 80 (a/40) to 640 particles tall, and from 320 its first 5 ms steps explode
-    # (the GPU suite's 2-D runs at 2.5 mm, session 7; docs/validation.md, "Step control")
-    doc["solver"]["dt_start"] = 0.01 * (ETA[dim] * float(spacing) / 9.81) ** 0.5
+    # the column (80 to 640 particles tall) starts from its hydrostatic pressure, the default
+    # (scene.FluidConfig.initial_pressure): from zero pressure the first 5 ms steps of columns
+    # 320 tall exploded (the GPU suite's 2-D runs at 2.5 mm, session 7; docs/validation.md)
     if cfl is not None:
         doc["solver"]["cfl"] = cfl
     if ratio is not None and ratio > 1:

@@ -53,6 +53,7 @@ def base_scene(dim: int) -> dict:
             "spacing": 0.05,
             "rest_density": 1000.0,
             "viscosity": 0.01,
+            "initial_pressure": "hydrostatic",
             "block": [{"min": v(0.0, 0.0, 0.0), "max": v(0.3, 0.3, 0.3), "velocity": v(0.0, 0.0, 0.0)}],
             "sphere": [{"center": v(0.75, 0.4, 0.25), "radius": 0.1, "velocity": v(0.0, -1.0, 0.0)}],
         },
@@ -129,7 +130,7 @@ POSITIVE = ["simulation.end_time", "simulation.fps", "simulation.max_particles",
 NONNEG = ["fluid.viscosity", "solver.warm_start", "solver.dt_start"]
 NUMBERS = POSITIVE + NONNEG
 BOOLS = ["solver.grad_h", "adaptivity.enabled", "output.preview"]
-STRINGS = ["output.usd", "output.schema"]
+STRINGS = ["output.usd", "output.schema", "fluid.initial_pressure"]
 TABLES = ["", "simulation", "fluid", "fluid.block[0]", "fluid.sphere[0]", "obstacle[0]", "solver", "adaptivity", "output"]
 
 
@@ -274,6 +275,7 @@ def generate_cases() -> list[Case]:
             ("solver.density_relaxation", 1.5, "must be in (0, 1]"),
             ("adaptivity.ratio", 0.5, "must be >= 1"), ("solver.min_iterations", 500, "must not exceed max_iterations"),
             ("solver.dt_min", 0.01, "must not exceed dt_max"), ("output.schema", "mesh", "must be one of"),
+            ("fluid.initial_pressure", "hydrodynamic", "must be one of"),
             ("output.usd", "fluid.vdb", "must end in"), ("output.usd", "sub/fluid.usdc", "not a path"),
             ("output.usd", "fl\x00uid.usdc", "control characters"), ("output.usd", "fluid\n.usdc", "control characters"),
             ("simulation.end_time", 1e9, "frames"), ("simulation.fps", 1e12, "frames"),

@@ -351,8 +351,13 @@ def test_hydrostatic_on_mesh_floor(tmp_path):
     )
     sim = Simulation(scene, device=DEVICE)
     sim.advance(3.0)
-    steps = sim.advance(0.1)
-    p = sim.particles()
+    # 0.5 s in frames of 0.02 s: the pressure is checked on its mean over the 25 snapshots, as in
+    # test_hydrostatic.py (the settled tank breathes; one snapshot samples a phase, 0.93-1.06 here)
+    steps, snaps = [], []
+    for _ in range(25):
+        steps += sim.advance(0.02)
+        snaps.append(sim.particles())
+    p = snaps[-1]
     x, v, pr, rho = p["position"], p["velocity"], p["pressure"], p["density"]
     tol = scene.solver.tolerance
     assert max(s.avg_density_error for s in steps) <= tol * 1.0001
@@ -361,18 +366,20 @@ def test_hydrostatic_on_mesh_floor(tmp_path):
     print(f"speed mean {speed.mean():.4f} p99 {np.percentile(speed, 99):.4f} max {speed.max():.4f} m/s (c = {c:.2f})")
     assert np.percentile(speed, 99) < 0.01 * c and speed.max() < 0.05 * c
     # the layer on the mesh floor: above it (margin), at rest density (the mesh's wall integral supports it)
-    assert x[:, 1].min() > F
+    assert min(sn["position"][:, 1].min() for sn in snaps) > F
     floor = x[:, 1] < F + dx
     print(f"floor layer: {floor.sum()} particles, density {rho[floor].mean():.2f} (min {rho[floor].min():.1f})")
     assert abs(rho[floor].mean() / 1000.0 - 1.0) < 0.005
     # pressure hydrostatic (test_hydrostatic.py's measure: volume-equivalent depth, layers deeper than h)
-    m = p["mass"].astype(np.float64)
-    depth = equivalent_depth(x, m, 1000.0, W)
     h = float(sim.state.numpy("h").max())
-    ratios = []
-    for d in np.arange(0.5 * dx, H, dx):
-        layer = np.abs(depth - d) < 0.5 * dx
-        if layer.sum() >= 3 and d > h:
-            ratios.append(pr[layer].mean() / (1000.0 * G * depth[layer].mean()))
-    print("p / (rho g d) by layer deeper than h:", np.round(ratios, 3))
+    per_layer = {}
+    for sn in snaps:
+        depth = equivalent_depth(sn["position"], sn["mass"].astype(np.float64), 1000.0, W)
+        for d in np.arange(0.5 * dx, H, dx):
+            layer = np.abs(depth - d) < 0.5 * dx
+            if layer.sum() >= 3 and d > h:
+                per_layer.setdefault(round(d, 6), []).append(sn["pressure"][layer].mean() / (1000.0 * G * depth[layer].mean()))
+    ratios = [np.mean(r) for d, r in sorted(per_layer.items()) if len(r) >= 20]
+    print("p / (rho g d) by layer deeper than h (mean of the snapshots):", np.round(ratios, 3))
+    print("single snapshots:", np.round([min(min(r) for r in per_layer.values()), max(max(r) for r in per_layer.values())], 3))
     assert len(ratios) >= 5 and np.all(np.abs(np.array(ratios) - 1.0) < 0.05)

@@ -203,11 +203,13 @@ def test_progress_bar(tmp_path, capsys):
 def test_diverged_pressure_solve_stops_the_run(tmp_path, capsys):
     """A real divergence, not a corrupted state: Jacobi relaxation 0.8 on a tank 20 particles deep blows
     up in the third step (average density error 7,720 %), after which the walls clamp every particle back
-    into the box, so no NaN and no escape would ever stop the run.  The runner's divergence check does."""
+    into the box, so no NaN and no escape would ever stop the run.  The runner's divergence check does.
+    The tank starts from zero pressure: from its hydrostatic start (the default) it is at rest at once
+    and the sweep has nothing to diverge from."""
     scene = tmp_path / "deep.toml"
     scene.write_text(
         "[simulation]\ndimension = 2\ndomain_min = [0.0, 0.0]\ndomain_max = [1.2, 0.9]\ngravity = [0.0, -9.81]\n"
-        "end_time = 0.06\nfps = 50\n[fluid]\nspacing = 0.03\nviscosity = 0.3\n"
+        "end_time = 0.06\nfps = 50\n[fluid]\nspacing = 0.03\nviscosity = 0.3\ninitial_pressure = \"zero\"\n"
         "[[fluid.block]]\nmin = [0.0, 0.0]\nmax = [1.2, 0.6]\n[solver]\nrelaxation = 0.8\n"
     )
     rc = main(["run", str(scene), "--device", "cpu", "--quiet"])

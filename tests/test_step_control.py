@@ -1,13 +1,15 @@
-"""Step control (iisph.dt_control_kernel): [solver] dt_start (a small first step, for tall
-columns), growth by at most [solver] dt_growth per step, and half the step after a solve that
-ended at max_iterations.
+"""Start-up of tall columns and the step control (iisph.dt_control_kernel): [solver] dt_start (a
+small first step), growth by at most [solver] dt_growth per step, and half the step after a
+solve that ended at max_iterations.
 
 SPEC 5's CFL step bounds the motion by the velocity at the start of a step.  A column released
-from rest has none, so the first steps ran at dt_max (5 ms); a column 320 particles tall
-(2.5 mm spacing) compressed its floor layers by 6.5 % in the first step, which the pressure
-solve, stopping on the average error of all 25,600 particles after 2 iterations, left in
-place, and the second step exploded (65 m/s at t = 0.02 s; docs/validation.md, session 7).
-The same column at 10 mm spacing (80 particles tall) held with 5 ms steps."""
+from rest has none, so the first steps run at dt_max (5 ms).  Started from zero pressure, a
+column 320 particles tall (2.5 mm spacing) compressed its floor layers by 6.5 % in the first
+step, which the pressure solve, stopping on the average error of all 25,600 particles after 2
+iterations, left in place, and the second step exploded (65 m/s at t = 0.02 s;
+docs/validation.md, session 7).  The same column at 10 mm spacing (80 particles tall) held with
+5 ms steps.  Two cures: the hydrostatic initial pressure ([fluid] initial_pressure, the default
+since session 8; hydrostatic.py), or a small first step from zero pressure."""
 
 import numpy as np
 import pytest
@@ -21,11 +23,11 @@ G = 9.81
 H = 0.8  # column height [m]
 
 
-def _column(dx, width, solver=None):
+def _column(dx, width, solver=None, initial_pressure="hydrostatic"):
     return parse_scene(
         {
             "simulation": {"dimension": 2, "domain_min": [0.0, 0.0], "domain_max": [0.4, 1.0], "gravity": [0.0, -G]},
-            "fluid": {"spacing": dx, "block": [{"min": [0.0, 0.0], "max": [width, H]}]},
+            "fluid": {"spacing": dx, "initial_pressure": initial_pressure, "block": [{"min": [0.0, 0.0], "max": [width, H]}]},
             "solver": solver or {},
         }
     )
@@ -40,23 +42,35 @@ def _start(dx):
     return 0.01 * np.sqrt(ETA[2] * dx / G)
 
 
-def test_tall_column_released_from_rest_holds():
+def _holds(sim):
     """No particle may be faster than a fall from the top of the column, sqrt(2 g H)."""
-    sim = Simulation(_column(0.0025, 0.2, {"dt_start": _start(0.0025)}), device=DEVICE)
-    assert sim.solver.dt_start == pytest.approx(0.01 * np.sqrt(sim.model.params.h_max / G), rel=1e-3)
-    assert sim.particle_count == 25_600
     steps = []
     for _ in range(4):
         steps += sim.advance(0.01)
         assert _max_speed(sim) < np.sqrt(2 * G * H), f"t = {sim.time:.2f} s"
-    assert steps[0].dt == pytest.approx(sim.solver.dt_start, rel=1e-5)
     # the pressure solve still meets its tolerance on average
     assert np.mean([s.avg_density_error for s in steps]) <= sim.scene.solver.tolerance * 1.05
+    return steps
 
 
-def test_tall_column_explodes_with_the_default_first_step():
-    """The same column with the first step at dt_max (the default): the check above catches it."""
+def test_tall_column_released_from_rest_holds():
+    """The default: hydrostatic initial pressure, first step at dt_max."""
     sim = Simulation(_column(0.0025, 0.2), device=DEVICE)
+    assert sim.particle_count == 25_600
+    steps = _holds(sim)
+    assert steps[0].dt == pytest.approx(sim.scene.solver.dt_max, rel=1e-5)
+
+
+def test_tall_column_from_zero_pressure_holds_with_a_small_first_step():
+    sim = Simulation(_column(0.0025, 0.2, {"dt_start": _start(0.0025)}, initial_pressure="zero"), device=DEVICE)
+    assert sim.solver.dt_start == pytest.approx(0.01 * np.sqrt(sim.model.params.h_max / G), rel=1e-3)
+    steps = _holds(sim)
+    assert steps[0].dt == pytest.approx(sim.solver.dt_start, rel=1e-5)
+
+
+def test_tall_column_explodes_from_zero_pressure_with_the_default_first_step():
+    """Zero initial pressure and the first step at dt_max: the check above catches it."""
+    sim = Simulation(_column(0.0025, 0.2, initial_pressure="zero"), device=DEVICE)
     sim.advance(0.02)
     assert _max_speed(sim) > 5 * np.sqrt(2 * G * H)
 

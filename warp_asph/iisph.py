@@ -262,7 +262,7 @@ def iisph_setup(
     gw: wp.array(dtype=wp.vec3),
     fp: FluidParams,
     dt: wp.array(dtype=float),
-    warm_start: float,
+    warm_start: wp.array(dtype=float),
     kappa: float,
     band: float,
     pair_mode: int,
@@ -273,7 +273,8 @@ def iisph_setup(
     pair_grad: wp.array(dtype=wp.vec3),
     pair_coef: wp.array(dtype=float),
 ):
-    """Source term rho_adv (relaxed by kappa, module docstring), diagonal a_ii, warm start p = warm_start * p_prev (SPEC 5: 1/2),
+    """Source term rho_adv (relaxed by kappa, module docstring), diagonal a_ii, warm start p = warm_start[0] * p_prev (SPEC 5: 1/2;
+    1 in the first step, which starts from the hydrostatic pressure of hydrostatic.py),
     and its pressure term pw = P_i of SPEC (8).
 
     (A p)_i depends on p_i through a_i^p (coefficient D_i = -(sum_j m_j grad W_ij + 2 gw_i) / (rho_i^2 Omega_i))
@@ -320,7 +321,7 @@ def iisph_setup(
     c = 1.0 / (rho_i * rho_i * om)
     d_i = -c * (sum_grad + 2.0 * gwi)
     a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + gwi) - c * m[i] * sum_grad2)
-    p0 = warm_start * p[i]
+    p0 = warm_start[0] * p[i]
     p[i] = p0
     pw[i] = pressure_term(p0, rho_i, om)
 
@@ -646,7 +647,15 @@ def clamp_dt_kernel(dt_min: float, dt_max: float, dt: wp.array(dtype=float), dt_
 
 
 @wp.kernel
-def dt_control_kernel(it: wp.array(dtype=wp.int32), max_iterations: int, growth: float, dt: wp.array(dtype=float), dt_cap: wp.array(dtype=float)):
+def dt_control_kernel(
+    it: wp.array(dtype=wp.int32),
+    max_iterations: int,
+    growth: float,
+    warm_start: float,
+    dt: wp.array(dtype=float),
+    dt_cap: wp.array(dtype=float),
+    warm: wp.array(dtype=float),
+):
     """After the pressure solve: the cap on the next step (SPEC 5's CFL bounds the motion by the
     velocity at the start of a step, not the compression the step builds).
 
@@ -655,7 +664,11 @@ def dt_control_kernel(it: wp.array(dtype=wp.int32), max_iterations: int, growth:
     (dt_cap, written by clamp_dt_kernel / fit_dt_kernel).  With the small first step of
     Solver.dt_start, a column released from rest builds its hydrostatic pressure over steps
     that its Jacobi sweeps can follow (docs/validation.md, session 7: the 2-D dam break at
-    2.5 mm exploded in its second 5 ms step)."""
+    2.5 mm exploded in its second 5 ms step).
+
+    Also sets the warm start's share of the previous pressure (warm, read by iisph_setup) to
+    [solver] warm_start: the first step starts from the whole initial pressure (hydrostatic.py)."""
+    warm[0] = warm_start
     if it[0] >= max_iterations:
         dt_cap[0] = 0.5 * dt[0]
     else:

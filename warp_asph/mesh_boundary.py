@@ -656,15 +656,22 @@ def inside_mesh_kernel(mw: MeshWalls, x: wp.array(dtype=wp.vec3), inside: wp.arr
         inside[i] = 1
 
 
+def inside_mesh(obstacles: MeshObstacles, points: np.ndarray) -> np.ndarray:
+    """True where a point (n, 3; setup only, host arrays) lies inside a mesh obstacle (inside_mesh_kernel)."""
+    if not obstacles.active or not len(points):
+        return np.zeros(len(points), dtype=bool)
+    dev = obstacles.device
+    xs = wp.array(np.asarray(points, dtype=np.float32), dtype=wp.vec3, device=dev)
+    flag = wp.zeros(len(points), dtype=wp.int32, device=dev)
+    wp.launch(inside_mesh_kernel, dim=len(points), inputs=[obstacles.params, xs], outputs=[flag], device=dev)
+    return flag.numpy() != 0
+
+
 def remove_inside(data: dict, obstacles: MeshObstacles) -> dict:
     """Drop seeded particles (host dicts of simulation.seed_fluid) that lie inside a mesh obstacle."""
     if not obstacles.active or not len(data["x"]):
         return data
-    dev = obstacles.device
-    xs = wp.array(np.asarray(data["x"], dtype=np.float32), dtype=wp.vec3, device=dev)
-    flag = wp.zeros(len(data["x"]), dtype=wp.int32, device=dev)
-    wp.launch(inside_mesh_kernel, dim=len(data["x"]), inputs=[obstacles.params, xs], outputs=[flag], device=dev)
-    keep = flag.numpy() == 0
+    keep = ~inside_mesh(obstacles, data["x"])
     if np.all(keep):
         return data
     n = len(keep)

@@ -111,6 +111,11 @@ class FluidConfig:
     """rho_0 [kg/m^3]"""
     viscosity: float = 0.01
     """XSPH viscosity coefficient (dimensionless, 0 = inviscid); see iisph.py"""
+    initial_pressure: str = "hydrostatic"
+    """pressure the first solve starts from: "hydrostatic" (rho_0 |g| depth for fluid resting on a
+    wall or obstacle, 0 elsewhere; hydrostatic.py) or "zero".  With "zero" a column more than
+    about 100 particles tall released from rest explodes in its first frames (docs/validation.md,
+    "Step control"), unless [solver] dt_start is small"""
     blocks: list[Box] = field(default_factory=list)
     spheres: list[Sphere] = field(default_factory=list)
 
@@ -125,11 +130,13 @@ class SolverConfig:
     """largest ratio of a step to the one before (>= 1); a solve that ends at max_iterations halves
     the next step instead (iisph.dt_control_kernel)"""
     dt_start: float = 0.0
-    """largest first step [s] (0: dt_max).  Columns more than about 100 particles tall released
-    from rest want 0.01 sqrt(h_min / |g|) (0.24 ms at spacing 2.5 mm): their first steps at
-    dt_max compress the floor layers beyond what the solve, stopping on the average error,
-    removes, and the run explodes (docs/validation.md, "Step control").  Not the default: a
-    settling adaptive tank started that way sloshed at 2 m/s (p99) for its first 0.3 s."""
+    """largest first step [s] (0: dt_max).  Columns more than about 100 particles tall started from
+    zero pressure ([fluid] initial_pressure = "zero") want 0.01 sqrt(h_min / |g|) (0.24 ms at
+    spacing 2.5 mm): their first steps at dt_max compress the floor layers beyond what the solve,
+    stopping on the average error, removes, and the run explodes (docs/validation.md, "Step
+    control").  The default hydrostatic start needs none.  Not the default: an adaptive tank
+    started with it sloshed at 2 m/s (p99) for its first 0.3 s (its sampled density error, removed
+    within the first steps, moves particles at error x h / dt)."""
     min_iterations: int = 2
     """lower bound on pressure iterations per step"""
     relaxation: float = 0.5
@@ -408,11 +415,12 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         )
 
     f = _table(doc, "fluid", required=True)
-    _no_unknown(f, "fluid", {"spacing", "rest_density", "viscosity", "block", "sphere"})
+    _no_unknown(f, "fluid", {"spacing", "rest_density", "viscosity", "initial_pressure", "block", "sphere"})
     fluid = FluidConfig(
         spacing=_number(f, "spacing", "fluid", positive=True),
         rest_density=_number(f, "rest_density", "fluid", 1000.0, positive=True),
         viscosity=_number(f, "viscosity", "fluid", 0.01, nonneg=True),
+        initial_pressure=_string(f, "initial_pressure", "fluid", "hydrostatic", choices=("hydrostatic", "zero")),
     )
     for key in ("block", "sphere"):
         if key in f and not isinstance(f[key], list):

@@ -118,6 +118,9 @@ class Solver:
         self.dt_last = wp.zeros(1, dtype=wp.int32, device=dev)
         #: the step control's cap on the next step [s] (iisph.dt_control_kernel), from dt_start
         self.dt_cap = wp.array([self.dt_start], dtype=float, device=dev)
+        #: the warm start's share of the previous step's pressure (iisph_setup): 1 until the first
+        #: solve when the state starts from an initial pressure (hydrostatic.py), then [solver] warm_start
+        self.warm = wp.array([model.scene.solver.warm_start], dtype=float, device=dev)
         self.step_flag = wp.zeros(1, dtype=wp.int32, device=dev)
         self.rec_count = wp.zeros(1, dtype=wp.int32, device=dev)
         self.rec_dt = wp.zeros(RECORD_CAPACITY, dtype=float, device=dev)
@@ -270,7 +273,7 @@ class Solver:
         wp.launch(
             iisph.iisph_setup,
             dim=state.n,
-            inputs=[nl.start, nl.end, nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, cfg.warm_start, cfg.density_relaxation, self.relaxation_band, self.pair_mode],
+            inputs=[nl.start, nl.end, nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, self.relaxation_band, self.pair_mode],
             outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.grad, nl.coef],
             device=m.device,
         )
@@ -357,7 +360,7 @@ class Solver:
         n = state.n
         fp = m.params
         self._pressure_accel(state)
-        wp.launch(iisph.dt_control_kernel, dim=1, inputs=[self.it, m.scene.solver.max_iterations, m.scene.solver.dt_growth, self.dt], outputs=[self.dt_cap], device=dev)
+        wp.launch(iisph.dt_control_kernel, dim=1, inputs=[self.it, m.scene.solver.max_iterations, m.scene.solver.dt_growth, m.scene.solver.warm_start, self.dt], outputs=[self.dt_cap, self.warm], device=dev)
         wp.launch(iisph.integrate_kernel, dim=n, inputs=[state.v_adv, state.a_p, self.dt, state.v_o], outputs=[state.beta, state.x, state.v, state.x_old], device=dev)
         wp.launch(
             enforce_walls,
