@@ -2,7 +2,7 @@
 # Device call for issue 4 (carry .gpu/payload, .whl/pysplishsplash-2.18.1-*.whl, .whl/sphlibs):
 #   1. the 3-D uniform dam break at 1 M, 100 k, 4 M, 500 k, 2 M, each size in its own process
 #      (a CUDA fault kills the context: one size's failure must not lose the others); 1 M and
-#      100 k also with WARP_ASPH_PAIR_GRAD=2 and 0 (scalar pair coefficients; nothing kept: the A/B/C);
+#      100 k also with WARP_ASPH_PAIR_GRAD=0 (nothing kept per pair: the sweeps evaluate the kernel again);
 #   2. the 3-D adaptive suite (1:10, 1:100, 1:1000 at the 1 M finest spacing; its first ~40 s
 #      compile the adaptivity kernels);
 #   3. SPlisHSPlasH against warp_asph on the GPU (100 k, same scene and tolerance);
@@ -23,14 +23,14 @@ export PYTHONPATH=/tmp/site:$PWD
 nvidia-smi --query-gpu=name,clocks.max.sm,memory.total --format=csv,noheader
 python3 -c "import warp as wp; wp.config.log_level = 20; wp.init(); import warp_asph.iisph as m; wp.load_module(m, device='cuda:0')" 2>&1 | grep "warp_asph.iisph"  # (cached) or (compiled)
 mkdir -p /tmp/u; failed=0; extra=100  # the first process compiles every kernel (~80 s on a cold machine)
-# SIZE[:MODE[:KEEP]]: WARP_ASPH_PAIR_GRAD=MODE for that run (default 1, the vec3 pair gradients; 2 the
-# scalar pair coefficients; 0 the sweeps re-evaluate the kernel gradient): the A/B/C;
+# SIZE[:MODE[:KEEP]]: WARP_ASPH_PAIR_GRAD=MODE for that run (default 2, the scalar pair coefficients;
+# 0 the sweeps re-evaluate the kernel gradient; mode 1, the vec3 pair gradients, is gone since session 8);
 # KEEP=0: WARP_ASPH_KEEP_LISTS=0, the list build queries the grid twice (session 7's A/B);
 # SLICE: WARP_ASPH_LIST_SLICE, the lists' slice width (default 32; 1 = plain CSR, before session 7)
 sizes() {
 for e in "$@"; do
-  IFS=: read -r k pg kp sl <<< "$e"; pg=${pg:-1}; kp=${kp:-1}; sl=${sl:-32}
-  tag=${k}k; [ "$pg" = 0 ] && tag=${tag}_nopairs; [ "$pg" = 2 ] && tag=${tag}_coef; [ "$kp" = 0 ] && tag=${tag}_nokeep; [ "$sl" != 32 ] && tag=${tag}_w$sl
+  IFS=: read -r k pg kp sl <<< "$e"; pg=${pg:-2}; kp=${kp:-1}; sl=${sl:-32}
+  tag=${k}k; [ "$pg" = 0 ] && tag=${tag}_nopairs; [ "$kp" = 0 ] && tag=${tag}_nokeep; [ "$sl" != 32 ] && tag=${tag}_w$sl
   el "uniform $tag"
   WARP_ASPH_LIST_SLICE=$sl WARP_ASPH_KEEP_LISTS=$kp WARP_ASPH_PAIR_GRAD=$pg timeout $(( ${RUN_S:-75} + extra )) python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform_${k}k --warmup 3 --steps 12 \
     --out /tmp/u/u$tag.json --run-timeout $(( ${RUN_S:-75} - 5 )) 2>&1 | f 3 || failed=1
@@ -39,7 +39,7 @@ for e in "$@"; do
   extra=0
 done
 }
-sizes ${SIZES:-1000 1000:2 1000:0 100 100:2 100:0 4000 500 2000}
+sizes ${SIZES:-1000 1000:0 100 100:0 4000 500 2000}
 if [ -n "$TESTS" ]; then  # physics tests on CUDA, e.g. TESTS="tests/test_surface_distance.py tests/test_pair_gradients.py"
 el tests
 WARP_ASPH_TEST_DEVICE=cuda:0 timeout ${TEST_S:-60} python3 -m pytest -q -p no:cacheprovider -rfEx $TESTS 2>&1 | tee $OUT/pytest_cuda.txt | tail -4

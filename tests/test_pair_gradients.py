@@ -1,6 +1,6 @@
-"""The pressure sweeps from kept pair gradients (iisph.pressure_accel_pairs / pressure_update_pairs)
-and from kept pair scalars (pressure_accel_coef / pressure_update_coef) against the sweeps that
-evaluate the kernel gradient again (iisph.pressure_accel / pressure_update):
+"""The pressure sweeps from kept pair scalars m_j (dW/dr) / r (iisph.pressure_accel_coef /
+pressure_update_coef, the default) against the sweeps that evaluate the kernel gradient again
+(iisph.pressure_accel / pressure_update):
 the same linear system, summed in the same order, so the same pressure to float32 rounding.
 Mixed sizes (an adaptive 2-D dam break at 1:100 and a 3-D one at 1:10) and walls."""
 
@@ -30,7 +30,7 @@ def _run(monkeypatch, dim: int, flag: str):
     return sim.particles()
 
 
-@pytest.mark.parametrize("mode", ["1", "2"])
+@pytest.mark.parametrize("mode", ["2"])
 @pytest.mark.parametrize("dim", [2, 3])
 def test_pair_gradient_sweeps_match_reevaluated_ones(monkeypatch, dim, mode):
     a = _run(monkeypatch, dim, "0")

@@ -270,7 +270,6 @@ def iisph_setup(
     a_ii: wp.array(dtype=float),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
-    pair_grad: wp.array(dtype=wp.vec3),
     pair_coef: wp.array(dtype=float),
 ):
     """Source term rho_adv (relaxed by kappa, module docstring), diagonal a_ii, warm start p = warm_start[0] * p_prev (SPEC 5: 1/2;
@@ -291,7 +290,6 @@ def iisph_setup(
     div = float(0.0)
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
-        mg = wp.vec3(0.0)
         cf = float(0.0)
         if j != i:
             xij = xi - x[j]
@@ -299,17 +297,14 @@ def iisph_setup(
             hij = pair_support(hi, h[j])
             if r < hij:
                 c = kernel_grad_coef(r, hij, dim)
-                g = xij * c  # kernel_grad_w, with the scalar kept for pair_mode 2
-                mg = m[j] * g
+                g = xij * c  # kernel_grad_w, with the scalar kept for the sweeps
                 cf = m[j] * c
-                sum_grad += mg
+                sum_grad += m[j] * g
                 sum_grad2 += m[j] * wp.dot(g, g)
                 div += m[j] * wp.dot(vi - v_adv[j], g)
-        # kept for the sweeps (pair_mode 1: m_j grad W_ij, pressure_*_pairs; 2: m_j (dW/dr) / r,
-        # pressure_*_coef, which rebuild the gradient from x_j): zero for i itself
-        if pair_mode == 1:
-            pair_grad[k] = mg
-        elif pair_mode == 2:
+        # kept for the sweeps (pair_mode 2: m_j (dW/dr) / r, pressure_*_coef, which rebuild the
+        # gradient from x_j; 0: nothing kept, pressure_accel / pressure_update): zero for i itself
+        if pair_mode == 2:
             pair_coef[k] = cf
     gwi = gw[i]
     div += wp.dot(vi, gwi)
@@ -469,62 +464,6 @@ def pressure_update(
 
 
 @wp.kernel
-def pressure_accel_pairs(
-    nbr_start: wp.array(dtype=wp.int32),
-    nbr_end: wp.array(dtype=wp.int32),
-    nbr: wp.array(dtype=wp.int32),
-    pair_grad: wp.array(dtype=wp.vec3),
-    pw: wp.array(dtype=float),
-    gw: wp.array(dtype=wp.vec3),
-    a_p: wp.array(dtype=wp.vec3),
-):
-    """pressure_accel from the pair gradients m_j grad W_ij that iisph_setup kept.
-
-    Per neighbour one gather (pw[j]) and one streamed vec3, where pressure_accel gathers
-    x, h, m and pw and evaluates the kernel gradient again in every sweep.
-    """
-    i = wp.tid()
-    Pi = pw[i]
-    acc = -2.0 * Pi * gw[i]
-    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
-        acc -= (Pi + pw[nbr[k]]) * pair_grad[k]
-    a_p[i] = acc
-
-
-@wp.kernel
-def pressure_update_pairs(
-    nbr_start: wp.array(dtype=wp.int32),
-    nbr_end: wp.array(dtype=wp.int32),
-    nbr: wp.array(dtype=wp.int32),
-    pair_grad: wp.array(dtype=wp.vec3),
-    m: wp.array(dtype=float),
-    rho: wp.array(dtype=float),
-    omega: wp.array(dtype=float),
-    gw: wp.array(dtype=wp.vec3),
-    a_p: wp.array(dtype=wp.vec3),
-    rho_adv: wp.array(dtype=float),
-    a_ii: wp.array(dtype=float),
-    fp: FluidParams,
-    dt: wp.array(dtype=float),
-    relaxation: float,
-    kappa: float,
-    band: float,
-    p: wp.array(dtype=float),
-    pw: wp.array(dtype=float),
-    err_sum: wp.array(dtype=wp.float64),
-    err_max: wp.array(dtype=float),
-):
-    """pressure_update from the kept pair gradients (the sweep and its errors are the same)."""
-    i = wp.tid()
-    ai = a_p[i]
-    acc = float(0.0)
-    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
-        acc += wp.dot(ai - a_p[nbr[k]], pair_grad[k])
-    acc += wp.dot(ai, gw[i])
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, kappa, band, p, pw, err_sum, err_max)
-
-
-@wp.kernel
 def pressure_accel_coef(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
@@ -537,8 +476,10 @@ def pressure_accel_coef(
 ):
     """pressure_accel from the kept scalars m_j (dW/dr) / r: m_j grad W_ij = (x_i - x_j) c_ij.
 
-    4 B streamed per pair instead of pressure_accel_pairs' 12, and x_j gathered (from L2
-    once the particles are sorted) instead of pressure_accel's x, h and m and its spline.
+    4 B streamed per pair, and x_j gathered (from L2 once the particles are sorted) instead of
+    pressure_accel's x, h and m and its spline.  The sweeps' default (solver.Solver.pair_mode):
+    on an H200 at 1 M particles 28 % faster per step than keeping the vec3 m_j grad W_ij (12 B
+    per pair; removed in session 8) and 0.8 GB smaller (docs/performance.md, session 7).
     """
     i = wp.tid()
     xi = x[i]

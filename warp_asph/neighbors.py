@@ -14,7 +14,7 @@ particle i is ``index[start[i] + W q]``, with ``start[i]`` = block base + lane a
 Why: on the GPU the 32 threads of a warp are 32 consecutive particles, and with
 contiguous per-particle segments each loop iteration read 32 unrelated addresses (the
 pressure sweeps ran 4-8x above the DRAM floor at 1 M particles, H200); interleaved, the
-warp reads 32 consecutive entries of ``index`` and of the per-pair ``grad`` / ``coef``.
+warp reads 32 consecutive entries of ``index`` and of the per-pair ``coef``.
 The price is padding (lanes shorter than the slice's longest list), small when
 neighbouring indices are neighbouring particles (Solver.reorder_particles);
 ``NeighbourLists.padding`` reports it (2-D dam breaks at 0.1 s: 1.06 uniform, reordered
@@ -284,15 +284,15 @@ class NeighbourLists:
     of the layout itself (W = 1 and 32 in one process, without reloading the modules).
     """
 
-    def __init__(self, device, capacity: int, pairs_per_particle: int, pair_mode: int = 1, slice_width: int | None = None):
+    def __init__(self, device, capacity: int, pairs_per_particle: int, pair_mode: int = 2, slice_width: int | None = None):
         self.device = device
         self.slice = int(LIST_SLICE if slice_width is None else slice_width)
         if self.slice < 1:
             raise ValueError(f"slice_width must be >= 1, got {self.slice}")
         self.capacity = 0
         self.pair_capacity = 0
-        #: what the pressure sweeps keep per pair (solver.Solver.pair_mode): 1 the vec3 ``grad``,
-        #: 2 the scalar ``coef``, 0 nothing (the unused array is a one-element placeholder)
+        #: what the pressure sweeps keep per pair (solver.Solver.pair_mode): 2 the scalar ``coef``,
+        #: 0 nothing (the unused array is a one-element placeholder)
         self.pair_mode = int(pair_mode)
         self.pairs_per_particle = int(pairs_per_particle)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=device)
@@ -319,10 +319,8 @@ class NeighbourLists:
         if pair_capacity > self.pair_capacity:
             self.pair_capacity = int(pair_capacity)
             self.index = wp.zeros(self.pair_capacity, dtype=wp.int32, device=self.device)
-            #: m_j grad W_ij (pair_mode 1) or m_j (dW/dr) / r (pair_mode 2) of each listed pair,
-            #: written by iisph.iisph_setup and read by every pressure sweep (positions, masses
-            #: and radii do not change within the solve)
-            self.grad = wp.zeros(self.pair_capacity if self.pair_mode == 1 else 1, dtype=wp.vec3, device=self.device)
+            #: m_j (dW/dr) / r (pair_mode 2) of each listed pair, written by iisph.iisph_setup and
+            #: read by every pressure sweep (positions, masses and radii do not change within the solve)
             self.coef = wp.zeros(self.pair_capacity if self.pair_mode == 2 else 1, dtype=float, device=self.device)
 
     def build(self, grid: wp.HashGrid, x, h, n: int, h_max: float, check: bool, levels: LevelGrids | None = None) -> None:

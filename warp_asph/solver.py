@@ -145,13 +145,14 @@ class Solver:
         #: (4/3 pi eta^3) 3-D, plus the particle itself) with 2x headroom
         eta = ETA[model.dim]
         per = (np.pi * eta**2 if model.dim == 2 else 4.0 / 3.0 * np.pi * eta**3) + 1.0
-        #: what the pressure sweeps keep per pair from iisph_setup: 1 = m_j grad W_ij
-        #: (iisph.pressure_accel_pairs), 2 = the scalar m_j (dW/dr) / r (pressure_accel_coef),
-        #: 0 = nothing, the kernel gradient evaluated again in every sweep (pressure_accel);
-        #: WARP_ASPH_PAIR_GRAD=0/1/2 (benchmark A/B, docs/performance.md)
-        pair_mode = int(os.environ.get("WARP_ASPH_PAIR_GRAD", "1"))
-        if pair_mode not in (0, 1, 2):
-            raise ValueError(f"WARP_ASPH_PAIR_GRAD must be 0, 1 or 2, got {pair_mode}")
+        #: what the pressure sweeps keep per pair from iisph_setup: 2 = the scalar m_j (dW/dr) / r
+        #: (iisph.pressure_accel_coef, the default), 0 = nothing, the kernel gradient evaluated
+        #: again in every sweep (pressure_accel: the reference of tests/test_pair_gradients.py);
+        #: WARP_ASPH_PAIR_GRAD=0/2.  Mode 1 (the vec3 m_j grad W_ij) was removed in session 8:
+        #: 28 % slower per step than 2 at 1 M on the H200 (docs/performance.md, session 7)
+        pair_mode = int(os.environ.get("WARP_ASPH_PAIR_GRAD", "2"))
+        if pair_mode not in (0, 2):
+            raise ValueError(f"WARP_ASPH_PAIR_GRAD must be 0 or 2, got {pair_mode}")
         self.nl = NeighbourLists(dev, 1, int(2 * per) + 1, pair_mode)
         #: per-size-level grids for the list build when sizes vary by more than 2 (neighbors.py)
         self.levels = LevelGrids(dev, dims)
@@ -274,7 +275,7 @@ class Solver:
             iisph.iisph_setup,
             dim=state.n,
             inputs=[nl.start, nl.end, nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, self.relaxation_band, self.pair_mode],
-            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.grad, nl.coef],
+            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef],
             device=m.device,
         )
 
@@ -304,9 +305,6 @@ class Solver:
     def _pressure_accel(self, state: ParticleArrays) -> None:
         """a_p of SPEC (8) from the kept pressure terms pw (each sweep and the final one)."""
         nl = self.nl
-        if self.pair_mode == 1:
-            wp.launch(iisph.pressure_accel_pairs, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.grad, state.pw, state.gw], outputs=[state.a_p], device=self.model.device)
-            return
         if self.pair_mode == 2:
             wp.launch(iisph.pressure_accel_coef, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.x, state.pw, state.gw], outputs=[state.a_p], device=self.model.device)
             return
@@ -329,9 +327,7 @@ class Solver:
         self.err_max.zero_()
         nl = self.nl
         sweep_args = [state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, self.relaxation_band]
-        if self.pair_mode == 1:
-            kernel, head = iisph.pressure_update_pairs, [nl.start, nl.end, nl.index, nl.grad, state.m]
-        elif self.pair_mode == 2:
+        if self.pair_mode == 2:
             kernel, head = iisph.pressure_update_coef, [nl.start, nl.end, nl.index, nl.coef, state.x, state.m]
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
@@ -437,7 +433,7 @@ class Solver:
             if dev.is_cuda and self.use_graph:
                 # dt_max is baked into the captured step (gravity_cfl makes it depend on h)
                 key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), self.dt_max, self.accel_tolerance, float(self._eps),
-                       self.nl.index.ptr, self.nl.grad.ptr, self.nl.coef.ptr, self.nl.pair_capacity, self.nl.start.ptr, self.nl.end.ptr)
+                       self.nl.index.ptr, self.nl.coef.ptr, self.nl.pair_capacity, self.nl.start.ptr, self.nl.end.ptr)
                 if self._graph is None or self._graph_key != key:
                     self.grid.reserve(state.capacity)
                     # one step per graph: the hash-grid sort and the list scan allocate scratch
