@@ -603,9 +603,9 @@ def dt_control_kernel(
     A solve that ended at max_iterations did not meet the stop criterion: the next step is at
     most half this one.  Otherwise the step may grow by ``growth`` over the unfitted step
     (dt_cap, written by clamp_dt_kernel / fit_dt_kernel).  With the small first step of
-    Solver.dt_start, a column released from rest builds its hydrostatic pressure over steps
-    that its Jacobi sweeps can follow (docs/validation.md, session 7: the 2-D dam break at
-    2.5 mm exploded in its second 5 ms step).
+    Solver.dt_start, a column released from zero pressure builds its hydrostatic pressure over
+    steps that its Jacobi sweeps can follow (docs/validation.md, session 7: the 2-D dam break at
+    2.5 mm exploded in its second 5 ms step); the default hydrostatic start needs no small step.
 
     Also sets the warm start's share of the previous pressure (warm, read by iisph_setup) to
     [solver] warm_start: the first step starts from the whole initial pressure (hydrostatic.py)."""

@@ -19,7 +19,7 @@ from .scene import Scene
 from .emitters import Sources
 from .hydrostatic import hydrostatic_pressure
 from .mesh_boundary import inside_mesh, remove_inside
-from .solver import Model, Solver, StepStats
+from .solver import Model, Solver, StepStats, lattice_spacing_over_h
 
 
 @functools.lru_cache(maxsize=None)
@@ -189,20 +189,18 @@ class Simulation:
             self._seed_hydrostatic_pressure()
 
     def _seed_hydrostatic_pressure(self) -> None:
-        """p = rho_0 |g| depth for fluid resting on a solid (hydrostatic.py), and the first solve
-        starts from all of it (the warm start's share is 1 until then, iisph.dt_control_kernel)."""
+        """p = rho_0 |g| depth for fluid resting on a solid (hydrostatic.py); the first solve starts
+        from all of it (Solver.warm)."""
         st, dim, sim = self.state, self.dim, self.scene.simulation
         if st.n == 0:
             return
         x = st.x.numpy()[: st.n, :dim]
-        rho0 = self.scene.fluid.rest_density
-        # the lattice spacing of each particle's mass (m = rho_0 dx^d / S, simulation.lattice_density_factor)
-        dx = (st.m.numpy()[: st.n].astype(np.float64) * lattice_density_factor(dim, ETA[dim]) / rho0) ** (1.0 / dim)
+        # each particle's lattice spacing, from its support radius (SPEC 1)
+        dx = st.h.numpy()[: st.n].astype(np.float64) * lattice_spacing_over_h(dim)
         mo = self.model.mesh_obstacles
         inside = (lambda q: inside_mesh(mo, np.pad(q, ((0, 0), (0, 3 - dim))))) if mo.active else None
-        p = hydrostatic_pressure(x, dx, sim.gravity, rho0, sim.domain_min, sim.domain_max, self.scene.obstacles, inside)
+        p = hydrostatic_pressure(x, dx, sim.gravity, self.scene.fluid.rest_density, sim.domain_min, sim.domain_max, self.scene.obstacles, inside)
         st.p.assign(np.concatenate([p, np.zeros(st.capacity - st.n)]).astype(np.float32))
-        self.solver.warm.assign(np.array([1.0], dtype=np.float32))
 
     # ------------------------------------------------------------------
     # save / restore (checkpoint.py writes these dicts to disk)
@@ -255,8 +253,9 @@ class Simulation:
             self.sources.next_layer[:] = np.asarray(saved["emitters.next_layer"], dtype=np.int64)
         if "solver.dt_cap" in saved:  # (checkpoints from before the step control: it starts again)
             self.solver.dt_cap.assign(np.asarray(saved["solver.dt_cap"], dtype=np.float32))
-        if "solver.warm" in saved:
-            self.solver.warm.assign(np.asarray(saved["solver.warm"], dtype=np.float32))
+        # the warm start's share: 1 only before the first step (checkpoints without it were past it)
+        warm = saved["solver.warm"] if "solver.warm" in saved else [self.scene.solver.warm_start]
+        self.solver.warm.assign(np.asarray(warm, dtype=np.float32))
         if bool(saved["solver.grid_valid"]):
             # the same build on the same positions and cell size as at the end of the saved step
             self.solver.neighbours(self.state)

@@ -118,9 +118,10 @@ class Solver:
         self.dt_last = wp.zeros(1, dtype=wp.int32, device=dev)
         #: the step control's cap on the next step [s] (iisph.dt_control_kernel), from dt_start
         self.dt_cap = wp.array([self.dt_start], dtype=float, device=dev)
-        #: the warm start's share of the previous step's pressure (iisph_setup): 1 until the first
-        #: solve when the state starts from an initial pressure (hydrostatic.py), then [solver] warm_start
-        self.warm = wp.array([model.scene.solver.warm_start], dtype=float, device=dev)
+        #: the warm start's share of the previous step's pressure (iisph_setup): 1 in the first step,
+        #: which starts from the state's initial pressure (hydrostatic.py, or 0), then [solver]
+        #: warm_start (iisph.dt_control_kernel sets it after each solve)
+        self.warm = wp.array([1.0], dtype=float, device=dev)
         self.step_flag = wp.zeros(1, dtype=wp.int32, device=dev)
         self.rec_count = wp.zeros(1, dtype=wp.int32, device=dev)
         self.rec_dt = wp.zeros(RECORD_CAPACITY, dtype=float, device=dev)
