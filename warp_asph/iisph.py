@@ -394,7 +394,7 @@ def jacobi_finish(
     # mass-weighted (= volume-weighted) average: with adaptive sizes a per-particle average
     # would let the many fine particles hide an unconverged coarse interior
     # spread over ERROR_SLOTS addresses: one address taking every thread's float64 atomics
-    # serialises them (pressure_convergence_kernel adds the slots up)
+    # serialises them (pressure_convergence_kernel adds the slots up and clears them)
     # (err_sum: ERROR_SLOTS slots of sum m e, then of sum m, then of sum m r)
     slot = i % ERROR_SLOTS
     mi = wp.float64(m[i])
@@ -627,39 +627,6 @@ def pressure_loop_start_kernel(it: wp.array(dtype=wp.int32), flag: wp.array(dtyp
     flag[0] = 1
 
 
-@wp.func
-def _sum_slots(a: wp.array(dtype=wp.float64), base: int) -> wp.float64:
-    """Sum of a[base : base + ERROR_SLOTS] in four independent chains: the one thread of
-    pressure_convergence_kernel would otherwise wait for one load at a time."""
-    s0 = wp.float64(0.0)
-    s1 = wp.float64(0.0)
-    s2 = wp.float64(0.0)
-    s3 = wp.float64(0.0)
-    for q in range(ERROR_SLOTS // 4):
-        k = base + 4 * q
-        s0 += a[k]
-        s1 += a[k + 1]
-        s2 += a[k + 2]
-        s3 += a[k + 3]
-    return (s0 + s1) + (s2 + s3)
-
-
-@wp.func
-def _max_slots(a: wp.array(dtype=float)) -> float:
-    """Largest of a[0 : ERROR_SLOTS], in four independent chains as _sum_slots."""
-    m0 = float(0.0)
-    m1 = float(0.0)
-    m2 = float(0.0)
-    m3 = float(0.0)
-    for q in range(ERROR_SLOTS // 4):
-        k = 4 * q
-        m0 = wp.max(m0, a[k])
-        m1 = wp.max(m1, a[k + 1])
-        m2 = wp.max(m2, a[k + 2])
-        m3 = wp.max(m3, a[k + 3])
-    return wp.max(wp.max(m0, m1), wp.max(m2, m3))
-
-
 @wp.kernel
 def pressure_convergence_kernel(
     err_sum: wp.array(dtype=wp.float64),
@@ -677,6 +644,12 @@ def pressure_convergence_kernel(
 ):
     """After a Jacobi sweep: count it, record the mass-weighted average error, decide whether to go on.
 
+    One block of ERROR_SLOTS threads (``wp.launch_tiled``): the slot sums are tile reductions,
+    and the block zeroes the slots for the next sweep, so the sweep needs no memset before it
+    (``Solver.pressure_solve`` zeroes them once before the loop).  Session 7's H200 profile had
+    the one-thread version, whose loads waited on one another, at 42-47 us per sweep: 15 % of
+    a 100 k step.
+
     SPEC 5: at least min_iterations, at most max_iterations, until the average density
     error is at most the tolerance: the real error e, or, with kappa < 1, the relaxed
     residual r at most kappa * tolerance.  The second ends a step that starts with a large
@@ -690,31 +663,40 @@ def pressure_convergence_kernel(
     error ~ tolerance h / dt^2, of the order of g at short steps (a settled tank then rests
     at 0.1-3 x rho_0 g d, docs/validation.md); the cap bounds it at gravity_tolerance |g|.
     """
-    tol = tolerance
-    if accel_tolerance > 0.0:
-        dti = dt[0]
-        tol = wp.min(tol, accel_tolerance * dti * dti)
-    n = it[0] + 1
-    it[0] = n
-    num = _sum_slots(err_sum, 0)
-    den = _sum_slots(err_sum, ERROR_SLOTS)
-    res = _sum_slots(err_sum, 2 * ERROR_SLOTS)
-    emax = _max_slots(err_max)
-    avg = float(0.0)
-    avg_res = float(0.0)
-    if den > wp.float64(0.0):
-        avg = float(num / den)
-        avg_res = float(res / den)
-        if kappa >= 1.0:
-            avg_res = avg
-    avg_out[0] = avg
-    max_out[0] = emax
-    go = 1
-    if n >= max_iterations:
-        go = 0
-    elif n >= min_iterations and (avg <= tol or avg_res <= kappa * tol):
-        go = 0
-    flag[0] = go
+    _block, lane = wp.tid()
+    num = wp.tile_sum(wp.tile_load(err_sum, shape=ERROR_SLOTS, offset=0))[0]
+    den = wp.tile_sum(wp.tile_load(err_sum, shape=ERROR_SLOTS, offset=ERROR_SLOTS))[0]
+    res = wp.tile_sum(wp.tile_load(err_sum, shape=ERROR_SLOTS, offset=2 * ERROR_SLOTS))[0]
+    emax = wp.tile_max(wp.tile_load(err_max, shape=ERROR_SLOTS))[0]
+    # every lane has loaded its slots (the reductions are cooperative): clear them for the next sweep
+    stride = wp.block_dim()
+    for q in range(lane, ERROR_SLOTS, stride):
+        err_sum[q] = wp.float64(0.0)
+        err_sum[ERROR_SLOTS + q] = wp.float64(0.0)
+        err_sum[2 * ERROR_SLOTS + q] = wp.float64(0.0)
+        err_max[q] = 0.0
+    if lane == 0:
+        tol = tolerance
+        if accel_tolerance > 0.0:
+            dti = dt[0]
+            tol = wp.min(tol, accel_tolerance * dti * dti)
+        n = it[0] + 1
+        it[0] = n
+        avg = float(0.0)
+        avg_res = float(0.0)
+        if den > wp.float64(0.0):
+            avg = float(num / den)
+            avg_res = float(res / den)
+            if kappa >= 1.0:
+                avg_res = avg
+        avg_out[0] = avg
+        max_out[0] = emax
+        go = 1
+        if n >= max_iterations:
+            go = 0
+        elif n >= min_iterations and (avg <= tol or avg_res <= kappa * tol):
+            go = 0
+        flag[0] = go
 
 
 @wp.kernel

@@ -324,8 +324,6 @@ class Solver:
         n = state.n
         fp = m.params
         self._pressure_accel(state)
-        self.err_sum.zero_()
-        self.err_max.zero_()
         nl = self.nl
         sweep_args = [state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, self.relaxation_band]
         if self.pair_mode == 2:
@@ -333,11 +331,13 @@ class Solver:
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
         wp.launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max], device=dev)
-        wp.launch(
+        # one block: sums the slots, decides, and clears the slots for the next sweep
+        wp.launch_tiled(
             iisph.pressure_convergence_kernel,
-            dim=1,
+            dim=[1],
             inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt, cfg.density_relaxation],
             outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag],
+            block_dim=int(iisph.ERROR_SLOTS),
             device=dev,
         )
 
@@ -348,6 +348,9 @@ class Solver:
         read at all; run eagerly it reads the one-int flag per sweep.
         """
         wp.launch(iisph.pressure_loop_start_kernel, dim=1, outputs=[self.it, self.loop_flag], device=self.model.device)
+        # the error slots start at zero; each sweep's convergence check clears them again
+        self.err_sum.zero_()
+        self.err_max.zero_()
         wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
 
     def _finish_step(self, state: ParticleArrays) -> None:
