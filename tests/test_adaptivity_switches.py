@@ -17,6 +17,7 @@ from warp_asph.solver import Model, Solver
 
 
 def _doc(dim, dx, **adapt):
+    # phi_max must exceed half the base spacing (scene.py): the tests at dx = 0.25 pass phi_max = 2.0
     return {
         "simulation": {"dimension": dim, "domain_min": [-0.5] * dim, "domain_max": [1.5] * dim, "gravity": [0.0] * dim},
         "fluid": {"spacing": dx, "block": [{"min": [0.0] * dim, "max": [1.0] * dim}]},
@@ -63,7 +64,7 @@ def test_blending_switch_sets_beta_after_split_and_merge(blending):
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_naive_split_patterns_switch(dim):
-    scene = parse_scene(_doc(dim, 0.25, split_patterns="naive"))
+    scene = parse_scene(_doc(dim, 0.25, split_patterns="naive", phi_max=2.0))
     ad = Adaptivity(Model(scene, DEVICE), lattice_density_factor(dim, ETA[dim]))
     opt = pat.load_split_patterns()[dim]
     naive = pat.naive_table(dim, opt.nmax)
@@ -82,10 +83,10 @@ def test_naive_split_patterns_switch(dim):
 
 def test_switches_are_validated():
     with pytest.raises(SceneError) as e:
-        parse_scene(_doc(2, 0.25, split_patterns="random"))
+        parse_scene(_doc(2, 0.25, split_patterns="random", phi_max=2.0))
     assert e.value.key == "adaptivity.split_patterns"
     with pytest.raises(SceneError) as e:
-        parse_scene(_doc(2, 0.25, blending=1))
+        parse_scene(_doc(2, 0.25, blending=1, phi_max=2.0))
     assert e.value.key == "adaptivity.blending"
-    s = parse_scene(_doc(2, 0.25))
+    s = parse_scene(_doc(2, 0.25, phi_max=2.0))
     assert s.adaptivity.blending is True and s.adaptivity.split_patterns == "optimised"

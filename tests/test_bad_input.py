@@ -41,6 +41,8 @@ CASES = [
     ("bad_tolerance", scene_text(extra="[solver]\ntolerance = -0.1\n"), "solver.tolerance", "> 0"),
     ("shrinking_steps", scene_text(extra="[solver]\ndt_growth = 0.5\n"), "solver.dt_growth", "at least 1"),
     ("bad_enabled", scene_text(extra="[adaptivity]\nenabled = 1\n"), "adaptivity.enabled", "true or false"),
+    # ratio 100 at spacing 0.05 (2-D): base spacing 0.5 m; at phi_max <= 0.25 m nothing would ever be refined
+    ("phi_max_below_half_base", scene_text(extra="[adaptivity]\nenabled = true\nratio = 100.0\nphi_max = 0.2\n"), "adaptivity.phi_max", "nothing is refined"),
 ]
 
 

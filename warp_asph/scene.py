@@ -537,6 +537,18 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         raise SceneError("adaptivity.ratio", f"must be >= 1 (m_base / m_fine), got {adapt.ratio}")
     if adapt.phi_max is not None and adapt.phi_max <= 0:
         raise SceneError("adaptivity.phi_max", f"must be > 0, got {adapt.phi_max}")
+    if adapt.enabled and adapt.ratio > 1.0 and adapt.phi_max is not None:
+        # A surface particle's centre lies half its own spacing below the free surface
+        # (adaptivity/surface.py, sampling.py).  At phi_max <= half the base spacing a base
+        # particle at the surface already sits at phi_max, where SPEC (2) asks for m_base: the
+        # whole fluid is then seeded and kept at the base mass, and nothing is ever refined.
+        half_base = 0.5 * fluid.spacing * adapt.ratio ** (1.0 / dim)
+        if adapt.phi_max <= half_base:
+            raise SceneError(
+                "adaptivity.phi_max",
+                f"{adapt.phi_max:g} m is at most half the base particle spacing ({half_base:.4g} m): a surface "
+                f"particle's own depth then asks for the base mass and nothing is refined; use more than {half_base:.4g} m",
+            )
 
     ou = _table(doc, "output")
     _no_unknown(ou, "output", {"usd", "schema", "preview", "checkpoint_every", "layout", "write_in_background"})
