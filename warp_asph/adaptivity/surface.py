@@ -29,10 +29,12 @@ z = 0 in 2-D, ``dim`` a run-time int):
    there, and that cone holds neither fluid nor wall.  The sampling is geometric
    (point-in-box tests), so the boundary tables (lambda) are not needed.
 
-2. **Distance: Jacobi relaxation.**  Surface particles get phi = 0 (the
-   convention of this module: phi is the distance to the *centre* of the nearest
-   surface particle through the fluid, so the geometric free surface, half a
-   spacing further out, is at about phi = -r/2).  Every other particle gets
+2. **Distance: Jacobi relaxation.**  Surface particles get phi = r_i / 2, half
+   their own spacing: their centres lie that far inside the free surface, and the
+   initial sampling (sampling.py) measures phi the same way, from the geometric
+   surface.  (A consequence, checked in scene.py: with phi_max at most half the base
+   spacing a base particle at the surface already sits at phi_max and nothing
+   refines.)  Every other particle gets
    phi_i = min(phi_max, min_{j != i} (phi_j + r_ij)) over its neighbours (r_ij <
    h_ij, walls excluded: distance is measured through the fluid).  Fixed number
    of Jacobi sweeps per call, ping-pong buffers, no host reads.  One sweep moves
@@ -57,8 +59,7 @@ z = 0 in 2-D, ``dim`` a run-time int):
 
 3. **Smoothing and temporal clamp.**  phi_i <- sum_j V_j phi_j W_ij / sum_j V_j W_ij
    (V_j = m_j / rho_0, self term included) for the interior particles; surface
-   particles keep phi = 0 (``smooth_surface=True`` smooths them too: they then
-   hold about 0.3 r, which in SPEC (2) keeps them off the finest mass).  Then
+   particles keep r_i / 2 (``smooth_surface=True`` smooths them too).  Then
    the change against the value phi held on entry is clamped to +- r_i (not on
    initialisation), then phi is clamped to [0, phi_max].  A particle that turns
    into a surface particle therefore approaches 0 by at most r_i per step.
@@ -414,8 +415,8 @@ class SurfaceDistance:
         implies ``full`` unless full is given.
         full: sweep until nothing changes (reads a device flag on the host per batch).
         warm_inflation: the warm start is phi + warm_inflation * r_i (module docstring).
-        smooth_surface: smooth the surface particles too (they then hold about 0.3 r
-        instead of 0; default False: the finest mass of SPEC (2) needs phi = 0 there).
+        smooth_surface: smooth the surface particles too (default False: they keep r_i / 2,
+        the geometric depth of their centres).
         """
         n = int(n)
         if n <= 0:
