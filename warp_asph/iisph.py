@@ -54,6 +54,14 @@ ERROR_SLOTS = wp.constant(256)
 #: holds wherever kappa = 1 does, and the settled tanks are unchanged (their errors stay
 #: inside it)
 RELAXATION_BAND = 5.0
+#: step control (dt_control_kernel): a solve that took at least this share of max_iterations
+#: caps the next step at BUSY_SOLVE_SHRINK x this one.  Measured on the geyser stability map
+#: (benchmarks/stability_map.py, CPU, session 9), same code otherwise: 115 -> 124 of 132 cells
+#: held at spacing 0.02, 130 -> 132 at 0.025, 118 -> 123 at 0.016 (22 cells newly held, 6 newly
+#: failed, all at CFL >= 1.0, where single runs flip).  Solves under half of max_iterations (the
+#: default-CFL runs) are unaffected.
+BUSY_SOLVE_SHARE = wp.constant(0.5)
+BUSY_SOLVE_SHRINK = wp.constant(0.8)
 
 
 @wp.struct
@@ -601,7 +609,10 @@ def dt_control_kernel(
     velocity at the start of a step, not the compression the step builds).
 
     A solve that ended at max_iterations did not meet the stop criterion: the next step is at
-    most half this one.  Otherwise the step may grow by ``growth`` over the unfitted step
+    most half this one.  A solve that needed at least BUSY_SOLVE_SHARE of max_iterations is near
+    the step length at which the relaxed Jacobi iteration stops converging: the next step is at
+    most BUSY_SOLVE_SHRINK of this one (at CFL 1.0 the geyser's solves climbed to 80-93 iterations
+    before one diverged, docs/performance.md, session 9).  Otherwise the step may grow by ``growth`` over the unfitted step
     (dt_cap, written by clamp_dt_kernel / fit_dt_kernel).  With the small first step of
     Solver.dt_start, a column released from zero pressure builds its hydrostatic pressure over
     steps that its Jacobi sweeps can follow (docs/validation.md, session 7: the 2-D dam break at
@@ -612,6 +623,8 @@ def dt_control_kernel(
     warm[0] = warm_start
     if it[0] >= max_iterations:
         dt_cap[0] = 0.5 * dt[0]
+    elif float(it[0]) >= BUSY_SOLVE_SHARE * float(max_iterations):
+        dt_cap[0] = BUSY_SOLVE_SHRINK * dt[0]
     else:
         dt_cap[0] = growth * dt_cap[0]
 
