@@ -1,6 +1,6 @@
 """Start-up of tall columns and the step control (iisph.dt_control_kernel): [solver] dt_start (a
-small first step), growth by at most [solver] dt_growth per step, and half the step after a
-solve that ended at max_iterations.
+small first step), growth by at most [solver] dt_growth per step, half the step after a
+solve that ended at max_iterations, and 0.8 x the step after one that needed at least half of them.
 
 SPEC 5's CFL step bounds the motion by the velocity at the start of a step.  A column released
 from rest has none, so the first steps run at dt_max (5 ms).  Started from zero pressure, a
@@ -91,3 +91,31 @@ def test_unconverged_solve_halves_the_next_step():
     steps = [sim.step() for _ in range(4)]
     assert all(s.iterations == 2 for s in steps)
     assert [s.dt for s in steps] == pytest.approx([0.004, 0.002, 0.001, 0.0005], rel=1e-5)
+
+
+@pytest.mark.parametrize(
+    "iterations, expected",
+    [
+        (100, 0.5 * 0.010),  # at max_iterations: half this step
+        (60, 0.8 * 0.010),  # a busy solve (>= half of max_iterations): 0.8 x this step
+        (50, 0.8 * 0.010),
+        (49, 1.1 * 0.012),  # otherwise the cap grows by dt_growth
+        (2, 1.1 * 0.012),
+    ],
+)
+def test_next_step_cap_follows_the_solve(iterations, expected):
+    """dt_control_kernel's three cases, launched directly: this step 10 ms, its cap 12 ms, max_iterations 100.
+
+    The busy case exists because at CFL 1.0 the geyser's solves climbed to 80-93 iterations
+    before one diverged at max_iterations and broke the run (docs/performance.md, session 9)."""
+    import warp as wp
+
+    from warp_asph import iisph
+
+    it = wp.array([iterations], dtype=wp.int32, device=DEVICE)
+    dt = wp.array([0.010], dtype=float, device=DEVICE)
+    cap = wp.array([0.012], dtype=float, device=DEVICE)
+    warm = wp.array([1.0], dtype=float, device=DEVICE)
+    wp.launch(iisph.dt_control_kernel, dim=1, inputs=[it, 100, 1.1, 0.5, dt], outputs=[cap, warm], device=DEVICE)
+    assert cap.numpy()[0] == pytest.approx(expected, rel=1e-6)
+    assert warm.numpy()[0] == pytest.approx(0.5)  # the warm start's share after the first solve
