@@ -177,7 +177,7 @@ def run_cell(job: dict) -> dict:
     t_wall = time.perf_counter()
     reason, t_fail, detail = "held", None, ""
     steps = 0
-    its, avg_err = [], []
+    its, avg_err, max_err = [], [], []
     sim = None
     try:
         sim = Simulation(parse_scene(scene_doc(spacing, cfl, ratio, variant, job.get("phi_max"))), device=job["device"])
@@ -197,6 +197,7 @@ def run_cell(job: dict) -> dict:
                 steps += 1
                 its.append(st.iterations)
                 avg_err.append(st.avg_density_error)
+                max_err.append(st.max_density_error)
                 ops += (st.splits, st.merges, st.redistributions)
                 r = mon.step(st, t_before)
                 if r is not None:
@@ -227,6 +228,10 @@ def run_cell(job: dict) -> dict:
             "iterations_mean": float(np.mean(its)) if its else None,
             "avg_density_error_mean": float(np.nanmean(avg_err)) if avg_err else None,
             "avg_density_error_max": float(np.nanmax(avg_err)) if avg_err and np.any(np.isfinite(avg_err)) else None,
+            # the largest single-particle density error per step: its median and peak over the run
+            # (splits without blending show up here before they break a run)
+            "max_density_error_median": float(np.nanmedian(max_err)) if max_err and np.any(np.isfinite(max_err)) else None,
+            "max_density_error_peak": float(np.nanmax(max_err)) if max_err and np.any(np.isfinite(max_err)) else None,
             "wall_s": time.perf_counter() - t_wall,
         }
     )
