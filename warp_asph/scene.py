@@ -128,7 +128,8 @@ class SolverConfig:
     """upper bound on pressure iterations per step"""
     dt_growth: float = 1.1
     """largest ratio of a step to the one before (>= 1); a solve that ends at max_iterations halves
-    the next step instead (iisph.dt_control_kernel)"""
+    the next step instead, and one that needed at least half of max_iterations caps it at 0.8 x
+    (iisph.dt_control_kernel, BUSY_SOLVE_SHARE / BUSY_SOLVE_SHRINK)"""
     dt_start: float = 0.0
     """largest first step [s] (0: dt_max).  Columns more than about 100 particles tall started from
     zero pressure ([fluid] initial_pressure = "zero") want 0.01 sqrt(h_min / |g|) (0.24 ms at
