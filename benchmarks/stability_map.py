@@ -1,6 +1,6 @@
 """Stability map of issue 4 (benchmark script, not a test): where does the solver hold?
 
-    python benchmarks/stability_map.py --device cpu            # the committed map, ~10-15 min on 2 cores
+    python benchmarks/stability_map.py --device cpu --jobs 2   # the committed map (spacing 0.01 m), ~6 min on 2 cores
     python benchmarks/stability_map.py --device cuda:0 --spacing 0.0025 --out docs/stability_map_gpu.json --png docs/stability_map_gpu.png
     python benchmarks/stability_map.py --plot-only docs/stability_map.json   # redraw the PNG
 
@@ -35,7 +35,8 @@ and dt_max (0.1 s) out of the way.  With the solver's defaults (floor 0.1 m/s,
 dt_max 0.005 s) dt_max would set the step of every CFL factor above about 0.5
 at the CPU resolution, and a floor of 0.1 m/s with no dt_max lets a resting
 pool take steps of CFL x 0.25 s (it fails at once, whatever the CFL factor).
-With this floor CFL 0.4 gives the default's 5 ms at the CPU spacing 0.02 m.
+With this floor CFL 0.4 gives the default's 5 ms at spacing 0.02 m (the CPU map's spacing until
+session 10; now 0.01 m, where blending off first shows in the per-step largest density error).
 
 Each cell is classified per step:
 
@@ -282,6 +283,8 @@ def plot(doc: dict, png: Path) -> None:
                 ax.add_patch(plt.Rectangle((ix, iy), 1, 1, facecolor=COLOURS[c["outcome"]], edgecolor="white", lw=2))
                 if c["outcome"] == "held":
                     txt = f"held\nit {c['iterations_mean']:.0f}\nerr {100 * c['avg_density_error_max']:.1f}%"
+                    if c.get("max_density_error_median") is not None:
+                        txt += f"\nmax {100 * c['max_density_error_median']:.1f}%"
                 else:
                     txt = f"{c['outcome']}\nt={c['t_fail']:.2f}s" if c.get("t_fail") is not None else c["outcome"]
                 if r > 1 and c.get("mass_ratio_final"):
@@ -300,7 +303,8 @@ def plot(doc: dict, png: Path) -> None:
     meta = doc["meta"]
     fig.suptitle(
         f"Stability map: 2-D geyser (pool, column launched at {meta['jet_speed']:g} m/s), finest spacing {meta['spacing']:g} m, {meta['t_end']:g} s simulated "
-        f"({meta['device_label']})\n'it' = mean pressure iterations, 'err' = peak average density error (tolerance {100 * meta['tolerance']:g} %), 'm' = mass ratio reached",
+        f"({meta['device_label']})\n'it' = mean pressure iterations, 'err' = peak average density error (tolerance {100 * meta['tolerance']:g} %), "
+        f"'max' = median over the steps of the largest particle's density error, 'm' = mass ratio reached",
         fontsize=9,
     )
     fig.tight_layout(rect=(0, 0.06, 1, 0.93))
@@ -328,7 +332,7 @@ def device_label(device: str | None, label: str | None) -> str:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--spacing", type=float, default=0.02, help="finest particle spacing [m] (CPU 0.02: 1,000 uniform particles; GPU 0.005: 16,000)")
+    ap.add_argument("--spacing", type=float, default=0.01, help="finest particle spacing [m] (CPU 0.01: 4,000 uniform particles, about 6 minutes on 2 cores; GPU 0.005: 16,000)")
     ap.add_argument("--cfl", type=float, nargs="+", default=[0.2, 0.4, 0.6, 0.8, 1.0, 1.5])
     ap.add_argument("--ratios", type=float, nargs="+", default=[1, 10, 100, 1000, 10000, 100000])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
