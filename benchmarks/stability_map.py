@@ -163,6 +163,11 @@ def check_particles(sim, spacing: float):
     return None
 
 
+def _finite_stat(stat, values: list) -> float | None:
+    """stat (np.nanmax, np.nanmedian) over the finite values, None if there are none."""
+    return float(stat(values)) if values and np.any(np.isfinite(values)) else None
+
+
 def run_cell(job: dict) -> dict:
     """One cell of the map (runs in a worker process when --jobs > 1)."""
     import warp as wp
@@ -228,11 +233,11 @@ def run_cell(job: dict) -> dict:
             "steps": steps,
             "iterations_mean": float(np.mean(its)) if its else None,
             "avg_density_error_mean": float(np.nanmean(avg_err)) if avg_err else None,
-            "avg_density_error_max": float(np.nanmax(avg_err)) if avg_err and np.any(np.isfinite(avg_err)) else None,
+            "avg_density_error_max": _finite_stat(np.nanmax, avg_err),
             # the largest single-particle density error per step: its median and peak over the run
             # (splits without blending show up here before they break a run)
-            "max_density_error_median": float(np.nanmedian(max_err)) if max_err and np.any(np.isfinite(max_err)) else None,
-            "max_density_error_peak": float(np.nanmax(max_err)) if max_err and np.any(np.isfinite(max_err)) else None,
+            "max_density_error_median": _finite_stat(np.nanmedian, max_err),
+            "max_density_error_peak": _finite_stat(np.nanmax, max_err),
             "wall_s": time.perf_counter() - t_wall,
         }
     )
