@@ -31,6 +31,9 @@ ap.add_argument("--end", type=float, default=0.15)
 ap.add_argument("--frame", type=float, default=0.01)
 ap.add_argument("--verify", action="store_true", help="wp.config.verify_cuda: check every launch")
 ap.add_argument("--debug-module", action="append", default=[], help="compile this warp_asph module in Warp's debug mode (bounds-checked arrays), e.g. neighbors")
+ap.add_argument("--dump-at", type=float, action="append", default=[], help="after the frame ending at this time, save Simulation.state_dict() to DUMP_DIR/state_<t>.npz")
+ap.add_argument("--dump-dir", default=".")
+ap.add_argument("--load", default=None, help="start from a state saved by --dump-at (the same scene arguments)")
 ap.add_argument("--out", default=None)
 args = ap.parse_args()
 if args.verify:
@@ -51,7 +54,8 @@ if args.particles:
     scene = dam_break_3d(args.particles)
 else:
     scene = parse_scene(scene_dict(args.dim, args.spacing, args.ratio))
-sim = Simulation(scene, device=args.device)
+saved = dict(np.load(args.load)) if args.load else None
+sim = Simulation(scene, device=args.device, saved=saved)
 sim.device_loop = args.mode != "host"
 sim.solver.use_graph = args.mode == "graph"
 out = open(args.out, "w") if args.out else None
@@ -79,6 +83,13 @@ while sim.time < args.end - 1e-9:
         "x_min": np.nanmin(x, axis=0).round(4).tolist(),
         "x_max": np.nanmax(x, axis=0).round(4).tolist(),
         "nonfinite": bad,
+        # the neighbour lists after the frame: what the device loop sized them for, what the
+        # last build needed, the longest list, the cut entries counted so far
+        "pair_capacity": int(sim.solver.nl.pair_capacity),
+        "pairs_total": int(sim.solver.nl.total.numpy()[0]),
+        "count_max": int(sim.solver.nl.counts.numpy()[: sim.particle_count].max()),
+        "lists_cut": int(sim.solver.lists_overflowed),
+        "radius_range": [float(p["radius"].min()), float(p["radius"].max())],
         "wall_s": round(time.perf_counter() - t0, 3),
     }
     line = json.dumps(rec)
@@ -86,6 +97,10 @@ while sim.time < args.end - 1e-9:
     if out:
         out.write(line + "\n")
         out.flush()
+    for ta in args.dump_at:
+        if abs(sim.time - ta) < 1e-7:
+            Path(args.dump_dir).mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(Path(args.dump_dir) / f"state_{ta:g}.npz", **sim.state_dict())
     if bad:
         break
 print(f"done in {time.perf_counter() - t_wall:.1f} s", flush=True)
