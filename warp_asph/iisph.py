@@ -126,8 +126,54 @@ def wall_size_gradient_term(
     return c
 
 
+# The density is three kernels (Solver.density): the walls per particle, the pair sums, and the
+# walls' size-gradient term per particle.  As one kernel the inlined wall code (box tables,
+# central differences, the mesh walls) took it to 255 registers and 680 KB of code, so the
+# pair loop ran at an eighth of the occupancy of the other pair loops: 2.33 ms at 1 M
+# particles on an H100, 6 x its DRAM bound, against 0.45 ms for iisph_setup's loop over the
+# same pairs (docs/performance.md, session 11).  Each kernel does its share in the original
+# order of operations, so the results are the same to the bit on the CPU.
+
+
 @wp.kernel
-def density_kernel(
+def density_walls_kernel(
+    x: wp.array(dtype=wp.vec3),
+    h: wp.array(dtype=float),
+    cls: wp.array(dtype=wp.int32),
+    fp: FluidParams,
+    obstacles_lo: wp.array(dtype=wp.vec3),
+    obstacles_hi: wp.array(dtype=wp.vec3),
+    tab: BoundaryTables,
+    mw: MeshWalls,
+    lam: wp.array(dtype=float),
+    grad_lam: wp.array(dtype=wp.vec3),
+    wall_dh: wp.array(dtype=float),
+):
+    """The walls' share of particle i's kernel (SPEC 6): lambda_i, grad lambda_i, and for Omega
+    (SPEC 7) d lambda_i / dh (0 where Omega does not use it)."""
+    i = wp.tid()
+    xi = x[i]
+    hi = h[i]
+    dim = fp.dim
+    lamv = walls_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
+    lam[i] = lamv[0]
+    grad_lam[i] = wp.vec3(lamv[1], lamv[2], lamv[3])
+    dl = float(0.0)
+    if fp.grad_h == 1 and cls[i] != CLASS_L:
+        dl = walls_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
+    wall_dh[i] = dl
+
+
+@wp.func
+def near_wall_size_term(lam_i: float, phi_i: float, fp: FluidParams) -> int:
+    """1 where the walls' size-gradient term applies (density_pairs_kernel)."""
+    if lam_i > 0.0 and fp.size_dm_dphi > 0.0 and wp.abs(phi_i) < fp.size_phi_max:
+        return 1
+    return 0
+
+
+@wp.kernel
+def density_pairs_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
@@ -138,17 +184,15 @@ def density_kernel(
     beta: wp.array(dtype=float),
     rho_o: wp.array(dtype=float),
     phi: wp.array(dtype=float),
+    lam: wp.array(dtype=float),
+    wall_dh: wp.array(dtype=float),
     fp: FluidParams,
-    obstacles_lo: wp.array(dtype=wp.vec3),
-    obstacles_hi: wp.array(dtype=wp.vec3),
-    tab: BoundaryTables,
-    mw: MeshWalls,
     rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
-    gw: wp.array(dtype=wp.vec3),
-    lam: wp.array(dtype=float),
+    size_grad: wp.array(dtype=wp.vec3),
 ):
-    """rho_i = sum_j m_j W(r_ij, h_ij) + rho_0 lambda_i; Omega_i of SPEC (7); gw_i = rho_0 grad lambda_i."""
+    """rho_i = sum_j m_j W(r_ij, h_ij) + rho_0 lambda_i; Omega_i of SPEC (7); and, near a wall,
+    the gradient of the optimal-size field that density_size_term_kernel turns into the wall term."""
     i = wp.tid()
     xi = x[i]
     hi = h[i]
@@ -159,9 +203,9 @@ def density_kernel(
     # would leave Omega ~ 0.87 inside a uniform fluid, where the continuum gives exactly 1)
     drho_dh = float(0.0)
     rho0 = fp.rest_density
-    lamv = walls_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
+    lam_i = lam[i]
     phi_i = phi[i]
-    near_wall = lamv[0] > 0.0 and fp.size_dm_dphi > 0.0 and wp.abs(phi_i) < fp.size_phi_max
+    near_wall = near_wall_size_term(lam_i, phi_i, fp) == 1
     # near a wall: the gradient of the optimal-size field h_opt(phi) of SPEC (1, 2),
     # dh/dm dm_opt/dphi grad phi, with grad phi = sum_j V_j (phi_j - phi_i) grad W_ij
     # normalised by tr(sum_j V_j grad W_ij (x_j - x_i)) / d (the kernel is cut by the wall).
@@ -183,20 +227,19 @@ def density_kernel(
                 vj = m[j] / rho0
                 gh += vj * (phi[j] - phi_i) * g
                 tr -= vj * wp.dot(g, xij)
-    rho_i += rho0 * lamv[0]
-    gwi = wp.vec3(lamv[1], lamv[2], lamv[3])
+    rho_i += rho0 * lam_i
+    sg = wp.vec3(0.0)
     if near_wall and tr > 0.0:
         dh_dphi = hi / (float(dim) * m[i]) * fp.size_dm_dphi
-        gwi += wall_size_gradient_term(xi, hi, gwi, gh * (dh_dphi * float(dim) / tr), dim, fp, obstacles_lo, obstacles_hi, tab, mw)
-    gw[i] = rho0 * gwi
-    lam[i] = lamv[0]
+        sg = gh * (dh_dphi * float(dim) / tr)
+    size_grad[i] = sg
     om = float(1.0)
     if fp.grad_h == 1:
         if cls[i] == CLASS_L:
             # SPEC (7), C_i(t-1) = l: the self term only
             drho_dh = m[i] * kernel_dw_dh(0.0, hi, dim)
         else:
-            drho_dh += rho0 * walls_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
+            drho_dh += rho0 * wall_dh[i]
         om = 1.0 + hi / (float(dim) * rho_i) * drho_dh
         om = wp.clamp(om, fp.omega_min, fp.omega_max)
     # SPEC (4): particles made by a split or merge blend towards the pre-operation density
@@ -205,6 +248,30 @@ def density_kernel(
         rho_i = (1.0 - b) * rho_i + b * rho_o[i]
     rho[i] = rho_i
     omega[i] = om
+
+
+@wp.kernel
+def density_size_term_kernel(
+    x: wp.array(dtype=wp.vec3),
+    h: wp.array(dtype=float),
+    phi: wp.array(dtype=float),
+    lam: wp.array(dtype=float),
+    grad_lam: wp.array(dtype=wp.vec3),
+    size_grad: wp.array(dtype=wp.vec3),
+    fp: FluidParams,
+    obstacles_lo: wp.array(dtype=wp.vec3),
+    obstacles_hi: wp.array(dtype=wp.vec3),
+    tab: BoundaryTables,
+    mw: MeshWalls,
+    gw: wp.array(dtype=wp.vec3),
+):
+    """gw_i = rho_0 (grad lambda_i + the walls' size-gradient term, wall_size_gradient_term)."""
+    i = wp.tid()
+    gwi = grad_lam[i]
+    sg = size_grad[i]
+    if near_wall_size_term(lam[i], phi[i], fp) == 1 and (sg[0] != 0.0 or sg[1] != 0.0 or sg[2] != 0.0):
+        gwi += wall_size_gradient_term(x[i], h[i], gwi, sg, fp.dim, fp, obstacles_lo, obstacles_hi, tab, mw)
+    gw[i] = fp.rest_density * gwi
 
 
 @wp.kernel

@@ -254,12 +254,25 @@ class Solver:
         self.nl.build(self.grid, state.x, state.h, state.n, h_max, check, levels=lv)
 
     def density(self, state: ParticleArrays) -> None:
+        """rho, Omega, lambda and gw = rho_0 grad lambda of every particle (iisph: three kernels,
+        the walls, the pair sums, the walls' size-gradient term)."""
         m = self.model
+        nl = self.nl
+        n = state.n
+        walls = [m.params, m.obstacles_lo, m.obstacles_hi, m.tables, m.mesh_obstacles.params]
+        wp.launch(iisph.density_walls_kernel, dim=n, inputs=[state.x, state.h, state.cls] + walls, outputs=[state.lam, state.grad_lam, state.wall_dh], device=m.device)
         wp.launch(
-            iisph.density_kernel,
-            dim=state.n,
-            inputs=[self.nl.start, self.nl.end, self.nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.phi, m.params, m.obstacles_lo, m.obstacles_hi, m.tables, m.mesh_obstacles.params],
-            outputs=[state.rho, state.omega, state.gw, state.lam],
+            iisph.density_pairs_kernel,
+            dim=n,
+            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.phi, state.lam, state.wall_dh, m.params],
+            outputs=[state.rho, state.omega, state.size_grad],
+            device=m.device,
+        )
+        wp.launch(
+            iisph.density_size_term_kernel,
+            dim=n,
+            inputs=[state.x, state.h, state.phi, state.lam, state.grad_lam, state.size_grad] + walls,
+            outputs=[state.gw],
             device=m.device,
         )
 

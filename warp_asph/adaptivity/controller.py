@@ -89,7 +89,7 @@ class Adaptivity:
         ap.beta_split = ops.BETA_SPLIT if blend else 0.0
         ap.beta_merge = ops.BETA_MERGE if blend else 0.0
         self.params = ap
-        # the optimal-size field for the wall's size-gradient term (iisph.density_kernel)
+        # the optimal-size field for the wall's size-gradient term (iisph.density_pairs_kernel, density_size_term_kernel)
         model.params.size_dm_dphi = m_base * (1.0 - ap.alpha) / phi_max
         model.params.size_phi_max = phi_max
         self.pat_offsets, self.pat_start, nmax = ops.pattern_arrays(dim, self.device, scene.adaptivity.split_patterns)
