@@ -69,10 +69,11 @@ def test_xsph_viscosity_conserves_momentum(dim):
     st.v.assign(v.astype(np.float32))
     model.params.xsph = 0.5
     dt = wp.array([0.0], dtype=float, device=DEVICE)  # no gravity step: only the viscous exchange
+    st.p.zero_()
     wp.launch(
         iisph.advect_kernel,
         dim=st.n,
-        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.v, st.m, st.h, st.rho, st.lam, model.params, dt],
+        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.v, st.m, st.h, st.rho, st.omega, st.p, st.lam, model.params, dt],
         outputs=[st.v_adv],
         device=DEVICE,
     )
@@ -82,3 +83,53 @@ def test_xsph_viscosity_conserves_momentum(dim):
     change = np.abs(st.numpy("v_adv") - v).max()
     assert change > 1e-3  # it did something
     assert np.abs(p1 - p0).max() / np.abs(m[:, None] * v).sum(0).max() < 1e-5
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_pairing_repulsion_conserves_momentum_and_separates_pairs(dim):
+    """iisph.advect_kernel's pairing term (kernels.pairing_coef): pairs closer than h/3 under
+    positive pressure are pushed apart, antisymmetrically (the total momentum does not change),
+    and a particle with no neighbour that close feels nothing."""
+    model, solver, st, rng = _random_state(dim, 800, seed=20 + dim)
+    n = st.n
+    x = st.numpy("x").astype(np.float64)
+    h = st.numpy("h").astype(np.float64)
+    # move every 8th particle next to its successor: pairs at 0.02-0.3 of the support radius
+    k = np.arange(0, n - 1, 8)
+    off = rng.normal(size=(len(k), 3))
+    off[:, dim:] = 0
+    off /= np.linalg.norm(off, axis=1)[:, None]
+    x[k] = x[k + 1] + off * (rng.uniform(0.02, 0.3, size=len(k)) * h[k])[:, None]
+    st.x.assign(x.astype(np.float32))
+    solver.neighbours(st)
+    solver.density(st)
+    st.v.zero_()
+    st.p.assign(rng.uniform(100.0, 1000.0, size=n).astype(np.float32))
+    model.params.xsph = 0.0
+    model.params.gravity = wp.vec3(0.0, 0.0, 0.0)
+    dt = wp.array([1.0e-4], dtype=float, device=DEVICE)
+    wp.launch(
+        iisph.advect_kernel,
+        dim=n,
+        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.v, st.m, st.h, st.rho, st.omega, st.p, st.lam, model.params, dt],
+        outputs=[st.v_adv],
+        device=DEVICE,
+    )
+    m = st.numpy("m").astype(np.float64)
+    va = st.numpy("v_adv").astype(np.float64)
+    mom = (m[:, None] * va).sum(0)
+    scale = (m[:, None] * np.abs(va)).sum(0).max()
+    assert scale > 0
+    assert np.abs(mom).max() / scale < 1e-5
+    d = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)
+    np.fill_diagonal(d, np.inf)
+    close = d < 0.5 * (h[:, None] + h[None, :]) / 3.0
+    # each moved pair with no third particle within h/3 of either moves apart
+    only = close[k, k + 1] & (close[k].sum(1) == 1) & (close[k + 1].sum(1) == 1)
+    assert only.sum() >= 20
+    sep = np.einsum("ij,ij->i", va[k] - va[k + 1], x[k] - x[k + 1])
+    assert np.all(sep[only] > 0)
+    # particles with no neighbour within h/3 are untouched
+    alone = ~close.any(axis=1)
+    assert alone.sum() >= 100
+    assert np.abs(va[alone]).max() == 0.0

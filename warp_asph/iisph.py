@@ -42,7 +42,7 @@ import warp as wp
 
 from .boundary import BoundaryTables
 from .mesh_boundary import MeshWalls, walls_density, walls_density_dh
-from .kernels import kernel_dw_dh, kernel_grad_coef, kernel_grad_w, kernel_w, pair_support
+from .kernels import kernel_dw_dh, kernel_grad_coef, kernel_grad_w, kernel_w, pair_support, pairing_coef
 from .neighbors import LIST_SLICE
 
 CLASS_L = 3  # class l of SPEC (3): "too heavy, redistributes" (Omega uses the self term only)
@@ -61,6 +61,9 @@ RELAXATION_BAND = 5.0
 #: failed, all at CFL >= 1.0, where single runs flip).  Solves under half of max_iterations (the
 #: default-CFL runs) are unaffected.
 BUSY_SOLVE_SHARE = wp.constant(0.5)
+#: the pairing repulsion of advect_kernel moves a particle by at most this share of its
+#: support radius per step
+PAIRING_MAX_SHIFT = wp.constant(0.05)
 BUSY_SOLVE_SHRINK = wp.constant(0.8)
 
 
@@ -284,12 +287,14 @@ def advect_kernel(
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
     rho: wp.array(dtype=float),
+    omega: wp.array(dtype=float),
+    p: wp.array(dtype=float),
     lam: wp.array(dtype=float),
     fp: FluidParams,
     dt: wp.array(dtype=float),
     v_adv: wp.array(dtype=wp.vec3),
 ):
-    """v_adv = v + dt (g + a_wall) + XSPH viscosity (symmetric, momentum conserving).
+    """v_adv = v + dt (g + a_wall + a_pair) + XSPH viscosity (symmetric, momentum conserving).
 
     a_wall = -lambda_i g is the wall's share of the pressure
     gradient: with the pressure behind the wall extrapolated hydrostatically,
@@ -299,12 +304,25 @@ def advect_kernel(
     (at the free surface the deficient rho_i would over-support).  Without it a particle
     beside a vertical wall feels only (1 - lambda) of the hydrostatic support
     and slides down the wall: a hydrostatic tank starts to circulate.
+
+    a_pair = sum_j m_j (P_i + P_j) pairing_coef(r_ij, h_ij) x_ij, with P = p / (rho^2 Omega) of
+    the pressure the step starts from (the warm start's): the share of SPEC (8)'s pair force
+    that a gradient held at its maximum below r = h/3 (Thomas & Couchman 1992) adds.  Zero for
+    every pair at r >= h/3 (at rest the nearest neighbour is at 0.40 h in 2-D, 0.45 h in 3-D);
+    antisymmetric, so momentum is kept.  Without it compressed particles pair up: in the 2-D
+    dam break at 2.5 mm the particles whose nearest neighbour was closer than 0.3 spacings
+    went from 106 to 1,698 in 18 ms, and then the pressure solve diverged on the pairs
+    (docs/validation.md, session 11).  It is explicit (outside the pressure system), so the
+    solve and its wall terms keep the exact kernel gradient.
     """
     i = wp.tid()
     xi = x[i]
     hi = h[i]
     vi = v[i]
+    rho_i = rho[i]
+    Pi = p[i] / (rho_i * rho_i * omega[i])
     dv = wp.vec3(0.0)
+    ap = wp.vec3(0.0)
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         if j != i:
@@ -312,9 +330,22 @@ def advect_kernel(
             r = wp.length(xij)
             hij = pair_support(hi, h[j])
             if r < hij:
-                dv += (2.0 * m[j] / (rho[i] + rho[j]) * kernel_w(r, hij, fp.dim)) * (v[j] - vi)
+                rho_j = rho[j]
+                dv += (2.0 * m[j] / (rho_i + rho_j) * kernel_w(r, hij, fp.dim)) * (v[j] - vi)
+                c = pairing_coef(r, hij, fp.dim)
+                if c > 0.0:
+                    ap += (m[j] * (Pi + p[j] / (rho_j * rho_j * omega[j])) * c) * xij
+    # a regularisation, not a force the flow resolves: at most PAIRING_MAX_SHIFT h_i of
+    # displacement per step.  Inactive in a resolved flow (2-D dam break at 2.5 mm: at most
+    # ~75 m/s^2 against a cap of ~900); it bounds the term when the pressure it reads has
+    # diverged (then the run stops on the divergence check, not on a NaN)
+    dti = dt[0]
+    la = wp.length(ap)
+    cap = PAIRING_MAX_SHIFT * hi / wp.max(dti * dti, 1.0e-30)
+    if la > cap:
+        ap = ap * (cap / la)
     a_wall = -lam[i] * fp.gravity
-    v_adv[i] = vi + dt[0] * (fp.gravity + a_wall) + fp.xsph * dv
+    v_adv[i] = vi + dti * (fp.gravity + a_wall + ap) + fp.xsph * dv
 
 
 @wp.func

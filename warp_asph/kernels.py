@@ -86,6 +86,23 @@ def kernel_grad_w(xij: wp.vec3, r: float, h: float, dim: int) -> wp.vec3:
     return xij * kernel_grad_coef(r, h, dim)
 
 
+#: q = r / h of the cubic spline's steepest point (f'(1/3) = -2, its minimum)
+PAIRING_Q = wp.constant(1.0 / 3.0)
+
+
+@wp.func
+def pairing_coef(r: float, h: float, dim: int) -> float:
+    """(|dW/dr|_max - |dW/dr|) / r for r < h / 3, else 0: what the pressure gradient of a pair
+    closer than the kernel's steepest point lacks against a gradient held at its maximum
+    there (Thomas & Couchman 1992).  iisph.advect_kernel adds that share as an explicit
+    repulsion, so that compressed particles do not pair up (the exact gradient falls to 0 at
+    r = 0, and a pair that comes closer repels less and less)."""
+    if r < 1.0e-9 * h or r >= PAIRING_Q * h:
+        return 0.0
+    q = r / h
+    return kernel_sigma(dim) / (kernel_hpow(h, dim) * h) * (2.0 + _df(q)) / r
+
+
 @wp.func
 def kernel_dw_dh(r: float, h: float, dim: int) -> float:
     """Partial derivative of W(r, h) with respect to the support radius h."""

@@ -284,7 +284,7 @@ class Solver:
         fp = m.params
         nl = self.nl
         self.density(state)
-        wp.launch(iisph.advect_kernel, dim=state.n, inputs=[nl.start, nl.end, nl.index, state.x, state.v, state.m, state.h, state.rho, state.lam, fp, self.dt], outputs=[state.v_adv], device=m.device)
+        wp.launch(iisph.advect_kernel, dim=state.n, inputs=[nl.start, nl.end, nl.index, state.x, state.v, state.m, state.h, state.rho, state.omega, state.p, state.lam, fp, self.dt], outputs=[state.v_adv], device=m.device)
         wp.launch(
             iisph.iisph_setup,
             dim=state.n,
