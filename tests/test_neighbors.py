@@ -143,3 +143,31 @@ def test_overflowing_lists_are_cut_in_bounds_and_counted(width):
     _blocks_tile(nl, n, start, lengths, full, cap)
     if width == 1:  # contiguous segments: the kept entries fill the capacity exactly
         assert np.sum(kept) == cap
+
+
+@pytest.mark.parametrize("width", WIDTHS, ids=lambda w: f"W{w}")
+def test_allocation_beyond_int32_stays_in_bounds(width):
+    """A diverged state can need more list entries than an int32 holds (the 4 M dam break's explosion
+    piled 396,000 particles into the box's corners with up to 142,000 neighbours each; the int32
+    total wrapped negative and the fill wrote below the array, CUDA error 700).  The slice
+    allocation counts in 64 bits: the total is exact, every start and end stays in [0, capacity],
+    and the capacity the solver would grow to stays below 2^31."""
+    import warp as wp
+
+    n = max(4 * width + 3, 64)
+    nl = NeighbourLists(DEVICE, n, 92, slice_width=width)
+    counts = np.full(n, 50_000_000, dtype=np.int32)  # 50 M neighbours each: 2^31 passed after 43 particles
+    counts[::7] = 3
+    nl.counts.assign(counts)
+    nl._allocate(n)
+    wp.synchronize_device(DEVICE)
+    expect = sum(width * int(counts[s:s + width].max()) for s in range(0, n, width))
+    assert expect > 2**31
+    assert int(nl.total.numpy()[0]) == expect
+    start, end = nl.start.numpy()[:n].astype(np.int64), nl.end.numpy()[:n].astype(np.int64)
+    cap = nl.pair_capacity
+    assert np.all((0 <= start) & (start <= end) & (end <= cap + width)) and np.all(start <= cap)
+    assert np.all((end - start) % width == 0)
+    # every entry a consumer loop visits (start + W q < end) is inside the array
+    assert np.all((end == start) | (end - width < cap))
+    assert nl.capped_pairs(int(1.25 * expect), n) < 2**31

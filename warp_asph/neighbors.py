@@ -42,6 +42,10 @@ from .kernels import pair_support
 #: most size levels of the multi-level build (h from h_min to h_min 2^MAX_LEVELS)
 MAX_LEVELS = 12
 
+#: the pair capacity grows to at most this many times the particles' rest-state allowance
+#: (NeighbourLists.capped_pairs; pairs_per_particle is already twice the rest count)
+MAX_PAIR_FACTOR = 4
+
 #: particles per slice of the list layout (module docstring): a warp's width, so a warp's
 #: loads of one loop iteration are consecutive; a compile-time constant so that the
 #: consumers' loop step costs nothing.  1 = contiguous segments (the plain CSR layout).
@@ -164,27 +168,35 @@ def allocate_slices_kernel(
     capacity: int,
     start: wp.array(dtype=wp.int32),
     end: wp.array(dtype=wp.int32),
-    total: wp.array(dtype=wp.int32),
+    total: wp.array(dtype=wp.int64),
 ):
     """Block of slice s (particles s W .. s W + W - 1) in ``index``: W x its longest list, lanes
     interleaved (module docstring).  Each list is clamped to the pair capacity: a list cut by an
     overflow (counted by the fill) must still be read in bounds by every later loop (unclamped, a
     diverged state with every particle on a wall read past the array and crashed the CPU run), so
-    only the entries start + W q < capacity are kept and start <= capacity."""
+    only the entries start + W q < capacity are kept and start <= capacity.
+
+    ``total`` is 64-bit: a diverged state can need more than 2^31 entries (the 4 M dam break's
+    explosion left 396,000 particles clamped into the box's corners with 8,000-142,000
+    neighbours each, and the int32 total wrapped negative: the fill then wrote below the
+    array, CUDA error 700, docs/performance.md session 11).  Every start and end stays
+    <= capacity, and the solver stops such a run on its divergence checks instead."""
     s = wp.tid()
     i0 = s * width
     i1 = wp.min(i0 + width, n)
     c_max = int(0)
     for i in range(i0, i1):
         c_max = wp.max(c_max, counts[i])
-    base = wp.atomic_add(total, 0, width * c_max)
+    base = wp.atomic_add(total, 0, wp.int64(width) * wp.int64(c_max))
+    cap64 = wp.int64(capacity)
     for i in range(i0, i1):
-        b = base + (i - i0)
+        b64 = base + wp.int64(i - i0)
         c = counts[i]
-        if b >= capacity:
-            b = capacity
+        b = capacity
+        if b64 >= cap64:
             c = 0
         else:
+            b = int(b64)
             c = wp.min(c, (capacity - b + width - 1) // width)
         start[i] = b
         end[i] = b + width * c
@@ -298,7 +310,7 @@ class NeighbourLists:
         self.overflow = wp.zeros(1, dtype=wp.int32, device=device)
         #: entries of ``index`` allocated by the last build, the slices' padding included (what
         #: the pair capacity must hold; the neighbours found are ``counts``' sum, see ``totals``)
-        self.total = wp.zeros(1, dtype=wp.int32, device=device)
+        self.total = wp.zeros(1, dtype=wp.int64, device=device)
         self.reserve(capacity, capacity * self.pairs_per_particle)
 
     def reserve(self, capacity: int, pair_capacity: int) -> None:
@@ -344,10 +356,17 @@ class NeighbourLists:
         if check:
             total = int(self.total.numpy()[0])
             if total > self.pair_capacity:
-                self.reserve(self.capacity, int(1.25 * total) + 1)
+                self.reserve(self.capacity, self.capped_pairs(int(1.25 * total) + 1, n))
                 tail[2] = self.index
                 self._allocate(n)  # again, clamped to the grown capacity
         wp.launch(kernel, dim=n, inputs=head + [1, self.start, self.pair_capacity] + tail, device=dev)
+
+    def capped_pairs(self, want: int, n: int) -> int:
+        """A pair capacity of ``want`` entries, at most MAX_PAIR_FACTOR x n x pairs_per_particle and
+        below 2^31 (the lists are int32-indexed).  Only a diverged state (particles piled
+        into the box's corners) needs more: its lists are then cut (``overflow`` counts the
+        cut entries) and the solver's divergence checks stop the run."""
+        return int(min(want, MAX_PAIR_FACTOR * max(n, 1) * self.pairs_per_particle, 2**31 - 1))
 
     def _allocate(self, n: int) -> None:
         self.total.zero_()

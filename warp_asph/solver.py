@@ -439,7 +439,7 @@ class Solver:
         self.neighbours(state, check=True)
         need = int(self.nl.total.numpy()[0])
         if 1.5 * need > self.nl.pair_capacity:
-            self.nl.reserve(self.nl.capacity, int(1.5 * need) + 1)
+            self.nl.reserve(self.nl.capacity, self.nl.capped_pairs(int(1.5 * need) + 1, state.n))
         out: list[StepStats] = []
         self.grid_valid = False
         while time < t_end - float(self._eps):
@@ -476,7 +476,7 @@ class Solver:
                 # lists were cut in this loop (compression beyond the 1.5 x headroom): grow, count, warn
                 self.lists_overflowed += cut
                 self.nl.overflow.zero_()
-                self.nl.reserve(self.nl.capacity, 2 * self.nl.pair_capacity)
+                self.nl.reserve(self.nl.capacity, self.nl.capped_pairs(2 * self.nl.pair_capacity, state.n))
                 import warnings
 
                 warnings.warn(f"neighbour lists overflowed by {cut} pairs before t = {time:.6g} s; capacity doubled", RuntimeWarning)
