@@ -199,25 +199,45 @@ def test_progress_bar(tmp_path, capsys):
     assert "%|" not in cap.err and cap.out.splitlines() == [cap.out.splitlines()[0]] and cap.out.startswith("done:")
 
 
-@pytest.mark.filterwarnings("ignore:neighbour lists overflowed")  # every particle on a wall: expected
-def test_diverged_pressure_solve_stops_the_run(tmp_path, capsys):
-    """A real divergence, not a corrupted state: Jacobi relaxation 0.8 on a tank 20 particles deep blows
-    up in the third step (average density error 7,720 %), after which the walls clamp every particle back
-    into the box, so no NaN and no escape would ever stop the run.  The runner's divergence check does.
-    The tank starts from zero pressure: from its hydrostatic start (the default) it is at rest at once
-    and the sweep has nothing to diverge from."""
+def _deep_tank(tmp_path, relaxation, fps):
     scene = tmp_path / "deep.toml"
     scene.write_text(
         "[simulation]\ndimension = 2\ndomain_min = [0.0, 0.0]\ndomain_max = [1.2, 0.9]\ngravity = [0.0, -9.81]\n"
-        "end_time = 0.06\nfps = 50\n[fluid]\nspacing = 0.03\nviscosity = 0.3\ninitial_pressure = \"zero\"\n"
-        "[[fluid.block]]\nmin = [0.0, 0.0]\nmax = [1.2, 0.6]\n[solver]\nrelaxation = 0.8\n"
+        f"end_time = 0.06\nfps = {fps}\n[fluid]\nspacing = 0.03\nviscosity = 0.3\ninitial_pressure = \"zero\"\n"
+        f"[[fluid.block]]\nmin = [0.0, 0.0]\nmax = [1.2, 0.6]\n[solver]\nrelaxation = {relaxation}\n"
     )
+    return scene
+
+
+@pytest.mark.filterwarnings("ignore:neighbour lists overflowed")
+def test_diverged_pressure_solve_stops_the_run(tmp_path, capsys):
+    """A real divergence, not a corrupted state: Jacobi relaxation 1.0 on a tank 20 particles deep never
+    converges.  Each solve hands back its best iterate and halves the next step
+    (iisph.pressure_convergence_kernel), so there is no NaN, no escape and no blow-up to stop the run:
+    it would crawl at dt_min (20,000 steps per 0.02 s frame, measured).  The runner stops it after
+    the first frame whose steps all ended at max_iterations.  (Relaxation 0.8 diverged here until
+    session 11; the best iterate now holds it, test_relaxation_08_deep_tank_holds.)  The tank
+    starts from zero pressure: from its hydrostatic start it is at rest at once."""
+    scene = _deep_tank(tmp_path, 1.0, 200)
     rc = main(["run", str(scene), "--device", "cpu", "--quiet"])
     assert rc == 3
     err = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("Warp")]
     assert len(err) == 1, err
-    assert "pressure solve diverged" in err[0] and "frame 1," in err[0], err[0]
+    assert "pressure solve diverged" in err[0] and "max_iterations" in err[0] and "frame 2," in err[0], err[0]
     out = tmp_path / "deep"
-    assert [r["frame"] for r in metrics(out)] == [0]
+    assert [r["frame"] for r in metrics(out)] == [0, 1]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "failed" and "diverged" in summary["error"]
+
+
+def test_relaxation_08_deep_tank_holds(tmp_path):
+    """The scene whose solve diverged at relaxation 0.8 before session 11 (average density error 7,720 %
+    in its third step): with the best iterate kept and the divergence stop, every frame ends within
+    the tolerance on average and under 10 % at its worst particle (measured: 0.067 / 0.065 / 0.045 %
+    on average, 9.2 / 6.5 / 2.8 % at most)."""
+    scene = _deep_tank(tmp_path, 0.8, 50)
+    assert main(["run", str(scene), "--device", "cpu", "--quiet"]) == 0
+    rows = metrics(tmp_path / "deep")[1:]
+    assert len(rows) == 3
+    assert all(r["avg_density_error"] <= 0.001 for r in rows), [r["avg_density_error"] for r in rows]
+    assert all(r["max_density_error"] < 0.1 for r in rows), [r["max_density_error"] for r in rows]

@@ -61,6 +61,11 @@ RELAXATION_BAND = 5.0
 #: failed, all at CFL >= 1.0, where single runs flip).  Solves under half of max_iterations (the
 #: default-CFL runs) are unaffected.
 BUSY_SOLVE_SHARE = wp.constant(0.5)
+#: a pressure solve whose average density error has risen to this many times its best is
+#: diverging: it stops and hands back its best iterate (pressure_convergence_kernel)
+DIVERGENCE_FACTOR = wp.constant(1.5)
+#: ... checked from this sweep on (the first sweeps of a step may rise before they fall)
+DIVERGENCE_MIN_ITERATIONS = wp.constant(10)
 #: the pairing repulsion of advect_kernel moves a particle by at most this share of its
 #: support radius per step
 PAIRING_MAX_SHIFT = wp.constant(0.05)
@@ -479,6 +484,7 @@ def jacobi_finish(
     pw: wp.array(dtype=float),
     err_sum: wp.array(dtype=wp.float64),
     err_max: wp.array(dtype=float),
+    p_prev: wp.array(dtype=float),
 ):
     """The Jacobi update of particle i from acc = sum_j m_j (a_i - a_j) . grad W_ij + a_i . gw_i
     (its (A p)_i = dt^2 acc / Omega_i, SPEC 8), and its two density errors (pressure_update)."""
@@ -509,6 +515,7 @@ def jacobi_finish(
     if kappa < 1.0:  # kappa = 1: r = e (the convergence kernel uses e); no third atomic
         wp.atomic_add(err_sum, 2 * ERROR_SLOTS + slot, mi * wp.float64(res))
     wp.atomic_max(err_max, slot, err)
+    p_prev[i] = pi
     diag = a_ii[i]
     if wp.abs(diag) > 1.0e-20:
         pi = wp.max(pi + relaxation * (rho0 - rho_pred) / diag, 0.0)
@@ -541,6 +548,7 @@ def pressure_update(
     pw: wp.array(dtype=float),
     err_sum: wp.array(dtype=wp.float64),
     err_max: wp.array(dtype=float),
+    p_prev: wp.array(dtype=float),
 ):
     """One relaxed Jacobi sweep: p_i <- max(0, p_i + omega (rho_0 - rho_adv_i - (A p)_i) / a_ii).
 
@@ -566,7 +574,7 @@ def pressure_update(
             if r < hij:
                 acc += m[j] * wp.dot(ai - a_p[j], kernel_grad_w(xij, r, hij, fp.dim))
     acc += wp.dot(ai, gw[i])
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, kappa, band, p, pw, err_sum, err_max)
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, kappa, band, p, pw, err_sum, err_max, p_prev)
 
 
 @wp.kernel
@@ -620,6 +628,7 @@ def pressure_update_coef(
     pw: wp.array(dtype=float),
     err_sum: wp.array(dtype=wp.float64),
     err_max: wp.array(dtype=float),
+    p_prev: wp.array(dtype=float),
 ):
     """pressure_update from the kept scalars (pressure_accel_coef)."""
     i = wp.tid()
@@ -630,7 +639,7 @@ def pressure_update_coef(
         j = nbr[k]
         acc += pair_coef[k] * wp.dot(ai - a_p[j], xi - x[j])
     acc += wp.dot(ai, gw[i])
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, kappa, band, p, pw, err_sum, err_max)
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, kappa, band, p, pw, err_sum, err_max, p_prev)
 
 
 @wp.kernel
@@ -733,9 +742,13 @@ def dt_control_kernel(
 
 
 @wp.kernel
-def pressure_loop_start_kernel(it: wp.array(dtype=wp.int32), flag: wp.array(dtype=wp.int32)):
+def pressure_loop_start_kernel(it: wp.array(dtype=wp.int32), flag: wp.array(dtype=wp.int32), best: wp.array(dtype=float), improved: wp.array(dtype=wp.int32)):
     it[0] = 0
     flag[0] = 1
+    best[0] = 1.0e30
+    best[1] = 0.0
+    improved[0] = 0
+    improved[1] = 0
 
 
 @wp.kernel
@@ -752,6 +765,8 @@ def pressure_convergence_kernel(
     avg_out: wp.array(dtype=float),
     max_out: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
+    best: wp.array(dtype=float),
+    improved: wp.array(dtype=wp.int32),
 ):
     """After a Jacobi sweep: count it, record the mass-weighted average error, decide whether to go on.
 
@@ -767,6 +782,17 @@ def pressure_convergence_kernel(
     error (a splash): its real error cannot drop below (1 - kappa) e_0 within the step, and
     at the fixed point of the relaxed update (e = (1 - kappa) e + r) it is r / kappa, the
     tolerance.
+
+    The best iterate (lowest average error e; best[0] its error, best[1] its maximum) is
+    kept: improved[0] = 1 tells keep_best_kernel to copy it.  The relaxed Jacobi iteration
+    is not convergent on every configuration: where its average error stalls just above the
+    tolerance, a slowly growing mode takes over (the 2-D dam break at 2.5 mm: 0.00100 after
+    12 sweeps, then 0.0046 with a maximum error of 112 % after 100; the 3-D one at 4 M
+    particles blew up two steps after such a solve, docs/validation.md, session 11).  So a
+    solve whose error has risen to DIVERGENCE_FACTOR x its best stops, and a solve that
+    ends unconverged (that, or max_iterations) hands back its best iterate (improved[1] = 1:
+    restore_best_kernel) and reports max_iterations, so that the step control halves the
+    next step (dt_control_kernel).
 
     accel_tolerance (> 0: [solver] gravity_tolerance |g| / h_min) caps the tolerance at
     accel_tolerance dt^2: a pressure whose acceleration is off by da leaves a density error of
@@ -802,12 +828,51 @@ def pressure_convergence_kernel(
                 avg_res = avg
         avg_out[0] = avg
         max_out[0] = emax
+        imp = 0
+        if avg < best[0]:
+            best[0] = avg
+            best[1] = emax
+            imp = 1
+        improved[0] = imp
         go = 1
-        if n >= max_iterations:
+        converged = n >= min_iterations and (avg <= tol or avg_res <= kappa * tol)
+        if converged:
             go = 0
-        elif n >= min_iterations and (avg <= tol or avg_res <= kappa * tol):
+        elif n >= max_iterations or (n >= DIVERGENCE_MIN_ITERATIONS and avg > DIVERGENCE_FACTOR * best[0]):
             go = 0
+            it[0] = max_iterations
+            if imp == 0:
+                # hand back the best iterate (restore_best_kernel) and report its errors
+                improved[1] = 1
+                avg_out[0] = best[0]
+                max_out[0] = best[1]
         flag[0] = go
+
+
+@wp.kernel
+def keep_best_kernel(improved: wp.array(dtype=wp.int32), p_prev: wp.array(dtype=float), p_best: wp.array(dtype=float)):
+    """After the convergence check: copy the iterate the last sweep measured if it was the best
+    so far (pressure_convergence_kernel)."""
+    i = wp.tid()
+    if improved[0] == 1:
+        p_best[i] = p_prev[i]
+
+
+@wp.kernel
+def restore_best_kernel(
+    improved: wp.array(dtype=wp.int32),
+    p_best: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
+    omega: wp.array(dtype=float),
+    p: wp.array(dtype=float),
+    pw: wp.array(dtype=float),
+):
+    """After an unconverged solve: its best iterate instead of the last (pressure_convergence_kernel)."""
+    i = wp.tid()
+    if improved[1] == 1:
+        pb = p_best[i]
+        p[i] = pb
+        pw[i] = pressure_term(pb, rho[i], omega[i])
 
 
 @wp.kernel

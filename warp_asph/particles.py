@@ -49,6 +49,8 @@ FIELDS: tuple[Field, ...] = (
     Field("size_grad", wp.vec3, "gradient of the optimal support near a wall (iisph.density_pairs_kernel)", persistent=False),
     Field("rho_adv", float, "density predicted from v_adv (IISPH source term)", persistent=False),
     Field("a_ii", float, "IISPH diagonal", persistent=False),
+    Field("p_prev", float, "the pressure iterate the last Jacobi sweep measured [Pa]", persistent=False),
+    Field("p_best", float, "the pressure solve's best iterate so far [Pa] (iisph.keep_best_kernel)", persistent=False),
     Field("pw", float, "pressure term P_i = p_i / (rho_i^2 Omega_i) of SPEC (8), read by the neighbours", persistent=False),
     Field("m_opt", float, "optimal mass of SPEC (2)", persistent=False),
     Field("n_split", wp.int32, "children requested by a split", persistent=False),

@@ -54,6 +54,8 @@ EXIT_INTERRUPTED = 130
 #: relaxation 0.8 on a deep tank, ended one step at 7,720 %)
 DIVERGED_ERROR = 0.1
 DIVERGED_TOLERANCES = 20.0
+#: a frame of at least this many steps whose pressure solves all stopped at max_iterations stops the run
+UNCONVERGED_STEPS = 10
 
 
 class SimulationFailure(RuntimeError):
@@ -299,6 +301,17 @@ def check_state(sim: Simulation, parts: dict, frame: int, steps=()) -> None:
         raise SimulationFailure(
             f"the pressure solve diverged: average density error {100 * worst:.3g} % in a step "
             f"(tolerance {100 * tol:.3g} %) at {where}; a smaller solver.cfl or solver.relaxation may hold"
+        )
+    # a solve that diverges hands back its best iterate and halves the next step
+    # (iisph.pressure_convergence_kernel), so a run that cannot converge does not blow up: it
+    # crawls at dt_min with every solve at max_iterations (relaxation 1.0 on a deep tank:
+    # 20,000 steps per 0.02 s frame).  A frame of only such steps stops it.
+    cap = sim.scene.solver.max_iterations
+    if len(steps) >= UNCONVERGED_STEPS and all(s.iterations >= cap for s in steps):
+        raise SimulationFailure(
+            f"the pressure solve diverged: none of the {len(steps)} steps before {where} converged "
+            f"(each stopped at max_iterations {cap}); "
+            f"a smaller solver.cfl or solver.relaxation may hold"
         )
     bad = ~(np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1))
     if np.any(bad):

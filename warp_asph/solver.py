@@ -113,6 +113,10 @@ class Solver:
         self.loop_flag = wp.zeros(1, dtype=wp.int32, device=dev)
         self.err_avg = wp.zeros(1, dtype=float, device=dev)
         self.err_last_max = wp.zeros(1, dtype=float, device=dev)
+        #: the pressure solve's best iterate: its average and maximum error, and the flags
+        #: (this sweep's iterate is the best; restore the best at the end), iisph.pressure_convergence_kernel
+        self.best_err = wp.zeros(2, dtype=float, device=dev)
+        self.best_flags = wp.zeros(2, dtype=wp.int32, device=dev)
         self.t = wp.zeros(1, dtype=wp.float64, device=dev)
         self.t_end = wp.zeros(1, dtype=wp.float64, device=dev)
         self.dt_last = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -343,16 +347,17 @@ class Solver:
             kernel, head = iisph.pressure_update_coef, [nl.start, nl.end, nl.index, nl.coef, state.x, state.m]
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
-        wp.launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max], device=dev)
+        wp.launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev)
         # one block: sums the slots, decides, and clears the slots for the next sweep
         wp.launch_tiled(
             iisph.pressure_convergence_kernel,
             dim=[1],
             inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt, cfg.density_relaxation],
-            outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag],
+            outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag, self.best_err, self.best_flags],
             block_dim=int(iisph.ERROR_SLOTS),
             device=dev,
         )
+        wp.launch(iisph.keep_best_kernel, dim=n, inputs=[self.best_flags, state.p_prev], outputs=[state.p_best], device=dev)
 
     def pressure_solve(self, state: ParticleArrays) -> None:
         """Relaxed Jacobi until converged (SPEC 5), as a device-controlled loop.
@@ -360,11 +365,14 @@ class Solver:
         wp.capture_while: on CUDA inside a captured graph a conditional node, no host
         read at all; run eagerly it reads the one-int flag per sweep.
         """
-        wp.launch(iisph.pressure_loop_start_kernel, dim=1, outputs=[self.it, self.loop_flag], device=self.model.device)
+        dev = self.model.device
+        wp.launch(iisph.pressure_loop_start_kernel, dim=1, outputs=[self.it, self.loop_flag, self.best_err, self.best_flags], device=dev)
         # the error slots start at zero; each sweep's convergence check clears them again
         self.err_sum.zero_()
         self.err_max.zero_()
         wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
+        # an unconverged solve hands back its best iterate (iisph.pressure_convergence_kernel)
+        wp.launch(iisph.restore_best_kernel, dim=state.n, inputs=[self.best_flags, state.p_best, state.rho, state.omega], outputs=[state.p, state.pw], device=dev)
 
     def _finish_step(self, state: ParticleArrays) -> None:
         """Final pressure acceleration, integration, walls."""
