@@ -69,11 +69,11 @@ def test_xsph_viscosity_conserves_momentum(dim):
     st.v.assign(v.astype(np.float32))
     model.params.xsph = 0.5
     dt = wp.array([0.0], dtype=float, device=DEVICE)  # no gravity step: only the viscous exchange
-    st.p.zero_()
+    st.pw.zero_()  # no pressure: no pairing term
     wp.launch(
         iisph.advect_kernel,
         dim=st.n,
-        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.v, st.m, st.h, st.rho, st.omega, st.p, st.lam, model.params, dt],
+        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.v, st.m, st.h, st.rho, st.pw, st.lam, model.params, dt],
         outputs=[st.v_adv],
         device=DEVICE,
     )
@@ -102,16 +102,16 @@ def test_pairing_repulsion_conserves_momentum_and_separates_pairs(dim):
     x[k] = x[k + 1] + off * (rng.uniform(0.02, 0.3, size=len(k)) * h[k])[:, None]
     st.x.assign(x.astype(np.float32))
     solver.neighbours(st)
-    solver.density(st)
     st.v.zero_()
     st.p.assign(rng.uniform(100.0, 1000.0, size=n).astype(np.float32))
+    solver.density(st)  # rho, Omega and pw = P of that pressure
     model.params.xsph = 0.0
     model.params.gravity = wp.vec3(0.0, 0.0, 0.0)
     dt = wp.array([1.0e-4], dtype=float, device=DEVICE)
     wp.launch(
         iisph.advect_kernel,
         dim=n,
-        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.v, st.m, st.h, st.rho, st.omega, st.p, st.lam, model.params, dt],
+        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.v, st.m, st.h, st.rho, st.pw, st.lam, model.params, dt],
         outputs=[st.v_adv],
         device=DEVICE,
     )

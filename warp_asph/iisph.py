@@ -61,6 +61,7 @@ RELAXATION_BAND = 5.0
 #: failed, all at CFL >= 1.0, where single runs flip).  Solves under half of max_iterations (the
 #: default-CFL runs) are unaffected.
 BUSY_SOLVE_SHARE = wp.constant(0.5)
+BUSY_SOLVE_SHRINK = wp.constant(0.8)
 #: a pressure solve whose average density error has risen to this many times its best is
 #: diverging: it stops and hands back its best iterate (pressure_convergence_kernel)
 DIVERGENCE_FACTOR = wp.constant(1.5)
@@ -69,7 +70,6 @@ DIVERGENCE_MIN_ITERATIONS = wp.constant(10)
 #: the pairing repulsion of advect_kernel moves a particle by at most this share of its
 #: support radius per step
 PAIRING_MAX_SHIFT = wp.constant(0.05)
-BUSY_SOLVE_SHRINK = wp.constant(0.8)
 
 
 @wp.struct
@@ -134,6 +134,12 @@ def wall_size_gradient_term(
     return c
 
 
+@wp.func
+def pressure_term(p: float, rho: float, omega: float) -> float:
+    """P_i = p_i / (rho_i^2 Omega_i) of SPEC (8)."""
+    return p / (rho * rho * omega)
+
+
 # The density is three kernels (Solver.density): the walls per particle, the pair sums, and the
 # walls' size-gradient term per particle.  As one kernel the inlined wall code (box tables,
 # central differences, the mesh walls) took it to 255 registers and 680 KB of code, so the
@@ -172,14 +178,6 @@ def density_walls_kernel(
     wall_dh[i] = dl
 
 
-@wp.func
-def near_wall_size_term(lam_i: float, phi_i: float, fp: FluidParams) -> int:
-    """1 where the walls' size-gradient term applies (density_pairs_kernel)."""
-    if lam_i > 0.0 and fp.size_dm_dphi > 0.0 and wp.abs(phi_i) < fp.size_phi_max:
-        return 1
-    return 0
-
-
 @wp.kernel
 def density_pairs_kernel(
     nbr_start: wp.array(dtype=wp.int32),
@@ -194,13 +192,17 @@ def density_pairs_kernel(
     phi: wp.array(dtype=float),
     lam: wp.array(dtype=float),
     wall_dh: wp.array(dtype=float),
+    p: wp.array(dtype=float),
     fp: FluidParams,
     rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
     size_grad: wp.array(dtype=wp.vec3),
+    pw: wp.array(dtype=float),
 ):
-    """rho_i = sum_j m_j W(r_ij, h_ij) + rho_0 lambda_i; Omega_i of SPEC (7); and, near a wall,
-    the gradient of the optimal-size field that density_size_term_kernel turns into the wall term."""
+    """rho_i = sum_j m_j W(r_ij, h_ij) + rho_0 lambda_i; Omega_i of SPEC (7); near a wall, the
+    gradient of the optimal-size field that density_size_term_kernel turns into the wall term;
+    and pw_i = P_i of the pressure the step starts from, for advect_kernel's pairing term
+    (iisph_setup overwrites it with the warm start's)."""
     i = wp.tid()
     xi = x[i]
     hi = h[i]
@@ -213,7 +215,7 @@ def density_pairs_kernel(
     rho0 = fp.rest_density
     lam_i = lam[i]
     phi_i = phi[i]
-    near_wall = near_wall_size_term(lam_i, phi_i, fp) == 1
+    near_wall = lam_i > 0.0 and fp.size_dm_dphi > 0.0 and wp.abs(phi_i) < fp.size_phi_max
     # near a wall: the gradient of the optimal-size field h_opt(phi) of SPEC (1, 2),
     # dh/dm dm_opt/dphi grad phi, with grad phi = sum_j V_j (phi_j - phi_i) grad W_ij
     # normalised by tr(sum_j V_j grad W_ij (x_j - x_i)) / d (the kernel is cut by the wall).
@@ -256,14 +258,13 @@ def density_pairs_kernel(
         rho_i = (1.0 - b) * rho_i + b * rho_o[i]
     rho[i] = rho_i
     omega[i] = om
+    pw[i] = pressure_term(p[i], rho_i, om)
 
 
 @wp.kernel
 def density_size_term_kernel(
     x: wp.array(dtype=wp.vec3),
     h: wp.array(dtype=float),
-    phi: wp.array(dtype=float),
-    lam: wp.array(dtype=float),
     grad_lam: wp.array(dtype=wp.vec3),
     size_grad: wp.array(dtype=wp.vec3),
     fp: FluidParams,
@@ -273,11 +274,12 @@ def density_size_term_kernel(
     mw: MeshWalls,
     gw: wp.array(dtype=wp.vec3),
 ):
-    """gw_i = rho_0 (grad lambda_i + the walls' size-gradient term, wall_size_gradient_term)."""
+    """gw_i = rho_0 (grad lambda_i + the walls' size-gradient term, wall_size_gradient_term); the
+    term only where density_pairs_kernel left a nonzero size gradient (near a wall, SPEC 2's field)."""
     i = wp.tid()
     gwi = grad_lam[i]
     sg = size_grad[i]
-    if near_wall_size_term(lam[i], phi[i], fp) == 1 and (sg[0] != 0.0 or sg[1] != 0.0 or sg[2] != 0.0):
+    if wp.length_sq(sg) > 0.0:
         gwi += wall_size_gradient_term(x[i], h[i], gwi, sg, fp.dim, fp, obstacles_lo, obstacles_hi, tab, mw)
     gw[i] = fp.rest_density * gwi
 
@@ -292,8 +294,7 @@ def advect_kernel(
     m: wp.array(dtype=float),
     h: wp.array(dtype=float),
     rho: wp.array(dtype=float),
-    omega: wp.array(dtype=float),
-    p: wp.array(dtype=float),
+    pw: wp.array(dtype=float),
     lam: wp.array(dtype=float),
     fp: FluidParams,
     dt: wp.array(dtype=float),
@@ -311,7 +312,7 @@ def advect_kernel(
     and slides down the wall: a hydrostatic tank starts to circulate.
 
     a_pair = sum_j m_j (P_i + P_j) pairing_coef(r_ij, h_ij) x_ij, with P = p / (rho^2 Omega) of
-    the pressure the step starts from (the warm start's): the share of SPEC (8)'s pair force
+    the pressure the step starts from (pw, written by density_pairs_kernel): the share of SPEC (8)'s pair force
     that a gradient held at its maximum below r = h/3 (Thomas & Couchman 1992) adds.  Zero for
     every pair at r >= h/3 (at rest the nearest neighbour is at 0.40 h in 2-D, 0.45 h in 3-D);
     antisymmetric, so momentum is kept.  Without it compressed particles pair up: in the 2-D
@@ -325,7 +326,7 @@ def advect_kernel(
     hi = h[i]
     vi = v[i]
     rho_i = rho[i]
-    Pi = p[i] / (rho_i * rho_i * omega[i])
+    Pi = pw[i]
     dv = wp.vec3(0.0)
     ap = wp.vec3(0.0)
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
@@ -335,11 +336,10 @@ def advect_kernel(
             r = wp.length(xij)
             hij = pair_support(hi, h[j])
             if r < hij:
-                rho_j = rho[j]
-                dv += (2.0 * m[j] / (rho_i + rho_j) * kernel_w(r, hij, fp.dim)) * (v[j] - vi)
+                dv += (2.0 * m[j] / (rho_i + rho[j]) * kernel_w(r, hij, fp.dim)) * (v[j] - vi)
                 c = pairing_coef(r, hij, fp.dim)
                 if c > 0.0:
-                    ap += (m[j] * (Pi + p[j] / (rho_j * rho_j * omega[j])) * c) * xij
+                    ap += (m[j] * (Pi + pw[j]) * c) * xij
     # a regularisation, not a force the flow resolves: at most PAIRING_MAX_SHIFT h_i of
     # displacement per step.  Inactive in a resolved flow (2-D dam break at 2.5 mm: at most
     # ~75 m/s^2 against a cap of ~900); it bounds the term when the pressure it reads has
@@ -351,12 +351,6 @@ def advect_kernel(
         ap = ap * (cap / la)
     a_wall = -lam[i] * fp.gravity
     v_adv[i] = vi + dti * (fp.gravity + a_wall + ap) + fp.xsph * dv
-
-
-@wp.func
-def pressure_term(p: float, rho: float, omega: float) -> float:
-    """P_i = p_i / (rho_i^2 Omega_i) of SPEC (8)."""
-    return p / (rho * rho * omega)
 
 
 @wp.kernel

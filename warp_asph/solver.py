@@ -258,8 +258,8 @@ class Solver:
         self.nl.build(self.grid, state.x, state.h, state.n, h_max, check, levels=lv)
 
     def density(self, state: ParticleArrays) -> None:
-        """rho, Omega, lambda and gw = rho_0 grad lambda of every particle (iisph: three kernels,
-        the walls, the pair sums, the walls' size-gradient term)."""
+        """rho, Omega, lambda, gw = rho_0 grad lambda and pw of the current pressure, for every
+        particle (iisph: three kernels, the walls, the pair sums, the walls' size-gradient term)."""
         m = self.model
         nl = self.nl
         n = state.n
@@ -268,14 +268,14 @@ class Solver:
         wp.launch(
             iisph.density_pairs_kernel,
             dim=n,
-            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.phi, state.lam, state.wall_dh, m.params],
-            outputs=[state.rho, state.omega, state.size_grad],
+            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.phi, state.lam, state.wall_dh, state.p, m.params],
+            outputs=[state.rho, state.omega, state.size_grad, state.pw],
             device=m.device,
         )
         wp.launch(
             iisph.density_size_term_kernel,
             dim=n,
-            inputs=[state.x, state.h, state.phi, state.lam, state.grad_lam, state.size_grad] + walls,
+            inputs=[state.x, state.h, state.grad_lam, state.size_grad] + walls,
             outputs=[state.gw],
             device=m.device,
         )
@@ -288,7 +288,7 @@ class Solver:
         fp = m.params
         nl = self.nl
         self.density(state)
-        wp.launch(iisph.advect_kernel, dim=state.n, inputs=[nl.start, nl.end, nl.index, state.x, state.v, state.m, state.h, state.rho, state.omega, state.p, state.lam, fp, self.dt], outputs=[state.v_adv], device=m.device)
+        wp.launch(iisph.advect_kernel, dim=state.n, inputs=[nl.start, nl.end, nl.index, state.x, state.v, state.m, state.h, state.rho, state.pw, state.lam, fp, self.dt], outputs=[state.v_adv], device=m.device)
         wp.launch(
             iisph.iisph_setup,
             dim=state.n,
