@@ -7,6 +7,8 @@
 #      compile the adaptivity kernels);
 #   3. SPlisHSPlasH against warp_asph on the GPU (100 k, same scene and tolerance);
 #   4. the 2-D dam break variants (front error against Martin & Moyce: the chart's points);
+#   OLD=DIR runs 1 M (OLD_SIZES) with an older package copy (the same-card baseline); OVERHEAD=N times
+#   a frame's phases (benchmarks/step_overhead.py); STEPS sets the timed steps (default 12);
 #   5. only if a 3-D size failed: 500 k on the eager device loop with every launch checked
 #      (names the failing kernel).
 # CMP_S=0, ADAPT_S=0, TWOD_S=0 skip parts; ADAPT_ONLY picks adaptive runs (e.g. 3d_adaptive_1to1000); SIZES overrides the sizes (in thousands), SIZES2 adds
@@ -32,7 +34,7 @@ for e in "$@"; do
   IFS=: read -r k pg kp sl <<< "$e"; pg=${pg:-2}; kp=${kp:-1}; sl=${sl:-32}
   tag=${k}k; [ "$pg" = 0 ] && tag=${tag}_nopairs; [ "$kp" = 0 ] && tag=${tag}_nokeep; [ "$sl" != 32 ] && tag=${tag}_w$sl
   el "uniform $tag"
-  WARP_ASPH_LIST_SLICE=$sl WARP_ASPH_KEEP_LISTS=$kp WARP_ASPH_PAIR_GRAD=$pg timeout $(( ${RUN_S:-75} + extra )) python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform_${k}k --warmup 3 --steps 12 \
+  WARP_ASPH_LIST_SLICE=$sl WARP_ASPH_KEEP_LISTS=$kp WARP_ASPH_PAIR_GRAD=$pg timeout $(( ${RUN_S:-75} + extra )) python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform_${k}k --warmup 3 --steps ${STEPS:-12} \
     --out /tmp/u/u$tag.json --run-timeout $(( ${RUN_S:-75} - 5 )) 2>&1 | f 3 || failed=1
   grep -q '"status": "ok"' /tmp/u/u$tag.json 2>/dev/null || failed=1
   python3 benchmarks/merge_suite.py $OUT/suite_uniform.json $(ls -tr /tmp/u/*.json) >/dev/null  # at most 8 files come back
@@ -40,6 +42,20 @@ for e in "$@"; do
 done
 }
 sizes ${SIZES:-1000 1000:0 100 100:0 4000 500 2000}
+if [ -n "$OLD" ]; then  # OLD=DIR: a copy of an older warp_asph package (its parent on PYTHONPATH), the baseline on this card
+  for k in ${OLD_SIZES:-1000}; do
+    el "uniform ${k}k, old package $OLD"
+    PYTHONPATH=/tmp/site:$PWD/$OLD timeout $(( ${RUN_S:-75} + 10 )) python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform_${k}k --warmup 3 --steps ${STEPS:-12} \
+      --out /tmp/u/u${k}k_old.json --run-timeout $(( ${RUN_S:-75} - 5 )) 2>&1 | f 3
+    python3 benchmarks/merge_suite.py $OUT/suite_uniform.json $(ls -tr /tmp/u/*.json) >/dev/null
+  done
+fi
+if [ -n "$OVERHEAD" ]; then  # OVERHEAD="1000000": where a device-loop frame's wall time goes (benchmarks/step_overhead.py)
+  for n in $OVERHEAD; do
+    el "overhead $n"
+    timeout ${OVERHEAD_S:-60} python3 benchmarks/step_overhead.py --particles $n --frames ${OVERHEAD_FRAMES:-8} --out $OUT/overhead_$n.json 2>&1 | grep -v "^Module\|^Warp" | tail -${OVERHEAD_FRAMES:-8}
+  done
+fi
 if [ -n "$TESTS" ]; then  # physics tests on CUDA, e.g. TESTS="tests/test_surface_distance.py tests/test_pair_gradients.py"
 el tests
 WARP_ASPH_TEST_DEVICE=cuda:0 timeout ${TEST_S:-60} python3 -m pytest -q -p no:cacheprovider -rfEx $TESTS 2>&1 | tee $OUT/pytest_cuda.txt | tail -4

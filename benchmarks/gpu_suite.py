@@ -197,6 +197,7 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
         for _ in range(max(1, warmup // 5)):
             sim.advance(frame)
         untimed = sim.step_count
+        caps0 = int(getattr(sim.solver, "graph_captures", 0))
         walls, nst, its_f, dts_f, avg, mx, its = [], [], [], [], [], [], []
         while sum(nst) < steps and len(walls) < 200:
             t0 = time.perf_counter()
@@ -217,6 +218,10 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
             {
                 "frame_s": frame,
                 "timed_frames": len(walls),
+                # graphs captured during the timed frames (each costs tens of ms: they should be 0)
+                "graph_captures_timed": int(getattr(sim.solver, "graph_captures", 0)) - caps0,
+                "ms_per_frame": [1000 * float(w) for w in walls],
+                "steps_per_frame": [int(k) for k in nst],
                 "untimed_steps": untimed,
                 "start_time_reached": True,
                 "measured_from_time": float(sum(st.dt for st in sim.history[:untimed])),
@@ -297,6 +302,7 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
     )
     rec.update(mass_summary(sim))
     rec.update(neighbour_statistics(sim.solver, sim.state, rec["iterations_mean"]))
+    rec["graph_captures"] = int(getattr(sim.solver, "graph_captures", -1))
     rec["memory"] = memory_record(sim, device, pool0)
     rec.update(kernel_profile(sim, profile_steps))
     return rec

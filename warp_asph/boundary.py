@@ -176,47 +176,63 @@ def box_value(x: wp.vec3, h: float, lo: wp.vec3, hi: wp.vec3, dim: int, tab: Bou
     hx = (hi[0] - x[0]) * inv_h
     ly = (lo[1] - x[1]) * inv_h
     hy = (hi[1] - x[1]) * inv_h
-    val = float(0.0)
-    if dim == 2:
-        n = tab.n2
-        for cx in range(2):
-            ax = lx
-            sx = 1.0
-            if cx == 1:
-                ax = hx
-                sx = -1.0
-            for cy in range(2):
-                ay = ly
-                sy = 1.0
-                if cy == 1:
-                    ay = hy
-                    sy = -1.0
-                val += sx * sy * (_lerp2(tab.f2, ax, ay, n) + tab.em * (_lerp2(tab.h2, ax, ay, n) + _lerp2(tab.h2, ay, ax, n)))
-    else:
-        n = tab.n3
+    lz = float(0.0)
+    hz = float(0.0)
+    if dim == 3:
         lz = (lo[2] - x[2]) * inv_h
         hz = (hi[2] - x[2]) * inv_h
-        for cx in range(2):
-            ax = lx
-            sx = 1.0
-            if cx == 1:
-                ax = hx
-                sx = -1.0
-            for cy in range(2):
-                ay = ly
-                sy = 1.0
-                if cy == 1:
-                    ay = hy
-                    sy = -1.0
-                for cz in range(2):
-                    az = lz
-                    sz = 1.0
-                    if cz == 1:
-                        az = hz
-                        sz = -1.0
-                    f = _lerp3(tab.f3, ax, ay, az, n)
-                    c = _lerp3(tab.h3, ax, ay, az, n) + _lerp3(tab.h3, ay, ax, az, n) + _lerp3(tab.h3, az, ax, ay, n)
-                    val += sx * sy * sz * (f + tab.em * c)
+    val = float(0.0)
+    # the 2^d corners in a loop of runtime length (corner c = cx cy cz in binary, the order of
+    # three nested loops): Warp unrolls loops of constant length, and this function is called
+    # in loops itself; unrolled, its 8 corners x 4 table reads made density_walls_kernel 255
+    # registers and 354 KB of code (docs/performance.md, session 12)
+    for c in range(1 << dim):
+        cx = c >> (dim - 1)
+        cy = (c >> (dim - 2)) & 1
+        ax = lx
+        sx = 1.0
+        if cx == 1:
+            ax = hx
+            sx = -1.0
+        ay = ly
+        sy = 1.0
+        if cy == 1:
+            ay = hy
+            sy = -1.0
+        if dim == 2:
+            n2 = tab.n2
+            val += sx * sy * (_lerp2(tab.f2, ax, ay, n2) + tab.em * (_lerp2(tab.h2, ax, ay, n2) + _lerp2(tab.h2, ay, ax, n2)))
+        else:
+            n3 = tab.n3
+            az = lz
+            sz = 1.0
+            if (c & 1) == 1:
+                az = hz
+                sz = -1.0
+            # F(ax, ay, az) + em (G(ax, ay, az) + G(ay, ax, az) + G(az, ax, ay)), the four
+            # table reads in a loop too (one inlined _lerp3)
+            f = float(0.0)
+            cc = float(0.0)
+            for q in range(dim + 1):
+                u = ax
+                v = ay
+                w = az
+                if q == 2:
+                    u = ay
+                    v = ax
+                elif q == 3:
+                    u = az
+                    v = ax
+                    w = ay
+                if q == 0:
+                    f = _lerp3(tab.f3, u, v, w, n3)
+                else:
+                    t = _lerp3(tab.h3, u, v, w, n3)
+                    if q == 1:
+                        cc = t
+                    else:
+                        cc = cc + t
+            val += sx * sy * sz * (f + tab.em * cc)
     return val
 
 
@@ -242,13 +258,26 @@ def box_fraction(x: wp.vec3, h: float, lo: wp.vec3, hi: wp.vec3, dim: int, tab: 
         if inside_box(x, lo, hi, dim) == 1:
             v0 = 1.0
         return wp.vec4(v0, 0.0, 0.0, 0.0)
-    val = box_value(x, h, lo, hi, dim, tab)
     e = 1.0e-3 * h
+    val = float(0.0)
+    plus = float(0.0)
     g = wp.vec3(0.0)
-    for k in range(dim):
-        d = wp.vec3(0.0)
-        d[k] = e
-        g[k] = (box_value(x + d, h, lo, hi, dim, tab) - box_value(x - d, h, lo, hi, dim, tab)) / (2.0 * e)
+    # sample s = 0: x; s = 2k + 1, 2k + 2: x +- e along axis k (one inlined box_value)
+    for s in range(2 * dim + 1):
+        xs = x
+        k = (s - 1) // 2
+        if s > 0:
+            if s % 2 == 1:
+                xs[k] = x[k] + e
+            else:
+                xs[k] = x[k] - e
+        v = box_value(xs, h, lo, hi, dim, tab)
+        if s == 0:
+            val = v
+        elif s % 2 == 1:
+            plus = v
+        else:
+            g[k] = (plus - v) / (2.0 * e)
     return wp.vec4(val, g[0], g[1], g[2])
 
 
@@ -261,7 +290,18 @@ def box_fraction_dh(x: wp.vec3, h: float, lo: wp.vec3, hi: wp.vec3, dim: int, ta
     if box_influence(x, h * 1.01, lo, hi, dim) == 0:
         return 0.0
     eps = 1.0e-3 * h
-    return (box_value(x, h + eps, lo, hi, dim, tab) - box_value(x, h - eps, lo, hi, dim, tab)) / (2.0 * eps)
+    vp = float(0.0)
+    vm = float(0.0)
+    for s in range(2 + dim - dim):  # runtime length: one inlined box_value
+        hs = h + eps
+        if s == 1:
+            hs = h - eps
+        v = box_value(x, hs, lo, hi, dim, tab)
+        if s == 0:
+            vp = v
+        else:
+            vm = v
+    return (vp - vm) / (2.0 * eps)
 
 
 @wp.func
@@ -276,11 +316,19 @@ def wall_density(
     tab: BoundaryTables,
 ) -> wp.vec4:
     """lambda_i and grad lambda_i of all walls (domain box + obstacles), packed (value, gradient)."""
-    d = box_fraction(x, h, domain_lo, domain_hi, dim, tab)
-    out = wp.vec4(1.0 - d[0], -d[1], -d[2], -d[3])
-    for k in range(obstacles_lo.shape[0]):
-        o = box_fraction(x, h, obstacles_lo[k], obstacles_hi[k], dim, tab)
-        out = out + o
+    # the domain box (b = 0) and the obstacles in one loop: one inlined box_fraction
+    out = wp.vec4(0.0)
+    for b in range(obstacles_lo.shape[0] + 1):
+        lo = domain_lo
+        hi = domain_hi
+        if b > 0:
+            lo = obstacles_lo[b - 1]
+            hi = obstacles_hi[b - 1]
+        f = box_fraction(x, h, lo, hi, dim, tab)
+        if b == 0:
+            out = wp.vec4(1.0 - f[0], -f[1], -f[2], -f[3])
+        else:
+            out = out + f
     return out
 
 
@@ -295,9 +343,18 @@ def wall_density_dh(
     obstacles_hi: wp.array(dtype=wp.vec3),
     tab: BoundaryTables,
 ) -> float:
-    out = -box_fraction_dh(x, h, domain_lo, domain_hi, dim, tab)
-    for k in range(obstacles_lo.shape[0]):
-        out += box_fraction_dh(x, h, obstacles_lo[k], obstacles_hi[k], dim, tab)
+    out = float(0.0)
+    for b in range(obstacles_lo.shape[0] + 1):
+        lo = domain_lo
+        hi = domain_hi
+        if b > 0:
+            lo = obstacles_lo[b - 1]
+            hi = obstacles_hi[b - 1]
+        f = box_fraction_dh(x, h, lo, hi, dim, tab)
+        if b == 0:
+            out = -f
+        else:
+            out += f
     return out
 
 

@@ -40,8 +40,8 @@ from __future__ import annotations
 
 import warp as wp
 
-from .boundary import BoundaryTables
-from .mesh_boundary import MeshWalls, walls_density, walls_density_dh
+from .boundary import BoundaryTables, wall_density, wall_density_dh
+from .mesh_boundary import MeshWalls, walls_density_dh
 from .kernels import kernel_dw_dh, kernel_grad_coef, kernel_grad_w, kernel_w, pair_support, pairing_coef
 from .neighbors import LIST_SLICE
 
@@ -158,24 +158,28 @@ def density_walls_kernel(
     obstacles_lo: wp.array(dtype=wp.vec3),
     obstacles_hi: wp.array(dtype=wp.vec3),
     tab: BoundaryTables,
-    mw: MeshWalls,
     lam: wp.array(dtype=float),
     grad_lam: wp.array(dtype=wp.vec3),
     wall_dh: wp.array(dtype=float),
+    want_dh: wp.array(dtype=wp.int32),
 ):
-    """The walls' share of particle i's kernel (SPEC 6): lambda_i, grad lambda_i, and for Omega
+    """The box walls' share of particle i's kernel (SPEC 6): lambda_i, grad lambda_i, and for Omega
     (SPEC 7) d lambda_i / dh (0 where Omega does not use it)."""
     i = wp.tid()
     xi = x[i]
     hi = h[i]
     dim = fp.dim
-    lamv = walls_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
+    # the boxes only; mesh_boundary.density_mesh_walls_kernel adds the mesh walls after it
+    lamv = wall_density(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
     lam[i] = lamv[0]
     grad_lam[i] = wp.vec3(lamv[1], lamv[2], lamv[3])
     dl = float(0.0)
+    want = int(0)
     if fp.grad_h == 1 and cls[i] != CLASS_L:
-        dl = walls_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab, mw)
+        dl = wall_density_dh(xi, hi, dim, fp.domain_lo, fp.domain_hi, obstacles_lo, obstacles_hi, tab)
+        want = 1
     wall_dh[i] = dl
+    want_dh[i] = want
 
 
 @wp.kernel

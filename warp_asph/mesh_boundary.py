@@ -569,6 +569,53 @@ def walls_density_dh(
     return (1.0 - lm) * db + (1.0 - lb) * dm
 
 
+@wp.kernel
+def density_mesh_walls_kernel(
+    x: wp.array(dtype=wp.vec3),
+    h: wp.array(dtype=float),
+    want_dh: wp.array(dtype=wp.int32),
+    dim: int,
+    mw: MeshWalls,
+    lam: wp.array(dtype=float),
+    grad_lam: wp.array(dtype=wp.vec3),
+    wall_dh: wp.array(dtype=float),
+):
+    """The mesh walls' share of lambda_i, grad lambda_i and d lambda_i / dh, combined in place with
+    the boxes' that iisph.density_walls_kernel wrote (the same combination as walls_density and
+    walls_density_dh).  Launched only when the scene has mesh obstacles: inlined into the box
+    kernel, the closest-point query raised it from 72 to 120 registers (docs/performance.md,
+    session 12).  want_dh[i] = 1 where the box kernel computed d lambda / dh."""
+    i = wp.tid()
+    xi = x[i]
+    hi = h[i]
+    c = mesh_closest(xi, hi, dim, mw)
+    if c[0] > 1.0e29:
+        return  # no mesh face within the support: the boxes' values stand
+    gb = grad_lam[i]
+    b = wp.vec4(lam[i], gb[0], gb[1], gb[2])
+    m = _half_space(c, hi, mw)
+    lb = b[0]
+    if mw.combine_union == 0:
+        s = b + m
+        if s[0] > 1.0:
+            s[0] = 1.0
+    else:
+        lm = m[0]
+        gm = wp.vec3(m[1], m[2], m[3])
+        g = (1.0 - lm) * gb + (1.0 - lb) * gm
+        s = wp.vec4(lb + lm - lb * lm, g[0], g[1], g[2])
+    lam[i] = s[0]
+    grad_lam[i] = wp.vec3(s[1], s[2], s[3])
+    if want_dh[i] == 1:
+        db = wall_dh[i]
+        dm = _half_space_dh(c, hi, mw)
+        if mw.combine_union == 0:
+            wall_dh[i] = db + dm
+        else:
+            lm2 = _table(mw.lam, c[0] / hi, mw.n)
+            wall_dh[i] = (1.0 - lm2) * db + (1.0 - lb) * dm
+
+
 # ---------------------------------------------------------------------------
 # non-penetration
 # ---------------------------------------------------------------------------

@@ -46,6 +46,7 @@ FIELDS: tuple[Field, ...] = (
     Field("lam", float, "lambda_i: the walls' share of the kernel (boundary.py)", persistent=False),
     Field("grad_lam", wp.vec3, "grad lambda_i [1/m] (iisph.density_walls_kernel)", persistent=False),
     Field("wall_dh", float, "d lambda_i / dh [1/m] for Omega (iisph.density_walls_kernel)", persistent=False),
+    Field("want_dh", wp.int32, "1 where density_walls_kernel computed d lambda_i / dh (mesh_boundary.density_mesh_walls_kernel)", persistent=False),
     Field("size_grad", wp.vec3, "gradient of the optimal support near a wall (iisph.density_pairs_kernel)", persistent=False),
     Field("rho_adv", float, "density predicted from v_adv (IISPH source term)", persistent=False),
     Field("a_ii", float, "IISPH diagonal", persistent=False),

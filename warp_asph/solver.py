@@ -19,6 +19,7 @@ from . import iisph
 from .boundary import enforce_walls, make_tables
 from .neighbors import LevelGrids, NeighbourLists
 from .mesh_boundary import MeshObstacles, enforce_mesh_walls
+from .mesh_boundary import density_mesh_walls_kernel as mesh_density_walls
 from .particles import ParticleArrays
 from .scene import Scene
 from .kernels import ETA
@@ -28,6 +29,12 @@ WALL_MARGIN = 0.2
 
 #: steps recorded per advance_to call (the loop returns to the host when full and is relaunched)
 RECORD_CAPACITY = 4096
+
+
+#: advance_to sizes the neighbour lists for the frame: at least LIST_HEADROOM x the pairs at its
+#: start (the device loop cannot grow them), and when they must grow, to LIST_GROWTH x
+LIST_HEADROOM = 1.5
+LIST_GROWTH = float(os.environ.get("WARP_ASPH_LIST_GROWTH", "2.0"))  # 1.5: session 11 (the A/B of docs/performance.md)
 
 
 def vec3(v, dim: int) -> wp.vec3:
@@ -163,6 +170,8 @@ class Solver:
         self.levels = LevelGrids(dev, dims)
         #: neighbour lists cut in the device loop since the last read (must stay 0)
         self.lists_overflowed = 0
+        #: CUDA graphs captured by advance_to (one per change of the arrays it points at)
+        self.graph_captures = 0
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
@@ -264,7 +273,13 @@ class Solver:
         nl = self.nl
         n = state.n
         walls = [m.params, m.obstacles_lo, m.obstacles_hi, m.tables, m.mesh_obstacles.params]
-        wp.launch(iisph.density_walls_kernel, dim=n, inputs=[state.x, state.h, state.cls] + walls, outputs=[state.lam, state.grad_lam, state.wall_dh], device=m.device)
+        wp.launch(
+            iisph.density_walls_kernel, dim=n, inputs=[state.x, state.h, state.cls] + walls[:4], outputs=[state.lam, state.grad_lam, state.wall_dh, state.want_dh], device=m.device
+        )
+        if m.mesh_obstacles.active:
+            wp.launch(
+                mesh_density_walls, dim=n, inputs=[state.x, state.h, state.want_dh, m.dim, walls[4]], outputs=[state.lam, state.grad_lam, state.wall_dh], device=m.device
+            )
         wp.launch(
             iisph.density_pairs_kernel,
             dim=n,
@@ -446,8 +461,11 @@ class Solver:
         # headroom for the frame: the loop below cannot grow them
         self.neighbours(state, check=True)
         need = int(self.nl.total.numpy()[0])
-        if 1.5 * need > self.nl.pair_capacity:
-            self.nl.reserve(self.nl.capacity, self.nl.capped_pairs(int(1.5 * need) + 1, state.n))
+        if LIST_HEADROOM * need > self.nl.pair_capacity:
+            # grow to LIST_GROWTH x need, not to the headroom itself: growing to exactly 1.5 x need
+            # reallocated the lists (and so re-captured the step's graph, tens of ms) in every
+            # frame whose pair count had risen at all (docs/performance.md, session 12)
+            self.nl.reserve(self.nl.capacity, self.nl.capped_pairs(int(LIST_GROWTH * need) + 1, state.n))
         out: list[StepStats] = []
         self.grid_valid = False
         while time < t_end - float(self._eps):
@@ -468,6 +486,7 @@ class Solver:
                     with wp.ScopedCapture(device=dev, force_module_load=True) as cap:
                         self._device_step(state)
                     self._graph, self._graph_key = cap.graph, key
+                    self.graph_captures += 1
                 while True:
                     wp.capture_launch(self._graph)
                     if not int(self.step_flag.numpy()[0]):
