@@ -677,10 +677,31 @@ def cfl_kernel(
     v_floor: float,
     dt_out: wp.array(dtype=float),
 ):
-    """dt = cfl * min_i h_i / max(|v_i|, v_floor) (SPEC 5); fine particles set the step."""
+    """dt = cfl * min_i h_i / max(|v_i|, v_floor) (SPEC 5); fine particles set the step.
+
+    Each particle's bound goes to one of ERROR_SLOTS partial minima (slots_min reduces them):
+    one float atomic_min address for every particle took 0.12 ms per step at 100 k particles as
+    at 1 M on the H200 (the atomics serialise; docs/performance.md, session 12)."""
     i = wp.tid()
     s = wp.max(wp.length(v[i]), v_floor)
-    wp.atomic_min(dt_out, 0, cfl * h[i] / s)
+    d = cfl * h[i] / s
+    k = i % ERROR_SLOTS
+    if d < dt_out[k]:
+        wp.atomic_min(dt_out, k, d)
+
+
+@wp.func
+def slots_min(slots: wp.array(dtype=float)) -> float:
+    """The smallest of cfl_kernel's partial minima."""
+    d = float(1.0e30)
+    for k in range(slots.shape[0]):
+        d = wp.min(d, slots[k])
+    return d
+
+
+@wp.kernel
+def dt_slots_start_kernel(slots: wp.array(dtype=float)):
+    slots[wp.tid()] = 1.0e30
 
 
 @wp.func
@@ -695,8 +716,9 @@ def capped_step(dt_min: float, dt_max: float, dt: wp.array(dtype=float), dt_cap:
 
 
 @wp.kernel
-def clamp_dt_kernel(dt_min: float, dt_max: float, dt: wp.array(dtype=float), dt_cap: wp.array(dtype=float)):
-    """capped_step for the host step (Solver.compute_dt fits it to the frame on the host)."""
+def clamp_dt_kernel(slots: wp.array(dtype=float), dt_min: float, dt_max: float, dt: wp.array(dtype=float), dt_cap: wp.array(dtype=float)):
+    """capped_step of cfl_kernel's minimum, for the host step (Solver.compute_dt fits it to the frame on the host)."""
+    dt[0] = slots_min(slots)
     dt[0] = capped_step(dt_min, dt_max, dt, dt_cap)
 
 
@@ -874,12 +896,8 @@ def restore_best_kernel(
 
 
 @wp.kernel
-def dt_start_kernel(dt: wp.array(dtype=float)):
-    dt[0] = 1.0e30
-
-
-@wp.kernel
 def fit_dt_kernel(
+    slots: wp.array(dtype=float),
     t: wp.array(dtype=wp.float64),
     t_end: wp.array(dtype=wp.float64),
     dt_min: float,
@@ -894,6 +912,7 @@ def fit_dt_kernel(
     dangerous in IISPH, whose pressure corrects the remaining density error within one
     step (velocity ~ error / dt).  ``last`` = 1 when this step lands on t_end.
     """
+    dt[0] = slots_min(slots)
     d = capped_step(dt_min, dt_max, dt, dt_cap)
     rem = float(t_end[0] - t[0])
     lst = 0

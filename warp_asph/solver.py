@@ -112,6 +112,8 @@ class Solver:
         self.model = model
         dev = model.device
         self.dt = wp.zeros(1, dtype=float, device=dev)
+        #: cfl_kernel's partial minima (iisph.ERROR_SLOTS of them)
+        self.dt_slots = wp.zeros(int(iisph.ERROR_SLOTS), dtype=float, device=dev)
         self.err_sum = wp.zeros(3 * int(iisph.ERROR_SLOTS), dtype=wp.float64, device=dev)
         self.err_max = wp.zeros(int(iisph.ERROR_SLOTS), dtype=float, device=dev)
         # device-side loop control (capture_while): pressure iteration count and flag,
@@ -237,9 +239,9 @@ class Solver:
         """
         cfg = self.model.scene.solver
         n = state.n
-        self.dt.fill_(1.0e30)
-        wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt], device=self.model.device)
-        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=self.model.device)
+        self.dt_slots.fill_(1.0e30)
+        wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt_slots], device=self.model.device)
+        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[self.dt_slots, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=self.model.device)
         dt = float(self.dt.numpy()[0])
         if dt_limit <= dt * 1.0001:
             dt_new = dt_limit
@@ -427,9 +429,9 @@ class Solver:
         cfg = m.scene.solver
         dev = m.device
         n = state.n
-        wp.launch(iisph.dt_start_kernel, dim=1, outputs=[self.dt], device=dev)
-        wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt], device=dev)
-        wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.t, self.t_end, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_last, self.dt_cap], device=dev)
+        wp.launch(iisph.dt_slots_start_kernel, dim=self.dt_slots.shape[0], outputs=[self.dt_slots], device=dev)
+        wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt_slots], device=dev)
+        wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.dt_slots, self.t, self.t_end, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_last, self.dt_cap], device=dev)
         self.neighbours(state, check=False)
         self._predict(state)
         self.pressure_solve(state)
