@@ -96,7 +96,9 @@ class Adaptivity:
         self.children_total = wp.zeros(1, dtype=wp.int32, device=self.device)
         #: splits, merges, redistributions, refused (must stay 0)
         self.counters = wp.zeros(4, dtype=wp.int32, device=self.device)
-        self.extrema = wp.zeros(3, dtype=float, device=self.device)
+        #: mass_extrema_kernel's partial (min m, max m, max h), one row per slot
+        self.extrema = wp.zeros((256, 3), dtype=float, device=self.device)
+        self._extrema_start = np.tile(np.array([1e30, 0.0, 0.0], dtype=np.float32), (256, 1))
         self.surface = SurfaceDistance(self.device, 1)
         self.seed = seed
         self.step_index = 0
@@ -104,9 +106,10 @@ class Adaptivity:
     # ------------------------------------------------------------------
     def update_h_max(self, state: ParticleArrays) -> tuple[float, float, float]:
         """Largest support radius (hash grid cell) and the mass range, from the device."""
-        self.extrema.assign(np.array([1e30, 0.0, 0.0], dtype=np.float32))
+        self.extrema.assign(self._extrema_start)
         wp.launch(ops.mass_extrema_kernel, dim=state.n, inputs=[state.m, state.h], outputs=[self.extrema], device=self.device)
-        mn, mx, hmax = (float(v) for v in self.extrema.numpy())
+        e = self.extrema.numpy()
+        mn, mx, hmax = float(e[:, 0].min()), float(e[:, 1].max()), float(e[:, 2].max())
         self.model.set_h_max(hmax, float(support_radius(mn, self.model.rest_density, self.model.dim)))
         self.params.h_max = hmax
         return mn, mx, hmax
@@ -187,8 +190,12 @@ class Adaptivity:
             raise RuntimeError(f"{c[3]} splits found no capacity (capacity {state.capacity}, n {n})")
         if c[1] > 0:
             self.compact(state)
-        self.update_h_max(state)
-        solver.neighbours(state)
+        if c[0] or c[1] or c[2]:
+            self.update_h_max(state)
+            solver.neighbours(state)
+        # else no particle moved, appeared or changed mass: the grid and lists built on the
+        # current positions stand (a list build is 2.6 ms at 390 k particles of mixed sizes
+        # on the H200, two per adaptive step; docs/performance.md, session 12)
         return AdaptivityCounters(int(c[0]), int(c[1]), int(c[2]))
 
     def compact(self, state: ParticleArrays) -> None:

@@ -357,12 +357,20 @@ def scatter_index_kernel(keep: wp.array(dtype=wp.int32), offsets: wp.array(dtype
 
 
 @wp.kernel
-def mass_extrema_kernel(m: wp.array(dtype=float), h: wp.array(dtype=float), out: wp.array(dtype=float)):
-    """out = (min m, max m, max h)."""
+def mass_extrema_kernel(m: wp.array(dtype=float), h: wp.array(dtype=float), out: wp.array2d(dtype=float)):
+    """out[k] = (min m, max m, max h) over the particles i = k mod out.shape[0] (the caller reduces
+    the rows): three atomic addresses for every particle took 0.31 ms per step at 390 k particles
+    on the H200 (the atomics serialise; docs/performance.md, session 12)."""
     i = wp.tid()
-    wp.atomic_min(out, 0, m[i])
-    wp.atomic_max(out, 1, m[i])
-    wp.atomic_max(out, 2, h[i])
+    k = i % out.shape[0]
+    mi = m[i]
+    hi = h[i]
+    if mi < out[k, 0]:
+        wp.atomic_min(out, k, 0, mi)
+    if mi > out[k, 1]:
+        wp.atomic_max(out, k, 1, mi)
+    if hi > out[k, 2]:
+        wp.atomic_max(out, k, 2, hi)
 
 
 def pattern_arrays(dim: int, device, kind: str = "optimised"):
