@@ -189,6 +189,7 @@ def density_pairs_kernel(
     cls: wp.array(dtype=wp.int32),
     beta: wp.array(dtype=float),
     rho_o: wp.array(dtype=float),
+    rho_bias: wp.array(dtype=float),
     phi: wp.array(dtype=float),
     lam: wp.array(dtype=float),
     wall_dh: wp.array(dtype=float),
@@ -252,6 +253,9 @@ def density_pairs_kernel(
             drho_dh += rho0 * wall_dh[i]
         om = 1.0 + hi / (float(dim) * rho_i) * drho_dh
         om = wp.clamp(om, fp.omega_min, fp.omega_max)
+    # the density jump the adaptivity operations made without moving matter (controller.py,
+    # adaptivity_bias_*_kernel): not a compression, so the pressure must not remove it
+    rho_i -= rho_bias[i]
     # SPEC (4): particles made by a split or merge blend towards the pre-operation density
     b = beta[i]
     if b > 0.0:
@@ -259,6 +263,73 @@ def density_pairs_kernel(
     rho[i] = rho_i
     omega[i] = om
     pw[i] = pressure_term(p[i], rho_i, om)
+
+
+@wp.func
+def raw_density(
+    i: int,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    x: wp.array(dtype=wp.vec3),
+    m: wp.array(dtype=float),
+    h: wp.array(dtype=float),
+    lam: wp.array(dtype=float),
+    fp: FluidParams,
+):
+    """sum_j m_j W(r_ij, h_ij) + rho_0 lambda_i: density_pairs_kernel's kernel sum without offset or blending."""
+    xi = x[i]
+    hi = h[i]
+    r_i = float(0.0)
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
+        j = nbr[k]
+        r = wp.length(xi - x[j])
+        hij = pair_support(hi, h[j])
+        if r < hij:
+            r_i += m[j] * kernel_w(r, hij, fp.dim)
+    return r_i + fp.rest_density * lam[i]
+
+
+@wp.kernel
+def adaptivity_bias_pre_kernel(
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    x: wp.array(dtype=wp.vec3),
+    m: wp.array(dtype=float),
+    h: wp.array(dtype=float),
+    lam: wp.array(dtype=float),
+    fp: FluidParams,
+    decay: float,
+    rho_bias: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
+):
+    """Before the adaptivity operations: the offset decays (one step), rho_i = kernel sum - offset."""
+    i = wp.tid()
+    b = decay * rho_bias[i]
+    rho_bias[i] = b
+    rho[i] = raw_density(i, nbr_start, nbr_end, nbr, x, m, h, lam, fp) - b
+
+
+@wp.kernel
+def adaptivity_bias_post_kernel(
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    x: wp.array(dtype=wp.vec3),
+    m: wp.array(dtype=float),
+    h: wp.array(dtype=float),
+    lam: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
+    fp: FluidParams,
+    max_bias: float,
+    rho_bias: wp.array(dtype=float),
+):
+    """After the operations: the offset is whatever keeps rho_i = its value before them (split
+    children inherit the parent's, merge / redistribution receivers keep theirs)."""
+    i = wp.tid()
+    b = raw_density(i, nbr_start, nbr_end, nbr, x, m, h, lam, fp) - rho[i]
+    rho_bias[i] = wp.clamp(b, -max_bias, max_bias)
 
 
 @wp.kernel

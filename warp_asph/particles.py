@@ -38,6 +38,7 @@ FIELDS: tuple[Field, ...] = (
     Field("rho_o", float, "blending target density rho_o of SPEC (4)"),
     Field("v_o", wp.vec3, "blending target velocity v_o of SPEC (5)"),
     Field("split_wait", wp.int32, "consecutive steps in the current class (SPEC 8: split / merge only when persistent)"),
+    Field("rho_bias", float, "density offset [kg/m^d] the adaptivity operations made at unchanged matter (adaptivity.controller; subtracted from the kernel sum, decays)"),
     # scratch
     Field("x_old", wp.vec3, "position at the start of the step", persistent=False),
     Field("v_adv", wp.vec3, "advected velocity v + dt a_nonpressure", persistent=False),

@@ -216,6 +216,10 @@ class AdaptivityConfig:
     split_patterns: str = "optimised"
     """"optimised" (the table of Winchenbach & Kolb 2021, SPEC 3.1) | "naive": children on a
     ring / child lattice (adaptivity/patterns.naive_pattern), for comparisons only"""
+    density_offset: float = 0.95
+    """share per step that is kept of the density offset the split / merge / redistribution
+    operations make without moving matter (adaptivity/controller.Adaptivity._bias); 0 = off
+    (the pressure then removes those density jumps within a step), for comparisons"""
 
 
 @dataclass
@@ -526,14 +530,17 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         raise SceneError("solver.density_relaxation", f"must be in (0, 1], got {solver.density_relaxation}")
 
     ad = _table(doc, "adaptivity")
-    _no_unknown(ad, "adaptivity", {"enabled", "ratio", "phi_max", "blending", "split_patterns"})
+    _no_unknown(ad, "adaptivity", {"enabled", "ratio", "phi_max", "blending", "split_patterns", "density_offset"})
     adapt = AdaptivityConfig(
         enabled=_bool(ad, "enabled", "adaptivity", False),
         ratio=_number(ad, "ratio", "adaptivity", 100.0, positive=True),
         phi_max=_number(ad, "phi_max", "adaptivity", -1.0) if "phi_max" in ad else None,
         blending=_bool(ad, "blending", "adaptivity", True),
         split_patterns=_string(ad, "split_patterns", "adaptivity", "optimised", choices=("optimised", "naive")),
+        density_offset=_number(ad, "density_offset", "adaptivity", 0.95, nonneg=True),
     )
+    if adapt.density_offset >= 1.0:
+        raise SceneError("adaptivity.density_offset", f"must be in [0, 1) (share kept per step), got {adapt.density_offset}")
     if adapt.ratio < 1.0:
         raise SceneError("adaptivity.ratio", f"must be >= 1 (m_base / m_fine), got {adapt.ratio}")
     if adapt.phi_max is not None and adapt.phi_max <= 0:

@@ -268,7 +268,7 @@ class Solver:
         wp.launch(
             iisph.density_pairs_kernel,
             dim=n,
-            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.phi, state.lam, state.wall_dh, state.p, m.params],
+            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.rho_bias, state.phi, state.lam, state.wall_dh, state.p, m.params],
             outputs=[state.rho, state.omega, state.size_grad, state.pw],
             device=m.device,
         )

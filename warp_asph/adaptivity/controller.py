@@ -17,10 +17,15 @@ import warp as wp
 from ..kernels import ETA, support_radius
 from ..particles import ParticleArrays
 from . import operations as ops
+from .. import iisph
 
 #: largest growth of the particle spacing per unit depth at the surface, d s / d phi
 #: (sets the default phi_max: see base_masses)
 SPACING_GRADIENT = 0.1
+
+#: largest magnitude of the operations' density offset (Adaptivity._bias), as a share of rest
+#: density (its decay per step is [adaptivity] density_offset)
+BIAS_MAX = 0.1
 
 
 @dataclass
@@ -100,6 +105,11 @@ class Adaptivity:
         self.surface = SurfaceDistance(self.device, 1)
         self.seed = seed
         self.step_index = 0
+        #: the operations' density offset (_bias): share kept per step ([adaptivity] density_offset;
+        #: None: off), and its clamp as a share of rest density
+        d = float(scene.adaptivity.density_offset)
+        self.bias_decay = d if d > 0.0 else None
+        self.bias_max = BIAS_MAX
 
     # ------------------------------------------------------------------
     def update_h_max(self, state: ParticleArrays) -> tuple[float, float, float]:
@@ -149,6 +159,8 @@ class Adaptivity:
         self.counters.zero_()
         self.children_total.zero_()
         n = state.n
+        if self.bias_decay is not None:
+            self._bias(solver, state, pre=True)
         wp.launch(
             ops.classify_kernel,
             dim=n,
@@ -189,7 +201,34 @@ class Adaptivity:
             self.compact(state)
         self.update_h_max(state)
         solver.neighbours(state)
+        if self.bias_decay is not None and c[0] + c[1] + c[2] > 0:
+            self._bias(solver, state, pre=False)
         return AdaptivityCounters(int(c[0]), int(c[1]), int(c[2]))
+
+    def _bias(self, solver, state: ParticleArrays, pre: bool) -> None:
+        """The operations' density offset rho_bias (iisph.density_pairs_kernel subtracts it).
+
+        A split, merge or redistribution changes the kernel sum of the particles it touches and
+        of their neighbours without moving matter: children of a split into 2 sit about 4 %
+        above their parent's density in a coarse neighbourhood (the mixed-size estimate is
+        biased), redistribution receivers move towards their donor.  Left to the pressure solve,
+        each such jump is removed by an expansion against the pressure, work that went into
+        kinetic energy (2-D dam break 5 mm 1:100: +63 J from splits, +35 J from
+        redistributions by t = 0.39 s, diag/opsdens.py).  Before the operations (pre):
+        offset *= decay, rho = kernel sum - offset; after them: offset = kernel sum - rho, so
+        that every particle's density is unchanged by the operations; the offset then fades
+        by the decay per step.  Density only: mass and momentum are untouched.
+        """
+        m = self.model
+        n = state.n
+        nl = solver.nl
+        walls = [m.params, m.obstacles_lo, m.obstacles_hi, m.tables, m.mesh_obstacles.params]
+        wp.launch(iisph.density_walls_kernel, dim=n, inputs=[state.x, state.h, state.cls] + walls, outputs=[state.lam, state.grad_lam, state.wall_dh], device=self.device)
+        head = [nl.start, nl.end, nl.index, state.x, state.m, state.h, state.lam]
+        if pre:
+            wp.launch(iisph.adaptivity_bias_pre_kernel, dim=n, inputs=head + [m.params, self.bias_decay], outputs=[state.rho_bias, state.rho], device=self.device)
+        else:
+            wp.launch(iisph.adaptivity_bias_post_kernel, dim=n, inputs=head + [state.rho, m.params, self.bias_max * m.rest_density], outputs=[state.rho_bias], device=self.device)
 
     def compact(self, state: ParticleArrays) -> None:
         """Remove merged particles: exclusive scan of keep flags, scatter of every persistent field."""
