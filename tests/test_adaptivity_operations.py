@@ -197,3 +197,38 @@ def test_split_and_merge_wait_for_a_persistent_class():
     assert c1.splits == c1.merges == c2.splits == c2.merges == 0
     c3 = ad.distribute(solver, st)
     assert c3.splits > 0 and c3.merges > 0
+
+
+@pytest.mark.parametrize("offset", [0.95, 0.0])
+def test_operations_leave_every_density_unchanged_with_the_offset(offset):
+    """[adaptivity] density_offset (controller.Adaptivity._bias): a split, merge or redistribution
+    changes no particle's solver density (the kernel sum minus the offset), mass and momentum
+    stay; with the offset off the same operations do move the densities (the jumps it hides)."""
+    # ratio 3: at 10 and 100 this stress setup's largest particles (h ~ 1.4 in a unit box) need more
+    # neighbour entries than the lists may hold (neighbors.MAX_PAIR_FACTOR), and they are cut
+    ad, solver, st = _setup(2, 30, seed=3, ratio=3.0)
+    ad.params.beta_split = 0.0  # no SPEC 4 blending: the density is the offset-corrected kernel sum
+    ad.params.beta_merge = 0.0
+    ad.bias_decay = offset if offset > 0.0 else None
+    ad.bias_max = 10.0  # no clamp: this stress test's random masses (0.2-3 m_opt) make jumps of 30 % and more
+    solver.nl.overflow.zero_()
+    solver.neighbours(st)
+    solver.density(st)
+    assert int(solver.nl.overflow.numpy()[0]) == 0
+    before = dict(zip(st.numpy("id").tolist(), st.numpy("rho").astype(np.float64)))
+    M0, P0, _ = _totals(st)
+    c = ad.distribute(solver, st)
+    assert c.splits + c.merges + c.redistributions > 50
+    solver.density(st)
+    ids = st.numpy("id")
+    rho = st.numpy("rho").astype(np.float64)
+    free = np.array([i in before for i in ids.tolist()])  # the survivors (split parents are child 0)
+    ref = np.array([before[i] for i in ids[free].tolist()])
+    jump = np.abs(rho[free] - ref) / 1000.0
+    if offset > 0.0:
+        assert jump.max() < 1e-4
+    else:
+        assert jump.max() > 1e-2
+    M1, P1, _ = _totals(st)
+    assert M1 == pytest.approx(M0, rel=1e-6)
+    assert np.allclose(P1, P0, atol=1e-5 * np.abs(P0).sum() + 1e-9)

@@ -25,7 +25,7 @@ SPACING_GRADIENT = 0.1
 
 #: largest magnitude of the operations' density offset (Adaptivity._bias), as a share of rest
 #: density (its decay per step is [adaptivity] density_offset)
-BIAS_MAX = 0.1
+BIAS_MAX = 0.3
 
 
 @dataclass

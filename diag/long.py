@@ -1,0 +1,27 @@
+"""Long dam break (past the wall impact): particle count, operations, energy, offset statistics."""
+import sys, json, time
+sys.path.insert(0, "benchmarks")
+import numpy as np
+from dam_break_scenes import scene_dict
+from warp_asph import Simulation
+from warp_asph.scene import parse_scene
+dx, ratio, t_end = float(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+extra = json.loads(sys.argv[4]) if len(sys.argv) > 4 else {}
+from warp_asph.adaptivity import controller
+if "bias_max" in extra:
+    controller.BIAS_MAX = float(extra.pop("bias_max"))
+doc = scene_dict(2, dx, ratio)
+for k, v in extra.items():
+    doc.setdefault(k.split(".")[0], {})[k.split(".")[1]] = v
+sim = Simulation(parse_scene(doc), device="cpu")
+g = 9.81
+def E(s):
+    n = s.n; m = s.m.numpy()[:n].astype(np.float64); v = s.v.numpy()[:n].astype(np.float64); x = s.x.numpy()[:n].astype(np.float64)
+    return 0.5 * np.sum(m * (v * v).sum(1)) + g * np.sum(m * x[:, 1])
+E0 = E(sim.state); t0 = time.time()
+while sim.time < t_end - 1e-9:
+    st = sim.advance(0.05)
+    s = sim.state; n = s.n
+    rb = s.rho_bias.numpy()[:n]; m = s.m.numpy()[:n]
+    print(f"t {sim.time:.2f} n {n} split {sum(a.splits for a in st)} merge {sum(a.merges for a in st)} redist {sum(a.redistributions for a in st)} dE {E(s)-E0:+.1f} "
+          f"bias |.|max {np.abs(rb).max():.1f} mass-wtd mean {np.sum(m*rb)/np.sum(m):+.2f} avg_err {np.mean([a.avg_density_error for a in st]):.2e} its {np.mean([a.iterations for a in st]):.1f} wall {time.time()-t0:.0f}s", flush=True)
