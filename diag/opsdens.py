@@ -43,6 +43,7 @@ def Q(st, rho):
     return np.sum(m * p * (rho - RHO0)) / RHO0**2, np.sum(m * (rho - RHO0)) / RHO0 / np.sum(m)
 names = {("split_kernel", None): "split", ("merge_redistribute_kernel", 0): "merge", ("merge_redistribute_kernel", 1): "redist"}
 acc = {k: np.zeros(4) for k in ("split", "merge", "redist")}
+big = {k: np.zeros(3) for k in ("split", "merge", "redist")}
 det = {k: np.zeros(5) for k in ("split", "merge", "redist")}
 orig_launch = wp.launch
 cur = {}
@@ -68,6 +69,9 @@ def launch(kernel, *a, **k):
     part1 = np.ones(n1, bool); part1[:n0] = part0
     # energy proxy per group: participants (before: their own mass; after: incl. children), others
     e0 = m0 * p0 * (r0 - RHO0) / RHO0**2; e1 = m1 * p1 * (r1 - RHO0) / RHO0**2
+    d = np.abs(r1[part1] - np.concatenate([r0[part0], np.repeat(r0[ns >= 2], ns[ns >= 2] - 1)]) if op == "split" else r1[:n0][part0] - r0[part0]) / RHO0 if op != "merge" else np.abs(r1[:n0][part0 & (m1[:n0] > 0)] - r0[part0 & (m1[:n0] > 0)]) / RHO0
+    if d.size:
+        big[op] += [d.size, np.sum(d > 0.1), np.sum(d > 0.3)]
     det[op] += [e1[part1].sum() - e0[part0].sum(), e1[:n0][~part0].sum() - e0[~part0].sum(),
                 (m1[part1] * (r1[part1] - RHO0)).sum() / RHO0 - (m0[part0] * (r0[part0] - RHO0)).sum() / RHO0,
                 (m1[:n0][~part0] * (r1[:n0][~part0] - r0[~part0])).sum() / RHO0, part0.sum()]
@@ -85,8 +89,10 @@ SIM["model"] = sim.model
 st = sim.state; sim.solver.neighbours(st); sim.solver.density(st)
 rr = dens(st); print("check dens vs solver:", np.abs(rr - st.rho.numpy()[:st.n]).max(), rr.mean())
 g = 9.81
-t_end = 2.6 / np.sqrt(2 * g / 0.4)
+import os
+t_end = float(os.environ.get("T_END", 2.6 / np.sqrt(2 * g / 0.4)))
 while sim.time < t_end - 1e-9:
     sim.advance(0.03)
     print(f"t {sim.time:.2f} " + " | ".join(f"{k}: Qraw {v[0]:+.2f} J Qseen {v[1]:+.2f} J  drho_raw {1e3*v[2]:+.3f} e-3 seen {1e3*v[3]:+.3f}e-3" for k, v in acc.items()), flush=True)
+    print("   participants with |jump| > 10 % / > 30 %: " + " | ".join(f"{k}: {v[1]:.0f} / {v[2]:.0f} of {v[0]:.0f}" for k, v in big.items()), flush=True)
     print("   detail: " + " | ".join(f"{k}: Q part {v[0]:+.2f} others {v[1]:+.2f}  dM(rho err) part {v[2]:+.4f} others {v[3]:+.4f} kg  n {v[4]:.0f}" for k, v in det.items()), flush=True)
