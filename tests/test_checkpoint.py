@@ -322,3 +322,16 @@ def test_resume_with_a_damaged_usd_file_still_completes(tmp_path, capsys, unifor
     frames, full = usd_frames(out / "fluid.usdc"), usd_frames(uniform_full / "fluid.usdc")
     assert sorted(frames) == list(range(9, 31))
     assert all(np.array_equal(frames[t]["position"], full[t]["position"]) for t in frames)
+
+
+def test_state_saved_before_the_density_offset_loads_with_zero_offset():
+    """particle.rho_bias (adaptivity/controller.Adaptivity._bias) came after format 1: a state
+    without it loads, with the offset 0."""
+    import numpy as np
+    from warp_asph.particles import FIELDS
+    from warp_asph.simulation import _saved_particles
+
+    n = 5
+    saved = {f"particle.{f.name}": np.zeros((n, 3) if f.name in ("x", "v", "v_o") else n, dtype=np.float32) for f in FIELDS if f.persistent and f.name != "rho_bias"}
+    data = _saved_particles(saved)
+    assert np.array_equal(data["rho_bias"], np.zeros(n, dtype=np.float32))

@@ -126,6 +126,10 @@ def _saved_particles(saved: dict) -> dict[str, np.ndarray]:
     """The particle fields of a ``Simulation.state_dict()``; every persistent field must be there."""
     from .particles import FIELDS
 
+    saved = dict(saved)
+    if "particle.rho_bias" not in saved and "particle.x" in saved:
+        # added after format 1 was fixed: a state saved before it had no operations' offset (0)
+        saved["particle.rho_bias"] = np.zeros(len(saved["particle.x"]), dtype=np.float32)
     missing = [f.name for f in FIELDS if f.persistent and f"particle.{f.name}" not in saved]
     if missing:
         raise ValueError(f"saved state lacks the particle fields {', '.join(missing)}")
