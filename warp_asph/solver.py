@@ -268,6 +268,23 @@ class Solver:
             lv = self.levels
         self.nl.build(self.grid, state.x, state.h, state.n, h_max, check, levels=lv)
 
+    def walls(self, state: ParticleArrays) -> None:
+        """lambda_i, grad lambda_i and d lambda_i / dh of every wall (SPEC 6): the boxes, then the
+        mesh obstacles where the scene has any."""
+        m = self.model
+        n = state.n
+        wp.launch(
+            iisph.density_walls_kernel,
+            dim=n,
+            inputs=[state.x, state.h, state.cls, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
+            outputs=[state.lam, state.grad_lam, state.wall_dh, state.want_dh],
+            device=m.device,
+        )
+        if m.mesh_obstacles.active:
+            wp.launch(
+                mesh_density_walls, dim=n, inputs=[state.x, state.h, state.want_dh, m.dim, m.mesh_obstacles.params], outputs=[state.lam, state.grad_lam, state.wall_dh], device=m.device
+            )
+
     def density(self, state: ParticleArrays) -> None:
         """rho, Omega, lambda, gw = rho_0 grad lambda and pw of the current pressure, for every
         particle (iisph: three kernels, the walls, the pair sums, the walls' size-gradient term)."""
@@ -275,17 +292,11 @@ class Solver:
         nl = self.nl
         n = state.n
         walls = [m.params, m.obstacles_lo, m.obstacles_hi, m.tables, m.mesh_obstacles.params]
-        wp.launch(
-            iisph.density_walls_kernel, dim=n, inputs=[state.x, state.h, state.cls] + walls[:4], outputs=[state.lam, state.grad_lam, state.wall_dh, state.want_dh], device=m.device
-        )
-        if m.mesh_obstacles.active:
-            wp.launch(
-                mesh_density_walls, dim=n, inputs=[state.x, state.h, state.want_dh, m.dim, walls[4]], outputs=[state.lam, state.grad_lam, state.wall_dh], device=m.device
-            )
+        self.walls(state)
         wp.launch(
             iisph.density_pairs_kernel,
             dim=n,
-            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.phi, state.lam, state.wall_dh, state.p, m.params],
+            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.rho_bias, state.phi, state.lam, state.wall_dh, state.p, m.params],
             outputs=[state.rho, state.omega, state.size_grad, state.pw],
             device=m.device,
         )
