@@ -119,3 +119,47 @@ def test_next_step_cap_follows_the_solve(iterations, expected):
     wp.launch(iisph.dt_control_kernel, dim=1, inputs=[it, 100, 1.1, 0.5, dt], outputs=[cap, warm], device=DEVICE)
     assert cap.numpy()[0] == pytest.approx(expected, rel=1e-6)
     assert warm.numpy()[0] == pytest.approx(0.5)  # the warm start's share after the first solve
+
+
+def test_cfl_step_is_the_minimum_over_every_particle():
+    """cfl_kernel's 256 partial minima (iisph.slots_min): the step is cfl min_i h_i / max(|v_i|, v_floor)
+    (SPEC 5) over every particle, the fastest one included wherever it sits in the arrays."""
+    scene = _column(0.01, 0.2, solver={"dt_max": 1.0, "dt_start": 1.0, "dt_min": 1e-9})
+    sim = Simulation(scene, device=DEVICE)
+    n = sim.particle_count
+    rng = np.random.default_rng(3)
+    for k in (0, 7, n // 2 + 5, n - 1):  # the fastest particle in different slots
+        v = rng.normal(0.0, 0.3, (n, 2)).astype(np.float32)
+        v[k] = (5.0, -3.0)
+        sim.set_velocity(v)
+        sim.solver.dt_cap.fill_(1.0)
+        dt = sim.solver.compute_dt(sim.state)
+        cfg = scene.solver
+        h = sim.state.numpy("h")[:n].astype(np.float64)
+        speed = np.maximum(np.linalg.norm(v.astype(np.float64), axis=1), cfg.velocity_floor)
+        expected = cfg.cfl * np.min(h / speed)
+        assert dt == pytest.approx(expected, rel=1e-6), (k, dt, expected)
+
+
+def test_device_loop_lists_grow_with_headroom():
+    """Solver.advance_to grows the pair lists to LIST_GROWTH x the frame's count, not to the
+    1.5 x headroom itself: growing to exactly 1.5 x reallocated them, and on CUDA re-captured the
+    step's graph (tens of ms), in every frame whose pair count had risen (docs/performance.md,
+    session 12).  A collapsing column, 20 frames from short lists: reallocated at most twice."""
+    from warp_asph import solver as solver_mod
+
+    sim = Simulation(_column(0.01, 0.2), device=DEVICE)
+    nl = sim.solver.nl
+    sim.advance(0.01)
+    # start from lists too short for the next frame, as after a change of particle counts
+    nl.pair_capacity = 0
+    nl.reserve(nl.capacity, 1)
+    caps = [nl.pair_capacity]
+    for _ in range(20):
+        sim.advance(0.01)
+        caps.append(nl.pair_capacity)
+        # the headroom the device loop needs is there at every frame start
+        assert nl.pair_capacity >= min(solver_mod.LIST_HEADROOM * int(nl.total.numpy()[0]) * 0.99, nl.capped_pairs(2**31, sim.particle_count))
+    grows = sum(1 for a, b in zip(caps, caps[1:]) if b != a)
+    print("pair capacities:", sorted(set(caps)))
+    assert grows <= 2, caps
