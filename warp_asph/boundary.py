@@ -305,6 +305,14 @@ def box_fraction_dh(x: wp.vec3, h: float, lo: wp.vec3, hi: wp.vec3, dim: int, ta
 
 
 @wp.func
+def wall_box(b: int, domain_corner: wp.vec3, obstacle_corners: wp.array(dtype=wp.vec3)) -> wp.vec3:
+    """Corner of wall box b: b = 0 the domain box, b > 0 obstacle b - 1 (wall_density's loop)."""
+    if b == 0:
+        return domain_corner
+    return obstacle_corners[b - 1]
+
+
+@wp.func
 def wall_density(
     x: wp.vec3,
     h: float,
@@ -319,12 +327,7 @@ def wall_density(
     # the domain box (b = 0) and the obstacles in one loop: one inlined box_fraction
     out = wp.vec4(0.0)
     for b in range(obstacles_lo.shape[0] + 1):
-        lo = domain_lo
-        hi = domain_hi
-        if b > 0:
-            lo = obstacles_lo[b - 1]
-            hi = obstacles_hi[b - 1]
-        f = box_fraction(x, h, lo, hi, dim, tab)
+        f = box_fraction(x, h, wall_box(b, domain_lo, obstacles_lo), wall_box(b, domain_hi, obstacles_hi), dim, tab)
         if b == 0:
             out = wp.vec4(1.0 - f[0], -f[1], -f[2], -f[3])
         else:
@@ -345,12 +348,7 @@ def wall_density_dh(
 ) -> float:
     out = float(0.0)
     for b in range(obstacles_lo.shape[0] + 1):
-        lo = domain_lo
-        hi = domain_hi
-        if b > 0:
-            lo = obstacles_lo[b - 1]
-            hi = obstacles_hi[b - 1]
-        f = box_fraction_dh(x, h, lo, hi, dim, tab)
+        f = box_fraction_dh(x, h, wall_box(b, domain_lo, obstacles_lo), wall_box(b, domain_hi, obstacles_hi), dim, tab)
         if b == 0:
             out = -f
         else:

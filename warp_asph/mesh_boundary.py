@@ -509,6 +509,31 @@ def _half_space_dh(c: wp.vec4, h: float, mw: MeshWalls) -> float:
 
 
 @wp.func
+def combine_walls(b: wp.vec4, m: wp.vec4, union: int) -> wp.vec4:
+    """(lambda, grad lambda) of the boxes b and of the mesh walls m together: their sum capped at 1,
+    or with combine_union the union of independent solids, 1 - (1 - lb)(1 - lm) (product rule)."""
+    if union == 0:
+        s = b + m
+        if s[0] > 1.0:
+            s[0] = 1.0
+        return s
+    lb = b[0]
+    lm = m[0]
+    gb = wp.vec3(b[1], b[2], b[3])
+    gm = wp.vec3(m[1], m[2], m[3])
+    g = (1.0 - lm) * gb + (1.0 - lb) * gm
+    return wp.vec4(lb + lm - lb * lm, g[0], g[1], g[2])
+
+
+@wp.func
+def combine_walls_dh(db: float, dm: float, lb: float, lm: float, union: int) -> float:
+    """d lambda / dh of combine_walls from the boxes' (db, lambda lb) and the mesh's (dm, lm)."""
+    if union == 0:
+        return db + dm
+    return (1.0 - lm) * db + (1.0 - lb) * dm
+
+
+@wp.func
 def walls_density(
     x: wp.vec3,
     h: float,
@@ -527,19 +552,7 @@ def walls_density(
     c = mesh_closest(x, h, dim, mw)
     if c[0] > 1.0e29:
         return b  # no mesh face within the support
-    m = _half_space(c, h, mw)
-    if mw.combine_union == 0:
-        s = b + m
-        if s[0] > 1.0:
-            s[0] = 1.0
-        return s
-    # union of independent solids: lambda = 1 - (1 - lb)(1 - lm), gradient by the product rule
-    lb = b[0]
-    lm = m[0]
-    gb = wp.vec3(b[1], b[2], b[3])
-    gm = wp.vec3(m[1], m[2], m[3])
-    g = (1.0 - lm) * gb + (1.0 - lb) * gm
-    return wp.vec4(lb + lm - lb * lm, g[0], g[1], g[2])
+    return combine_walls(b, _half_space(c, h, mw), mw.combine_union)
 
 
 @wp.func
@@ -561,12 +574,10 @@ def walls_density_dh(
     c = mesh_closest(x, h, dim, mw)
     if c[0] > 1.0e29:
         return db
-    dm = _half_space_dh(c, h, mw)
-    if mw.combine_union == 0:
-        return db + dm
-    lm = _table(mw.lam, c[0] / h, mw.n)
-    lb = wall_density(x, h, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi, tab)[0]
-    return (1.0 - lm) * db + (1.0 - lb) * dm
+    lb = float(0.0)
+    if mw.combine_union != 0:
+        lb = wall_density(x, h, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi, tab)[0]
+    return combine_walls_dh(db, _half_space_dh(c, h, mw), lb, _table(mw.lam, c[0] / h, mw.n), mw.combine_union)
 
 
 @wp.kernel
@@ -592,28 +603,13 @@ def density_mesh_walls_kernel(
     if c[0] > 1.0e29:
         return  # no mesh face within the support: the boxes' values stand
     gb = grad_lam[i]
-    b = wp.vec4(lam[i], gb[0], gb[1], gb[2])
+    lb = lam[i]
     m = _half_space(c, hi, mw)
-    lb = b[0]
-    if mw.combine_union == 0:
-        s = b + m
-        if s[0] > 1.0:
-            s[0] = 1.0
-    else:
-        lm = m[0]
-        gm = wp.vec3(m[1], m[2], m[3])
-        g = (1.0 - lm) * gb + (1.0 - lb) * gm
-        s = wp.vec4(lb + lm - lb * lm, g[0], g[1], g[2])
+    s = combine_walls(wp.vec4(lb, gb[0], gb[1], gb[2]), m, mw.combine_union)
     lam[i] = s[0]
     grad_lam[i] = wp.vec3(s[1], s[2], s[3])
     if want_dh[i] == 1:
-        db = wall_dh[i]
-        dm = _half_space_dh(c, hi, mw)
-        if mw.combine_union == 0:
-            wall_dh[i] = db + dm
-        else:
-            lm2 = _table(mw.lam, c[0] / hi, mw.n)
-            wall_dh[i] = (1.0 - lm2) * db + (1.0 - lb) * dm
+        wall_dh[i] = combine_walls_dh(wall_dh[i], _half_space_dh(c, hi, mw), lb, m[0], mw.combine_union)
 
 
 # ---------------------------------------------------------------------------

@@ -18,8 +18,7 @@ import warp as wp
 from . import iisph
 from .boundary import enforce_walls, make_tables
 from .neighbors import LevelGrids, NeighbourLists
-from .mesh_boundary import MeshObstacles, enforce_mesh_walls
-from .mesh_boundary import density_mesh_walls_kernel as mesh_density_walls
+from .mesh_boundary import MeshObstacles, density_mesh_walls_kernel, enforce_mesh_walls
 from .particles import ParticleArrays
 from .scene import Scene
 from .kernels import ETA
@@ -230,6 +229,14 @@ class Solver:
             return 0.0
         return cfg.gravity_tolerance * g / h
 
+    def _cfl_minima(self, state: ParticleArrays) -> None:
+        """SPEC 5's CFL bound of every particle into dt_slots (iisph.cfl_kernel), reduced by the
+        one-thread kernel after it (clamp_dt_kernel, fit_dt_kernel)."""
+        cfg = self.model.scene.solver
+        dev = self.model.device
+        wp.launch(iisph.dt_slots_start_kernel, dim=self.dt_slots.shape[0], outputs=[self.dt_slots], device=dev)
+        wp.launch(iisph.cfl_kernel, dim=state.n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt_slots], device=dev)
+
     def compute_dt(self, state: ParticleArrays, dt_limit: float = float("inf")) -> float:
         """CFL time step (SPEC 5) on the device, then fitted to dt_limit (the frame boundary); returns it.
 
@@ -238,9 +245,7 @@ class Solver:
         density error within one step (velocity ~ error / dt).
         """
         cfg = self.model.scene.solver
-        n = state.n
-        self.dt_slots.fill_(1.0e30)
-        wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt_slots], device=self.model.device)
+        self._cfl_minima(state)
         wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[self.dt_slots, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=self.model.device)
         dt = float(self.dt.numpy()[0])
         if dt_limit <= dt * 1.0001:
@@ -282,7 +287,7 @@ class Solver:
         )
         if m.mesh_obstacles.active:
             wp.launch(
-                mesh_density_walls, dim=n, inputs=[state.x, state.h, state.want_dh, m.dim, m.mesh_obstacles.params], outputs=[state.lam, state.grad_lam, state.wall_dh], device=m.device
+                density_mesh_walls_kernel, dim=n, inputs=[state.x, state.h, state.want_dh, m.dim, m.mesh_obstacles.params], outputs=[state.lam, state.grad_lam, state.wall_dh], device=m.device
             )
 
     def density(self, state: ParticleArrays) -> None:
@@ -439,9 +444,7 @@ class Solver:
         m = self.model
         cfg = m.scene.solver
         dev = m.device
-        n = state.n
-        wp.launch(iisph.dt_slots_start_kernel, dim=self.dt_slots.shape[0], outputs=[self.dt_slots], device=dev)
-        wp.launch(iisph.cfl_kernel, dim=n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt_slots], device=dev)
+        self._cfl_minima(state)
         wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.dt_slots, self.t, self.t_end, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_last, self.dt_cap], device=dev)
         self.neighbours(state, check=False)
         self._predict(state)

@@ -1,18 +1,15 @@
 """Momentum and KE that the SPEC 5 velocity blending changes in integrate_kernel (against the
 unblended v_adv + dt a_p), summed over the run; and sum m dt a_p (the fluid's pressure impulse)."""
 import sys, json
-sys.path.insert(0, "benchmarks")
+sys.path.insert(0, __import__("os").path.dirname(__file__))
 import numpy as np
 import warp as wp
-from dam_break_scenes import scene_dict
+from _common import dam_break_doc
 from warp_asph import Simulation
 from warp_asph.scene import parse_scene
 from warp_asph import solver as sm
 dx, ratio = float(sys.argv[1]), int(sys.argv[2])
-extra = json.loads(sys.argv[3]) if len(sys.argv) > 3 else {}
-doc = scene_dict(2, dx, ratio)
-for k, v in extra.items():
-    doc.setdefault(k.split(".")[0], {})[k.split(".")[1]] = v
+doc = dam_break_doc(dx, ratio, sys.argv[3] if len(sys.argv) > 3 else None)
 acc = np.zeros(5)
 orig = wp.launch
 def launch(kernel, *a, **k):

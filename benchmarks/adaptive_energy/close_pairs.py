@@ -1,12 +1,10 @@
 import sys, numpy as np
-sys.path.insert(0, "benchmarks")
-from dam_break_scenes import scene_dict
+sys.path.insert(0, __import__("os").path.dirname(__file__))
+from _common import dam_break_doc
 from warp_asph import Simulation
 from warp_asph.scene import parse_scene
 dx, ratio, off = float(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
-doc = scene_dict(2, dx, ratio)
-if ratio > 1:
-    doc["adaptivity"]["density_offset"] = off
+doc = dam_break_doc(dx, ratio, {"adaptivity.density_offset": off} if ratio > 1 else None)
 sim = Simulation(parse_scene(doc), device="cpu")
 worst = []
 while sim.time < 0.37:

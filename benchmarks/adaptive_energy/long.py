@@ -1,8 +1,8 @@
 """Long dam break (past the wall impact): particle count, operations, energy, offset statistics."""
 import sys, json, time
-sys.path.insert(0, "benchmarks")
+sys.path.insert(0, __import__("os").path.dirname(__file__))
 import numpy as np
-from dam_break_scenes import scene_dict
+from _common import dam_break_doc, energy
 from warp_asph import Simulation
 from warp_asph.scene import parse_scene
 dx, ratio, t_end = float(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
@@ -10,14 +10,11 @@ extra = json.loads(sys.argv[4]) if len(sys.argv) > 4 else {}
 from warp_asph.adaptivity import controller
 if "bias_max" in extra:
     controller.BIAS_MAX = float(extra.pop("bias_max"))
-doc = scene_dict(2, dx, ratio)
-for k, v in extra.items():
-    doc.setdefault(k.split(".")[0], {})[k.split(".")[1]] = v
+doc = dam_break_doc(dx, ratio, extra)
 sim = Simulation(parse_scene(doc), device="cpu")
 g = 9.81
 def E(s):
-    n = s.n; m = s.m.numpy()[:n].astype(np.float64); v = s.v.numpy()[:n].astype(np.float64); x = s.x.numpy()[:n].astype(np.float64)
-    return 0.5 * np.sum(m * (v * v).sum(1)) + g * np.sum(m * x[:, 1])
+    return sum(energy(s))
 E0 = E(sim.state); t0 = time.time()
 while sim.time < t_end - 1e-9:
     st = sim.advance(0.05)

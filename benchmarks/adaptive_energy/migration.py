@@ -1,7 +1,7 @@
-import sys; sys.path.insert(0, "benchmarks")
+import sys; sys.path.insert(0, __import__("os").path.dirname(__file__))
 import numpy as np, json
 from scipy import ndimage
-from dam_break_scenes import scene_dict
+from _common import scene_dict
 from warp_asph import Simulation
 from warp_asph.scene import parse_scene
 ratio = int(sys.argv[1])

@@ -1,10 +1,10 @@
 """Density jump and 'released compression energy' Q = sum m p (rho - rho0)/rho0^2 created by each
 adaptivity op type (split, merge, redistribute), raw density (no blending) and seen (blended)."""
 import sys, json
-sys.path.insert(0, "benchmarks")
+sys.path.insert(0, __import__("os").path.dirname(__file__))
 import numpy as np
 from scipy.spatial import cKDTree
-from dam_break_scenes import scene_dict
+from _common import dam_break_doc
 from warp_asph import Simulation
 from warp_asph.scene import parse_scene
 from warp_asph.adaptivity import controller
@@ -13,9 +13,7 @@ from warp_asph.kernels import w_np
 import warp as wp
 dx, ratio = float(sys.argv[1]), int(sys.argv[2])
 extra = json.loads(sys.argv[3]) if len(sys.argv) > 3 and sys.argv[3].startswith("{") else {}
-doc = scene_dict(2, dx, ratio)
-for k, v in extra.items():
-    doc.setdefault(k.split(".")[0], {})[k.split(".")[1]] = v
+doc = dam_break_doc(dx, ratio, extra)
 scene = parse_scene(doc)
 RHO0 = scene.fluid.rest_density
 SIM = {}

@@ -1,15 +1,12 @@
 import sys, time, json
-sys.path.insert(0, "benchmarks")
+sys.path.insert(0, __import__("os").path.dirname(__file__))
 import numpy as np
-from dam_break_scenes import scene_dict
+from _common import dam_break_doc
 from warp_asph import Simulation
 from warp_asph.scene import parse_scene
 from warp_asph.validation import surge_front, front_errors
 dx, ratio = float(sys.argv[1]), int(sys.argv[2])
-extra = json.loads(sys.argv[3]) if len(sys.argv) > 3 else {}
-doc = scene_dict(2, dx, ratio)
-for k, v in extra.items():
-    doc.setdefault(k.split(".")[0], {})[k.split(".")[1]] = v
+doc = dam_break_doc(dx, ratio, sys.argv[3] if len(sys.argv) > 3 else None)
 scene = parse_scene(doc)
 sim = Simulation(scene, device="cpu")
 a, g = 0.4, 9.81
