@@ -126,13 +126,16 @@ def test_resume_uniform_bit_identical(tmp_path, uniform_full, layout):
 
 
 def test_resume_adaptive_bit_identical(tmp_path, adaptive_full):
-    """Adaptive (splits after the stop: the split rotations' RNG counter must be restored)."""
+    """Adaptive (splits after the stop: the split rotations' RNG counter must be restored).
+
+    Stopped after frame 1, before the column's burst of splits in frame 2 (about 30; the later
+    frames split a few particles or none, depending on the particle order)."""
     rows = metrics(adaptive_full)
-    assert sum(r["splits"] for r in rows[5:]) > 0  # the resumed part does split
+    assert sum(r["splits"] for r in rows[2:]) > 10  # the resumed part does split
     scene = scene_of(ADAPTIVE, tmp_path)
     out = tmp_path / "stopped"
-    s = run_scene(scene, out, device=DEVICE, log=None, control=RunControl(stop_after_frame=4))
-    assert s["status"] == "interrupted" and read_checkpoint(out).frame == 4
+    s = run_scene(scene, out, device=DEVICE, log=None, control=RunControl(stop_after_frame=1))
+    assert s["status"] == "interrupted" and read_checkpoint(out).frame == 1
     resume_run(out, log=None)
     assert_same_run(adaptive_full, out)
 

@@ -199,6 +199,8 @@ def density_pairs_kernel(
     wall_dh: wp.array(dtype=float),
     p: wp.array(dtype=float),
     fp: FluidParams,
+    bias_set: int,
+    max_bias: float,
     rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
     size_grad: wp.array(dtype=wp.vec3),
@@ -207,7 +209,11 @@ def density_pairs_kernel(
     """rho_i = sum_j m_j W(r_ij, h_ij) + rho_0 lambda_i; Omega_i of SPEC (7); near a wall, the
     gradient of the optimal-size field that density_size_term_kernel turns into the wall term;
     and pw_i = P_i of the pressure the step starts from, for advect_kernel's pairing term
-    (iisph_setup overwrites it with the warm start's)."""
+    (iisph_setup overwrites it with the warm start's).
+
+    bias_set = 1: the first density after the adaptivity operations (controller.Adaptivity._bias):
+    rho holds every particle's density before them, and the offset becomes kernel sum - rho
+    (clamped at +-max_bias), so that this density equals it; rho_bias is written."""
     i = wp.tid()
     xi = x[i]
     hi = h[i]
@@ -259,7 +265,12 @@ def density_pairs_kernel(
         om = wp.clamp(om, fp.omega_min, fp.omega_max)
     # the density jump the adaptivity operations made without moving matter (controller.py,
     # adaptivity_bias_*_kernel): not a compression, so the pressure must not remove it
-    rho_i -= rho_bias[i]
+    if bias_set == 1:
+        bi = wp.clamp(rho_i - rho[i], -max_bias, max_bias)
+        rho_bias[i] = bi
+        rho_i -= bi
+    else:
+        rho_i -= rho_bias[i]
     # SPEC (4): particles made by a split or merge blend towards the pre-operation density
     b = beta[i]
     if b > 0.0:
@@ -313,27 +324,6 @@ def adaptivity_bias_pre_kernel(
     b = decay * rho_bias[i]
     rho_bias[i] = b
     rho[i] = raw_density(i, nbr_start, nbr_end, nbr, x, m, h, lam, fp) - b
-
-
-@wp.kernel
-def adaptivity_bias_post_kernel(
-    nbr_start: wp.array(dtype=wp.int32),
-    nbr_end: wp.array(dtype=wp.int32),
-    nbr: wp.array(dtype=wp.int32),
-    x: wp.array(dtype=wp.vec3),
-    m: wp.array(dtype=float),
-    h: wp.array(dtype=float),
-    lam: wp.array(dtype=float),
-    rho: wp.array(dtype=float),
-    fp: FluidParams,
-    max_bias: float,
-    rho_bias: wp.array(dtype=float),
-):
-    """After the operations: the offset is whatever keeps rho_i = its value before them (split
-    children inherit the parent's, merge / redistribution receivers keep theirs)."""
-    i = wp.tid()
-    b = raw_density(i, nbr_start, nbr_end, nbr, x, m, h, lam, fp) - rho[i]
-    rho_bias[i] = wp.clamp(b, -max_bias, max_bias)
 
 
 @wp.kernel

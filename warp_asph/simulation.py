@@ -213,7 +213,8 @@ class Simulation:
 
         Every persistent field of the ``particles.FIELDS`` registry (n rows each),
         the id counter, time and step count, the hash-grid cell size h_max, whether
-        the hash grid is current (the adaptivity stage leaves it so), the step
+        the hash grid is current (the adaptivity stage leaves it so), whether the
+        next density pass sets the operations' density offset, the step
         control's cap on the next step, and the adaptivity controller's counters (the split rotations are seeded from
         ``seed`` and ``step_index``).  ``Simulation(scene, device, saved=d)``
         continues from it as if never interrupted.
@@ -227,6 +228,9 @@ class Simulation:
         out["solver.grid_valid"] = np.array(bool(self.solver.grid_valid))
         out["solver.dt_cap"] = self.solver.dt_cap.numpy().copy()  # the step control's next cap
         out["solver.warm"] = self.solver.warm.numpy().copy()  # the warm start's share (1 before the first step)
+        # the operations' density offset is set by the next density pass (Solver.bias_pending)
+        out["solver.bias_pending"] = np.array(bool(self.solver.bias_pending))
+        out["solver.bias_max"] = np.array(self.solver.bias_max, dtype=np.float64)
         out["dimension"] = np.array(self.dim, dtype=np.int64)
         out["adaptive"] = np.array(self.adaptive)
         ad = self.solver.adaptivity
@@ -260,6 +264,9 @@ class Simulation:
         # the warm start's share: 1 only before the first step (checkpoints without it were past it)
         warm = saved["solver.warm"] if "solver.warm" in saved else [self.scene.solver.warm_start]
         self.solver.warm.assign(np.asarray(warm, dtype=np.float32))
+        # checkpoints from before session 13 set the offset at the end of the adaptivity stage
+        self.solver.bias_pending = bool(saved["solver.bias_pending"]) if "solver.bias_pending" in saved else False
+        self.solver.bias_max = float(saved["solver.bias_max"]) if "solver.bias_max" in saved else 0.0
         if bool(saved["solver.grid_valid"]):
             # the same build on the same positions and cell size as at the end of the saved step
             self.solver.neighbours(self.state)

@@ -173,6 +173,11 @@ class Solver:
         self.lists_overflowed = 0
         #: CUDA graphs captured by advance_to (one per change of the arrays it points at)
         self.graph_captures = 0
+        #: the adaptivity operations ran since the last density: the next density sets their
+        #: offset rho_bias (iisph.density_pairs_kernel bias_set; controller.Adaptivity._bias), clamped
+        #: at +-bias_max [kg/m^d]
+        self.bias_pending = False
+        self.bias_max = 0.0
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
@@ -301,10 +306,12 @@ class Solver:
         wp.launch(
             iisph.density_pairs_kernel,
             dim=n,
-            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.rho_bias, state.phi, state.lam, state.wall_dh, state.p, m.params],
+            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.rho_bias, state.phi, state.lam, state.wall_dh, state.p, m.params,
+                    1 if self.bias_pending else 0, self.bias_max],
             outputs=[state.rho, state.omega, state.size_grad, state.pw],
             device=m.device,
-        )
+        )  # fmt: skip
+        self.bias_pending = False
         wp.launch(
             iisph.density_size_term_kernel,
             dim=n,

@@ -147,7 +147,19 @@ class Adaptivity:
         solver.density(state)
 
     def apply(self, solver, state: ParticleArrays) -> AdaptivityCounters:
-        """One adaptivity stage on the state after integration; leaves a valid hash grid."""
+        """One adaptivity stage on the state after integration; leaves a valid hash grid.
+
+        First the spatial reordering (Solver.reorder_particles): splits append their children
+        at the end of the arrays and compaction closes the merges' gaps, so without it the
+        index order of a host-stepped adaptive run decays from the seed's, and every neighbour
+        loop gathers from scattered memory (H200, 389 k particles at 1:10, never reordered: a
+        list build took 2.4 x the time per candidate of the reordered uniform 1 M run, a
+        pressure sweep 6.7 x the time per particle; list padding 1.21 against 1.10;
+        docs/performance.md, session 13).  This stage builds
+        the lists right after it, so the sort costs no extra build.
+        """
+        if solver.reorder and state.n > 1:
+            solver.reorder_particles(state)
         solver.neighbours(state)
         self.surface_distance(solver, state)
         return self.distribute(solver, state)
@@ -163,7 +175,7 @@ class Adaptivity:
         self.children_total.zero_()
         n = state.n
         if self.bias_decay is not None:
-            self._bias(solver, state, pre=True)
+            self._bias(solver, state)
         wp.launch(
             ops.classify_kernel,
             dim=n,
@@ -206,13 +218,19 @@ class Adaptivity:
             self.update_h_max(state)
             solver.neighbours(state)
             if self.bias_decay is not None:
-                self._bias(solver, state, pre=False)
+                # after the operations the offset is kernel sum - rho (rho holds every particle's
+                # density before them): the next step's density pass sets it (density_pairs_kernel,
+                # bias_set), the same kernel sum on the same positions and lists, so no pair loop
+                # of its own (a raw-density pass and the walls per step: about 0.6 ms at 389 k
+                # particles on the H200, session 12 profile)
+                solver.bias_pending = True
+                solver.bias_max = self.bias_max * self.model.rest_density
         # else no particle moved, appeared or changed mass: the grid and lists built on the
         # current positions stand (a list build is 2.6 ms at 390 k particles of mixed sizes
         # on the H200, two per adaptive step; docs/performance.md, session 12)
         return AdaptivityCounters(int(c[0]), int(c[1]), int(c[2]))
 
-    def _bias(self, solver, state: ParticleArrays, pre: bool) -> None:
+    def _bias(self, solver, state: ParticleArrays) -> None:
         """The operations' density offset rho_bias (iisph.density_pairs_kernel subtracts it).
 
         A split, merge or redistribution changes the kernel sum of the particles it touches and
@@ -221,20 +239,18 @@ class Adaptivity:
         biased), redistribution receivers move towards their donor.  Left to the pressure solve,
         each such jump is removed by an expansion against the pressure, work that went into
         kinetic energy (2-D dam break 5 mm 1:100: +63 J from splits, +35 J from
-        redistributions by t = 0.39 s, benchmarks/adaptive_energy/opsdens.py).  Before the operations (pre):
-        offset *= decay, rho = kernel sum - offset; after them: offset = kernel sum - rho, so
-        that every particle's density is unchanged by the operations; the offset then fades
-        by the decay per step.  Density only: mass and momentum are untouched.
+        redistributions by t = 0.39 s, benchmarks/adaptive_energy/opsdens.py).  Before the operations
+        (here): offset *= decay, rho = kernel sum - offset; after them (the next density pass,
+        Solver.bias_pending): offset = kernel sum - rho, so that every particle's density is
+        unchanged by the operations; the offset then fades by the decay per step.  Density
+        only: mass and momentum are untouched.
         """
         m = self.model
         n = state.n
         nl = solver.nl
         solver.walls(state)
         head = [nl.start, nl.end, nl.index, state.x, state.m, state.h, state.lam]
-        if pre:
-            wp.launch(iisph.adaptivity_bias_pre_kernel, dim=n, inputs=head + [m.params, self.bias_decay], outputs=[state.rho_bias, state.rho], device=self.device)
-        else:
-            wp.launch(iisph.adaptivity_bias_post_kernel, dim=n, inputs=head + [state.rho, m.params, self.bias_max * m.rest_density], outputs=[state.rho_bias], device=self.device)
+        wp.launch(iisph.adaptivity_bias_pre_kernel, dim=n, inputs=head + [m.params, self.bias_decay], outputs=[state.rho_bias, state.rho], device=self.device)
 
     def compact(self, state: ParticleArrays) -> None:
         """Remove merged particles: exclusive scan of keep flags, scatter of every persistent field."""
