@@ -330,11 +330,7 @@ _EMIT_SETS = {"x", "v", "m", "h", "rho", "p", "omega", "id", "beta", "cls", "phi
 
 def compact_deleted(state) -> int:
     """Remove particles with deleted = 1 (exclusive scan of keep flags, gather of every persistent field)."""
-    n = state.n
-    dev = state.device
-    wp.launch(ops.keep_flags_kernel, dim=n, inputs=[state.deleted], outputs=[state.keep], device=dev)
-    wp.utils.array_scan(state.keep[:n], state.scan[:n], inclusive=False)
-    wp.launch(ops.scatter_index_kernel, dim=n, inputs=[state.keep[:n], state.scan[:n]], outputs=[state.perm, state.count], device=dev)
+    ops.compaction_index(state)
     new_n = int(state.count.numpy()[0])
     state.permute(state.perm, new_n)
     return new_n

@@ -987,6 +987,15 @@ def fit_dt_kernel(
 
 
 @wp.kernel
+def step_stats_kernel(it: wp.array(dtype=wp.int32), err_avg: wp.array(dtype=float), err_max: wp.array(dtype=float), out: wp.array(dtype=wp.float64)):
+    """The host step's statistics (iterations, average and largest density error) in one array:
+    one host read instead of three."""
+    out[0] = wp.float64(it[0])
+    out[1] = wp.float64(err_avg[0])
+    out[2] = wp.float64(err_max[0])
+
+
+@wp.kernel
 def end_step_kernel(
     dt: wp.array(dtype=float),
     last: wp.array(dtype=wp.int32),

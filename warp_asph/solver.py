@@ -178,6 +178,8 @@ class Solver:
         #: at +-bias_max [kg/m^d]
         self.bias_pending = False
         self.bias_max = 0.0
+        #: iisph.step_stats_kernel's output for the host step (iterations, average and largest error)
+        self.step_stats = wp.zeros(3, dtype=wp.float64, device=dev)
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
@@ -351,11 +353,16 @@ class Solver:
         self._predict(state)
         self.pressure_solve(state)
         self._finish_step(state)
-        # the solve's statistics, read once the integration is queued (the first read waits for it)
-        stats = StepStats(dt_host, int(self.it.numpy()[0]), float(self.err_avg.numpy()[0]), float(self.err_last_max.numpy()[0]))
+        wp.launch(iisph.step_stats_kernel, dim=1, inputs=[self.it, self.err_avg, self.err_last_max], outputs=[self.step_stats], device=self.model.device)
+        c = None
         if self.adaptivity is not None:
+            # queued behind the solve: the host launches the stage while the GPU still solves
             c = self.adaptivity.apply(self, state)
             self.grid_valid = True
+        # the solve's statistics, one read at the end of the step
+        s = self.step_stats.numpy()
+        stats = StepStats(dt_host, int(s[0]), float(s[1]), float(s[2]))
+        if c is not None:
             stats.splits, stats.merges, stats.redistributions = c.splits, c.merges, c.redistributions
         return stats
 

@@ -103,7 +103,9 @@ class Adaptivity:
         self.counters = wp.zeros(4, dtype=wp.int32, device=self.device)
         #: mass_extrema_kernel's partial (min m, max m, max h), one row per slot
         self.extrema = wp.zeros((256, 3), dtype=float, device=self.device)
-        self._extrema_start = np.tile(np.array([1e30, 0.0, 0.0], dtype=np.float32), (256, 1))
+        self._extrema_start = wp.array(np.tile(np.array([1e30, 0.0, 0.0], dtype=np.float32), (256, 1)), dtype=float, device=self.device)
+        #: stage_summary_kernel's output: counters, particle count, mass range (one host read per stage)
+        self.summary = wp.zeros(8, dtype=wp.float64, device=self.device)
         self.surface = SurfaceDistance(self.device, 1)
         self.seed = seed
         self.step_index = 0
@@ -116,13 +118,16 @@ class Adaptivity:
     # ------------------------------------------------------------------
     def update_h_max(self, state: ParticleArrays) -> tuple[float, float, float]:
         """Largest support radius (hash grid cell) and the mass range, from the device."""
-        self.extrema.assign(self._extrema_start)
-        wp.launch(ops.mass_extrema_kernel, dim=state.n, inputs=[state.m, state.h], outputs=[self.extrema], device=self.device)
+        wp.copy(self.extrema, self._extrema_start)
+        wp.launch(ops.mass_extrema_kernel, dim=state.n, inputs=[state.m, state.h, state.deleted, 0], outputs=[self.extrema], device=self.device)
         e = self.extrema.numpy()
         mn, mx, hmax = float(e[:, 0].min()), float(e[:, 1].max()), float(e[:, 2].max())
-        self.model.set_h_max(hmax, float(support_radius(mn, self.model.rest_density, self.model.dim)))
-        self.params.h_max = hmax
+        self._set_h_max(mn, hmax)
         return mn, mx, hmax
+
+    def _set_h_max(self, m_min: float, h_max: float) -> None:
+        self.model.set_h_max(h_max, float(support_radius(m_min, self.model.rest_density, self.model.dim)))
+        self.params.h_max = h_max
 
     def surface_distance(self, solver, state: ParticleArrays, initial: bool = False) -> None:
         m = self.model
@@ -198,7 +203,9 @@ class Adaptivity:
                 ],
                 device=dev,
             )  # fmt: skip
-            state.sync_count()
+            # every requested child was placed (the capacity was grown for them above; a
+            # refusal is counted and raised below): the count is n + need without a read
+            state.n = n + need
         n = state.n
         state.deleted.zero_()
         for mode in (0, 1):
@@ -209,13 +216,20 @@ class Adaptivity:
                 outputs=[state.x, state.v, state.m, state.h, state.rho_o, state.v_o, state.claim, state.deleted, self.counters],
                 device=dev,
             )
-        c = self.counters.numpy()
+        # the counters, the survivors' count (compaction index) and their mass range, read at once
+        # (three host reads before: each drains the GPU's queue while the host waits)
+        wp.copy(self.extrema, self._extrema_start)
+        wp.launch(ops.mass_extrema_kernel, dim=n, inputs=[state.m, state.h, state.deleted, 1], outputs=[self.extrema], device=dev)
+        ops.compaction_index(state)
+        wp.launch(ops.stage_summary_kernel, dim=1, inputs=[self.counters, state.count, self.extrema], outputs=[self.summary], device=dev)
+        summary = self.summary.numpy()
+        c = summary[:4].astype(np.int64)
         if c[3] != 0:
             raise RuntimeError(f"{c[3]} splits found no capacity (capacity {state.capacity}, n {n})")
         if c[1] > 0:
-            self.compact(state)
+            state.permute(state.perm, int(summary[4]))
         if c[0] or c[1] or c[2]:
-            self.update_h_max(state)
+            self._set_h_max(float(summary[5]), float(summary[7]))
             solver.neighbours(state)
             if self.bias_decay is not None:
                 # after the operations the offset is kernel sum - rho (rho holds every particle's
@@ -251,13 +265,3 @@ class Adaptivity:
         solver.walls(state)
         head = [nl.start, nl.end, nl.index, state.x, state.m, state.h, state.lam]
         wp.launch(iisph.adaptivity_bias_pre_kernel, dim=n, inputs=head + [m.params, self.bias_decay], outputs=[state.rho_bias, state.rho], device=self.device)
-
-    def compact(self, state: ParticleArrays) -> None:
-        """Remove merged particles: exclusive scan of keep flags, scatter of every persistent field."""
-        n = state.n
-        dev = self.device
-        wp.launch(ops.keep_flags_kernel, dim=n, inputs=[state.deleted], outputs=[state.keep], device=dev)
-        wp.utils.array_scan(state.keep[:n], state.scan[:n], inclusive=False)
-        wp.launch(ops.scatter_index_kernel, dim=n, inputs=[state.keep[:n], state.scan[:n]], outputs=[state.perm, state.count], device=dev)
-        new_n = int(state.count.numpy()[0])
-        state.permute(state.perm, new_n)

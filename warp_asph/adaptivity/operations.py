@@ -357,11 +357,14 @@ def scatter_index_kernel(keep: wp.array(dtype=wp.int32), offsets: wp.array(dtype
 
 
 @wp.kernel
-def mass_extrema_kernel(m: wp.array(dtype=float), h: wp.array(dtype=float), out: wp.array2d(dtype=float)):
+def mass_extrema_kernel(m: wp.array(dtype=float), h: wp.array(dtype=float), deleted: wp.array(dtype=wp.int32), skip_deleted: int, out: wp.array2d(dtype=float)):
     """out[k] = (min m, max m, max h) over the particles i = k mod out.shape[0] (the caller reduces
     the rows): three atomic addresses for every particle took 0.31 ms per step at 390 k particles
-    on the H200 (the atomics serialise; docs/performance.md, session 12)."""
+    on the H200 (the atomics serialise; docs/performance.md, session 12).  skip_deleted = 1: over
+    the particles a merge has not removed (before the compaction)."""
     i = wp.tid()
+    if skip_deleted == 1 and deleted[i] == 1:
+        return
     k = i % out.shape[0]
     mi = m[i]
     hi = h[i]
@@ -387,3 +390,32 @@ def pattern_arrays(dim: int, device, kind: str = "optimised"):
         wp.array(t.start.astype(np.int32), dtype=wp.int32, device=device),
         t.nmax,
     )
+
+
+@wp.kernel
+def stage_summary_kernel(counters: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), extrema: wp.array2d(dtype=float), out: wp.array(dtype=wp.float64)):
+    """One thread: the adaptivity stage's four counters, the particle count after compaction and
+    the reduced mass range (min m, max m, max h) in one array, so the host reads them at once."""
+    mn = float(1e30)
+    mx = float(0.0)
+    hx = float(0.0)
+    for k in range(extrema.shape[0]):
+        mn = wp.min(mn, extrema[k, 0])
+        mx = wp.max(mx, extrema[k, 1])
+        hx = wp.max(hx, extrema[k, 2])
+    for c in range(4):
+        out[c] = wp.float64(counters[c])
+    out[4] = wp.float64(count[0])
+    out[5] = wp.float64(mn)
+    out[6] = wp.float64(mx)
+    out[7] = wp.float64(hx)
+
+
+def compaction_index(state) -> None:
+    """perm (new index -> old) of the particles with deleted = 0, and their number in state.count:
+    exclusive scan of the keep flags on the device (state.n unchanged; state.permute applies it)."""
+    n = state.n
+    dev = state.device
+    wp.launch(keep_flags_kernel, dim=n, inputs=[state.deleted], outputs=[state.keep], device=dev)
+    wp.utils.array_scan(state.keep[:n], state.scan[:n], inclusive=False)
+    wp.launch(scatter_index_kernel, dim=n, inputs=[state.keep[:n], state.scan[:n]], outputs=[state.perm, state.count], device=dev)
