@@ -11,6 +11,8 @@
 #   a frame's phases (benchmarks/step_overhead.py); STEPS sets the timed steps (default 12);
 #   5. only if a 3-D size failed: 500 k on the eager device loop with every launch checked
 #      (names the failing kernel).
+# CMP_CPU=SECONDS adds warp_asph on the machine's CPU to the comparison (carry .whl/warp-clang.so.xz);
+# OLD_ADAPT=NAME runs that adaptive configuration with the OLD package too.
 # CMP_S=0, ADAPT_S=0, TWOD_S=0 skip parts; ADAPT_ONLY picks adaptive runs (e.g. 3d_adaptive_1to1000); SIZES overrides the sizes (in thousands), SIZES2 adds
 # sizes run after the comparison and the adaptive suite.
 # benchmarks/merge_suite.py joins the per-size JSON files afterwards.
@@ -50,6 +52,11 @@ if [ -n "$OLD" ]; then  # OLD=DIR: a copy of an older warp_asph package (its par
     python3 benchmarks/merge_suite.py $OUT/suite_uniform.json $(ls -tr /tmp/u/*.json) >/dev/null
   done
 fi
+if [ -n "$OLD" ] && [ -n "$OLD_ADAPT" ]; then  # OLD_ADAPT="3d_adaptive_1to10": the adaptive run with the older package
+  el "adaptive $OLD_ADAPT, old package $OLD"
+  PYTHONPATH=/tmp/site:$PWD/$OLD timeout ${OLD_ADAPT_S:-50} python3 benchmarks/gpu_suite.py --device cuda:0 --only $OLD_ADAPT --warmup 3 --steps 10 --out $OUT/adaptive_old.json \
+    --budget-s $(( ${OLD_ADAPT_S:-50} - 30 )) --run-timeout 40 2>&1 | f 3
+fi
 if [ -n "$OVERHEAD" ]; then  # OVERHEAD="1000000": where a device-loop frame's wall time goes (benchmarks/step_overhead.py)
   for n in $OVERHEAD; do
     el "overhead $n"
@@ -67,7 +74,7 @@ timeout ${ADAPT_S:-120} python3 benchmarks/gpu_suite.py --device cuda:0 --only $
 fi
 if [ "${CMP_S:-50}" != 0 ]; then
 el compare
-timeout ${CMP_S:-50} python3 benchmarks/splishsplash_compare.py --engines splishsplash warp:cuda:0 --particles 100000 \
+timeout ${CMP_S:-50} python3 benchmarks/splishsplash_compare.py --engines splishsplash warp:cuda:0 ${CMP_CPU:+warp:cpu} --particles 100000 --cpu-timeout ${CMP_CPU:-60} \
   --gl-libs .whl/sphlibs --engine-timeout 50 --out $OUT/compare.json 2>&1 | tail -4
 fi
 if [ "${TWOD_S:-100}" != 0 ]; then

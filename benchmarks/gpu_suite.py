@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import importlib.util
 import json
 import math
 import os
@@ -52,7 +53,10 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# the repository's package, unless PYTHONPATH already names one (device_large.sh OLD=DIR: an older
+# copy, the same-card baseline; inserting the repository first had silently run the new package)
+if importlib.util.find_spec("warp_asph") is None:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from warp_asph import Simulation  # noqa: E402
@@ -434,6 +438,7 @@ def main(argv=None):
         "cpu_cores": os.cpu_count(),
         "platform": platform.platform(),
         "warp": wp.config.version,
+        "warp_asph": str(Path(sys.modules["warp_asph"].__file__).resolve().parent),
         "tolerance": TOLERANCE,
         "warmup_steps": warmup,
         "measured_steps": steps,
