@@ -35,6 +35,13 @@ RECORD_CAPACITY = 4096
 LIST_HEADROOM = 1.5
 LIST_GROWTH = float(os.environ.get("WARP_ASPH_LIST_GROWTH", "2.0"))  # 1.5: session 11 (the A/B of docs/performance.md)
 
+#: the hash grid's cell as a share of h_max (WARP_ASPH_GRID_CELL; an A/B knob of the list build):
+#: 1 = cells of the largest support, 27 cells per query covering 27 h^3; 0.5 = 125 cells per
+#: query covering 15.6 h^3 (42 % fewer candidates, 4.6 x the cells).  The lists are the same sets.
+GRID_CELL = float(os.environ.get("WARP_ASPH_GRID_CELL", "1.0"))
+if not 0.2 <= GRID_CELL <= 1.0:
+    raise ValueError(f"WARP_ASPH_GRID_CELL must be in [0.2, 1], got {GRID_CELL}")
+
 
 def vec3(v, dim: int) -> wp.vec3:
     v = list(v) + [0.0] * (3 - dim)
@@ -270,7 +277,7 @@ class Solver:
         ``check``: size the pair capacity from the count on the host (one integer read);
         the captured device loop passes False and relies on the overflow counter.
         """
-        self.grid.build(state.x[: state.n], self.model.params.h_max)
+        self.grid.build(state.x[: state.n], GRID_CELL * self.model.params.h_max)
         if state.capacity > self.nl.capacity:
             self.nl.reserve(state.capacity, state.capacity * self.nl.pairs_per_particle)
         h_min, h_max = self.model.h_min, self.model.params.h_max
