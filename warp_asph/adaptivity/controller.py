@@ -172,7 +172,8 @@ class Adaptivity:
     def distribute(self, solver, state: ParticleArrays) -> AdaptivityCounters:
         """Classification, split, merge, redistribution and compaction for the current phi.
 
-        Expects a hash grid on the current positions; leaves one on the new particles.
+        Expects neighbour lists of the current positions (the merge partners come from them);
+        leaves lists and hash grid of the new particles.
         """
         dev = self.device
         ap = self.params
@@ -206,13 +207,15 @@ class Adaptivity:
             # every requested child was placed (the capacity was grown for them above; a
             # refusal is counted and raised below): the count is n + need without a read
             state.n = n + need
+        n_listed = n  # the particles the stage's neighbour lists hold (a split appends after them)
         n = state.n
         state.deleted.zero_()
+        nl = solver.nl
         for mode in (0, 1):
             wp.launch(
                 ops.merge_redistribute_kernel,
                 dim=n,
-                inputs=[solver.grid.id, ap, mode, state.m_opt, state.cls, state.split_wait, state.beta, state.rho],
+                inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.m_opt, state.cls, state.split_wait, state.beta, state.rho],
                 outputs=[state.x, state.v, state.m, state.h, state.rho_o, state.v_o, state.claim, state.deleted, self.counters],
                 device=dev,
             )

@@ -26,6 +26,7 @@ import numpy as np
 import warp as wp
 
 from ..boundary import inside_box
+from ..neighbors import LIST_SLICE
 
 CLASS_S = 0  # m_rel < 0.5: merge
 CLASS_s = 1  # 0.5 <= m_rel <= 0.9: may receive
@@ -226,7 +227,10 @@ def split_kernel(
 
 @wp.kernel
 def merge_redistribute_kernel(
-    grid: wp.uint64,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    n_listed: int,
     ap: AdaptParams,
     mode: int,
     m_opt: wp.array(dtype=float),
@@ -249,8 +253,17 @@ def merge_redistribute_kernel(
 
     Receivers j keep mass, momentum and centre of mass:
     x_j' = (m_j x_j + dm x_i) / (m_j + dm), v_j' likewise.
+
+    Partners come from the neighbour lists of the stage's positions (n_listed particles: a split's
+    children, appended after them, have no list and are blending, so neither donor nor partner).
+    The partner radius lies inside the pair support, so the lists hold every candidate, in the
+    order of the hash-grid query they were built from: with one grid the same partners as a
+    query of the grid itself (session 12: 1.7 ms per step at 389 k particles on the H200, about
+    420 candidates per query against 40 listed neighbours).
     """
     i = wp.tid()
+    if i >= n_listed:
+        return
     c = cls[i]
     if mode == 0 and (c != CLASS_S or class_age[i] < ap.split_delay):
         return
@@ -266,9 +279,8 @@ def merge_redistribute_kernel(
     hi = h[i]
     partners = wp.vector(dtype=wp.int32, length=8)
     n = int(0)
-    query = wp.hash_grid_query(grid, xi, 0.5 * (hi + ap.h_max))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
+        j = nbr[k]
         if j != i and n < ap.max_partners and n < 8:
             cj = cls[j]
             ok = int(0)
