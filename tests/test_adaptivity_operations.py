@@ -106,7 +106,7 @@ def test_one_operation_per_particle_per_step(dim):
         wp.launch(
             ops.merge_redistribute_kernel,
             dim=n,
-            inputs=[solver.grid.id, ap, mode, st.m_opt, st.cls, st.split_wait, st.beta, st.rho],
+            inputs=[solver.nl.start, solver.nl.end, solver.nl.index, n, ap, mode, st.m_opt, st.cls, st.split_wait, st.beta, st.rho],
             outputs=[st.x, st.v, st.m, st.h, st.rho_o, st.v_o, st.claim, st.deleted, ad.counters],
             device=DEVICE,
         )

@@ -50,7 +50,7 @@ def launch(kernel, *a, **k):
     st = cur.get("state")
     if st is None or name not in ("split_kernel", "merge_redistribute_kernel"):
         return orig_launch(kernel, *a, **k)
-    op = "split" if name == "split_kernel" else ("merge" if k["inputs"][2] == 0 else "redist")
+    op = "split" if name == "split_kernel" else ("merge" if k["inputs"][5] == 0 else "redist")
     r0 = dens(st); q0r = Q(st, r0); q0s = Q(st, seen(st, r0))
     n0 = st.n; m0 = st.m.numpy()[:n0].copy(); p0 = st.p.numpy()[:n0].astype(np.float64)
     ns = st.n_split.numpy()[:n0].copy() if op == "split" else None
