@@ -74,6 +74,11 @@ el adaptive
 timeout ${ADAPT_S:-120} python3 benchmarks/gpu_suite.py --device cuda:0 --only ${ADAPT_ONLY:-3d_adaptive} --warmup 3 --steps 10 --out $OUT/adaptive.json \
   --budget-s $(( ${ADAPT_S:-120} - 40 )) --run-timeout 40 2>&1 | f 5
 fi
+if [ -n "$ADAPT_CELL" ]; then  # ADAPT_CELL=0.5: 3d_adaptive_1to10 again with WARP_ASPH_GRID_CELL (the list build's A/B)
+el "adaptive 1:10, grid cell $ADAPT_CELL h_max"
+WARP_ASPH_GRID_CELL=$ADAPT_CELL timeout ${ADAPT_CELL_S:-40} python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_adaptive_1to10 --warmup 3 --steps 10 --out $OUT/adaptive_cell.json \
+  --budget-s 5 --run-timeout 35 2>&1 | f 3
+fi
 if [ "${CMP_S:-50}" != 0 ]; then
 el compare
 timeout ${CMP_S:-50} python3 benchmarks/splishsplash_compare.py --engines splishsplash warp:cuda:0 ${CMP_CPU:+warp:cpu} --particles 100000 --cpu-timeout ${CMP_CPU:-60} \

@@ -272,12 +272,13 @@ class Solver:
         return dt_new
 
     def neighbours(self, state: ParticleArrays, check: bool = True) -> None:
-        """Hash grid (cell h_max) and the CSR neighbour lists of the current positions.
+        """The CSR neighbour lists of the current positions, from one hash grid (cell h_max) or,
+        where sizes vary by more than 2, the size-level grids (neighbors.LevelGrids; the one
+        grid is then not built: nothing else reads it).
 
         ``check``: size the pair capacity from the count on the host (one integer read);
         the captured device loop passes False and relies on the overflow counter.
         """
-        self.grid.build(state.x[: state.n], GRID_CELL * self.model.params.h_max)
         if state.capacity > self.nl.capacity:
             self.nl.reserve(state.capacity, state.capacity * self.nl.pairs_per_particle)
         h_min, h_max = self.model.h_min, self.model.params.h_max
@@ -285,6 +286,8 @@ class Solver:
         if 0.0 < h_min < 0.5 * h_max:
             self.levels.build(state.x, state.h, state.n, h_min, h_max)
             lv = self.levels
+        else:
+            self.grid.build(state.x[: state.n], GRID_CELL * h_max)
         self.nl.build(self.grid, state.x, state.h, state.n, h_max, check, levels=lv)
 
     def walls(self, state: ParticleArrays) -> None:
