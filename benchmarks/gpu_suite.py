@@ -455,6 +455,8 @@ def main(argv=None):
     write(out, doc)
     for cfg in configs:
         rec = {"name": cfg["name"], "kind": cfg["kind"], "dim": cfg["dim"], "ratio": cfg["ratio"]}
+        # the A/B switches this run was made with (WARP_ASPH_GRID_CELL, _HOST_SOLVE_GRAPH, ...)
+        rec["env"] = {k: v for k, v in sorted(os.environ.items()) if k.startswith("WARP_ASPH_") and k != "WARP_ASPH_QUIET"}
         if args.budget_s is not None and time.perf_counter() - t_start > args.budget_s:
             rec["status"] = "skipped"
             rec["error"] = f"budget of {args.budget_s:g} s spent"

@@ -153,6 +153,10 @@ class Solver:
         #: capture the device loop in a CUDA graph (False: run it eagerly, e.g. for debugging;
         #: WARP_ASPH_GRAPH=0 in the environment sets False)
         self.use_graph = os.environ.get("WARP_ASPH_GRAPH", "1") != "0"
+        #: host step on CUDA (adaptive, emitters): capture each step's pressure solve as a graph
+        #: instead of running its loop eagerly, which reads the continue flag once per iteration
+        #: (WARP_ASPH_HOST_SOLVE_GRAPH=1; off by default: an A/B of docs/performance.md, session 13)
+        self.host_solve_graph = os.environ.get("WARP_ASPH_HOST_SOLVE_GRAPH", "0") == "1"
         #: sort the particles by grid cell at the start of every advance_to (memory locality
         #: of neighbour reads; the fluid mixes, the seed order decays)
         self.reorder = True
@@ -361,7 +365,16 @@ class Solver:
             self.neighbours(state)
         self.grid_valid = False
         self._predict(state)
-        self.pressure_solve(state)
+        if self.host_solve_graph and self.model.device.is_cuda:
+            # the solve's loop as a conditional node of a graph captured for this step (its
+            # particle count changes between adaptive steps): no flag read per iteration
+            with wp.ScopedCapture(device=self.model.device) as cap:
+                self.pressure_solve(state)
+            wp.capture_launch(cap.graph)
+            # kept until the next step's capture (the step's reads have waited for it by then)
+            self._host_solve_graph = cap.graph
+        else:
+            self.pressure_solve(state)
         self._finish_step(state)
         wp.launch(iisph.step_stats_kernel, dim=1, inputs=[self.it, self.err_avg, self.err_last_max], outputs=[self.step_stats], device=self.model.device)
         c = None
