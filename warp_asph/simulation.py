@@ -230,7 +230,6 @@ class Simulation:
         out["solver.warm"] = self.solver.warm.numpy().copy()  # the warm start's share (1 before the first step)
         # the operations' density offset is set by the next density pass (Solver.bias_pending)
         out["solver.bias_pending"] = np.array(bool(self.solver.bias_pending))
-        out["solver.bias_max"] = np.array(self.solver.bias_max, dtype=np.float64)
         out["dimension"] = np.array(self.dim, dtype=np.int64)
         out["adaptive"] = np.array(self.adaptive)
         ad = self.solver.adaptivity
@@ -266,7 +265,6 @@ class Simulation:
         self.solver.warm.assign(np.asarray(warm, dtype=np.float32))
         # checkpoints from before session 13 set the offset at the end of the adaptivity stage
         self.solver.bias_pending = bool(saved["solver.bias_pending"]) if "solver.bias_pending" in saved else False
-        self.solver.bias_max = float(saved["solver.bias_max"]) if "solver.bias_max" in saved else 0.0
         if bool(saved["solver.grid_valid"]):
             # the same build on the same positions and cell size as at the end of the saved step
             self.solver.neighbours(self.state)

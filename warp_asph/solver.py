@@ -185,10 +185,10 @@ class Solver:
         #: CUDA graphs captured by advance_to (one per change of the arrays it points at)
         self.graph_captures = 0
         #: the adaptivity operations ran since the last density: the next density sets their
-        #: offset rho_bias (iisph.density_pairs_kernel bias_set; controller.Adaptivity._bias), clamped
-        #: at +-bias_max [kg/m^d]
+        #: offset rho_bias (iisph.density_pairs_kernel bias_set; controller.Adaptivity._bias)
         self.bias_pending = False
-        self.bias_max = 0.0
+        #: the last host step's captured pressure solve (host_solve_graph), kept while it may run
+        self._host_solve_graph = None
         #: iisph.step_stats_kernel's output for the host step (iterations, average and largest error)
         self.step_stats = wp.zeros(3, dtype=wp.float64, device=dev)
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
@@ -319,11 +319,13 @@ class Solver:
         n = state.n
         walls = [m.params, m.obstacles_lo, m.obstacles_hi, m.tables, m.mesh_obstacles.params]
         self.walls(state)
+        # the operations' offset is clamped at +-BIAS_MAX rho_0 (controller.Adaptivity.bias_max)
+        max_bias = self.adaptivity.bias_max * m.rest_density if self.bias_pending else 0.0
         wp.launch(
             iisph.density_pairs_kernel,
             dim=n,
             inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.rho_bias, state.phi, state.lam, state.wall_dh, state.p, m.params,
-                    1 if self.bias_pending else 0, self.bias_max],
+                    1 if self.bias_pending else 0, max_bias],
             outputs=[state.rho, state.omega, state.size_grad, state.pw],
             device=m.device,
         )  # fmt: skip

@@ -23,10 +23,53 @@ def dam_break_doc(dx: float, ratio: int, overrides: dict | str | None = None) ->
     return doc
 
 
-def energy(state) -> tuple[float, float]:
-    """(kinetic, potential g sum m y) of a ParticleArrays, in float64 [J per m of depth]."""
+def totals(state) -> np.ndarray:
+    """(kinetic, potential g sum m y, mass, x momentum) of a ParticleArrays, float64 (per m of depth)."""
     n = state.n
     m = state.m.numpy()[:n].astype(np.float64)
     v = state.v.numpy()[:n].astype(np.float64)
     x = state.x.numpy()[:n].astype(np.float64)
-    return 0.5 * float(np.sum(m * np.sum(v * v, 1))), G * float(np.sum(m * x[:, 1]))
+    return np.array([0.5 * np.sum(m * np.sum(v * v, 1)), G * np.sum(m * x[:, 1]), np.sum(m), np.sum(m * v[:, 0])])
+
+
+def energy(state) -> tuple[float, float]:
+    """(kinetic, potential g sum m y) of a ParticleArrays, in float64 [J per m of depth]."""
+    t = totals(state)
+    return float(t[0]), float(t[1])
+
+
+def watch_operations(around) -> None:
+    """Route every split, merge and redistribution launch of the adaptivity stage through
+    around(op, state, run): op is "split", "merge" or "redist", run() launches it (a split then
+    reads the new particle count) and returns the launch's result."""
+    import warp as wp
+    from warp_asph.adaptivity import controller
+
+    cur = {}
+
+    def launch(kernel, *a, **k):
+        name = getattr(kernel, "key", "")
+        st = cur.get("state")
+        if st is None or name not in ("split_kernel", "merge_redistribute_kernel"):
+            return wp.launch(kernel, *a, **k)
+        op = "split" if name == "split_kernel" else ("merge" if k["inputs"][5] == 0 else "redist")
+
+        def run():
+            r = wp.launch(kernel, *a, **k)
+            if op == "split":
+                st.sync_count()
+            return r
+
+        return around(op, st, run)
+
+    controller.wp = type("W", (), {"__getattr__": lambda s, n: launch if n == "launch" else getattr(wp, n)})()
+    orig = controller.Adaptivity.distribute
+
+    def distribute(self, solver, state):
+        cur["state"] = state
+        try:
+            return orig(self, solver, state)
+        finally:
+            cur["state"] = None
+
+    controller.Adaptivity.distribute = distribute

@@ -4,13 +4,10 @@ import sys, json
 sys.path.insert(0, __import__("os").path.dirname(__file__))
 import numpy as np
 from scipy.spatial import cKDTree
-from _common import dam_break_doc
+from _common import dam_break_doc, watch_operations
 from warp_asph import Simulation
 from warp_asph.scene import parse_scene
-from warp_asph.adaptivity import controller
-from warp_asph import iisph
 from warp_asph.kernels import w_np
-import warp as wp
 dx, ratio = float(sys.argv[1]), int(sys.argv[2])
 extra = json.loads(sys.argv[3]) if len(sys.argv) > 3 and sys.argv[3].startswith("{") else {}
 doc = dam_break_doc(dx, ratio, extra)
@@ -20,9 +17,8 @@ SIM = {}
 def dens(st):
     n = st.n
     x = st.x.numpy()[:n, :2].astype(np.float64); h = st.h.numpy()[:n].astype(np.float64); m = st.m.numpy()[:n].astype(np.float64)
-    model = SIM["model"]
-    lam = wp.zeros(n, dtype=float); gl = wp.zeros(n, dtype=wp.vec3); wd = wp.zeros(n, dtype=float)
-    wp.launch(iisph.density_walls_kernel, dim=n, inputs=[st.x, st.h, st.cls, model.params, model.obstacles_lo, model.obstacles_hi, model.tables, model.mesh_obstacles.params], outputs=[lam, gl, wd], device="cpu")
+    SIM["solver"].walls(st)  # lambda into st.lam (scratch: the next density pass writes it again)
+    lam = st.lam[:n]
     tree = cKDTree(x)
     pairs = tree.query_pairs(h.max(), output_type="ndarray")
     i, j = pairs[:, 0], pairs[:, 1]
@@ -39,24 +35,14 @@ def Q(st, rho):
     n = st.n
     m = st.m.numpy()[:n].astype(np.float64); p = st.p.numpy()[:n].astype(np.float64)
     return np.sum(m * p * (rho - RHO0)) / RHO0**2, np.sum(m * (rho - RHO0)) / RHO0 / np.sum(m)
-names = {("split_kernel", None): "split", ("merge_redistribute_kernel", 0): "merge", ("merge_redistribute_kernel", 1): "redist"}
 acc = {k: np.zeros(4) for k in ("split", "merge", "redist")}
 big = {k: np.zeros(3) for k in ("split", "merge", "redist")}
 det = {k: np.zeros(5) for k in ("split", "merge", "redist")}
-orig_launch = wp.launch
-cur = {}
-def launch(kernel, *a, **k):
-    name = getattr(kernel, "key", "")
-    st = cur.get("state")
-    if st is None or name not in ("split_kernel", "merge_redistribute_kernel"):
-        return orig_launch(kernel, *a, **k)
-    op = "split" if name == "split_kernel" else ("merge" if k["inputs"][5] == 0 else "redist")
+def around(op, st, run):
     r0 = dens(st); q0r = Q(st, r0); q0s = Q(st, seen(st, r0))
     n0 = st.n; m0 = st.m.numpy()[:n0].copy(); p0 = st.p.numpy()[:n0].astype(np.float64)
     ns = st.n_split.numpy()[:n0].copy() if op == "split" else None
-    res = orig_launch(kernel, *a, **k)
-    if name == "split_kernel":
-        st.sync_count()
+    res = run()
     r1 = dens(st); q1r = Q(st, r1); q1s = Q(st, seen(st, r1))
     acc[op] += [q1r[0] - q0r[0], q1s[0] - q0s[0], q1r[1] - q0r[1], q1s[1] - q0s[1]]
     n1 = st.n; m1 = st.m.numpy()[:n1].astype(np.float64); p1 = st.p.numpy()[:n1].astype(np.float64)
@@ -74,16 +60,9 @@ def launch(kernel, *a, **k):
                 (m1[part1] * (r1[part1] - RHO0)).sum() / RHO0 - (m0[part0] * (r0[part0] - RHO0)).sum() / RHO0,
                 (m1[:n0][~part0] * (r1[:n0][~part0] - r0[~part0])).sum() / RHO0, part0.sum()]
     return res
-controller.wp = type("W", (), {"__getattr__": lambda s, n: launch if n == "launch" else getattr(wp, n)})()
-orig_dist = controller.Adaptivity.distribute
-def dist(self, solver, state):
-    cur["state"] = state
-    r = orig_dist(self, solver, state)
-    cur["state"] = None
-    return r
-controller.Adaptivity.distribute = dist
+watch_operations(around)
 sim = Simulation(scene, device="cpu")
-SIM["model"] = sim.model
+SIM["solver"] = sim.solver
 st = sim.state; sim.solver.neighbours(st); sim.solver.density(st)
 rr = dens(st); print("check dens vs solver:", np.abs(rr - st.rho.numpy()[:st.n]).max(), rr.mean())
 g = 9.81

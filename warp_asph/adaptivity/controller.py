@@ -118,15 +118,22 @@ class Adaptivity:
     # ------------------------------------------------------------------
     def update_h_max(self, state: ParticleArrays) -> tuple[float, float, float]:
         """Largest support radius (hash grid cell) and the mass range, from the device."""
-        wp.copy(self.extrema, self._extrema_start)
-        wp.launch(ops.mass_extrema_kernel, dim=state.n, inputs=[state.m, state.h, state.deleted, 0], outputs=[self.extrema], device=self.device)
-        e = self.extrema.numpy()
-        mn, mx, hmax = float(e[:, 0].min()), float(e[:, 1].max()), float(e[:, 2].max())
-        self._set_h_max(mn, hmax)
-        return mn, mx, hmax
+        self._queue_summary(state, skip_deleted=0)
+        summary = self.summary.numpy()
+        self._set_h_max(summary)
+        return float(summary[5]), float(summary[6]), float(summary[7])
 
-    def _set_h_max(self, m_min: float, h_max: float) -> None:
-        self.model.set_h_max(h_max, float(support_radius(m_min, self.model.rest_density, self.model.dim)))
+    def _queue_summary(self, state: ParticleArrays, skip_deleted: int) -> None:
+        """Mass range of the particles (skip_deleted = 1: those no merge removed), with the
+        counters and state.count, into self.summary (ops.stage_summary_kernel); the host reads it."""
+        wp.copy(self.extrema, self._extrema_start)
+        wp.launch(ops.mass_extrema_kernel, dim=state.n, inputs=[state.m, state.h, state.deleted, skip_deleted], outputs=[self.extrema], device=self.device)
+        wp.launch(ops.stage_summary_kernel, dim=1, inputs=[self.counters, state.count, self.extrema], outputs=[self.summary], device=self.device)
+
+    def _set_h_max(self, summary) -> None:
+        """Hash-grid cell (largest support) and the finest support, from a read summary."""
+        h_max = float(summary[7])
+        self.model.set_h_max(h_max, float(support_radius(float(summary[5]), self.model.rest_density, self.model.dim)))
         self.params.h_max = h_max
 
     def surface_distance(self, solver, state: ParticleArrays, initial: bool = False) -> None:
@@ -221,10 +228,8 @@ class Adaptivity:
             )
         # the counters, the survivors' count (compaction index) and their mass range, read at once
         # (three host reads before: each drains the GPU's queue while the host waits)
-        wp.copy(self.extrema, self._extrema_start)
-        wp.launch(ops.mass_extrema_kernel, dim=n, inputs=[state.m, state.h, state.deleted, 1], outputs=[self.extrema], device=dev)
         ops.compaction_index(state)
-        wp.launch(ops.stage_summary_kernel, dim=1, inputs=[self.counters, state.count, self.extrema], outputs=[self.summary], device=dev)
+        self._queue_summary(state, skip_deleted=1)
         summary = self.summary.numpy()
         c = summary[:4].astype(np.int64)
         if c[3] != 0:
@@ -232,7 +237,7 @@ class Adaptivity:
         if c[1] > 0:
             state.permute(state.perm, int(summary[4]))
         if c[0] or c[1] or c[2]:
-            self._set_h_max(float(summary[5]), float(summary[7]))
+            self._set_h_max(summary)
             solver.neighbours(state)
             if self.bias_decay is not None:
                 # after the operations the offset is kernel sum - rho (rho holds every particle's
@@ -241,7 +246,6 @@ class Adaptivity:
                 # of its own (a raw-density pass and the walls per step: about 0.6 ms at 389 k
                 # particles on the H200, session 12 profile)
                 solver.bias_pending = True
-                solver.bias_max = self.bias_max * self.model.rest_density
         # else no particle moved, appeared or changed mass: the grid and lists built on the
         # current positions stand (a list build is 2.6 ms at 390 k particles of mixed sizes
         # on the H200, two per adaptive step; docs/performance.md, session 12)
