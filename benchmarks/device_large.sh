@@ -13,6 +13,7 @@
 #      (names the failing kernel).
 # CMP_CPU=SECONDS adds warp_asph on the machine's CPU to the comparison (carry .whl/warp-clang.so.xz);
 # OLD_ADAPT=NAME runs that adaptive configuration with the OLD package too.
+# MAP_S=SECONDS runs the stability map on the GPU (MAP_JOBS processes, MAP_SPACING).
 # CMP_S=0, ADAPT_S=0, TWOD_S=0 skip parts; ADAPT_ONLY picks adaptive runs (e.g. 3d_adaptive_1to1000); SIZES overrides the sizes (in thousands), SIZES2 adds
 # sizes run after the comparison and the adaptive suite.
 # benchmarks/merge_suite.py joins the per-size JSON files afterwards.
@@ -85,6 +86,11 @@ WARP_ASPH_HOST_SOLVE_GRAPH=1 timeout ${ADAPT_GRAPH_S:-40} python3 benchmarks/gpu
   --budget-s 5 --run-timeout 35 2>&1 | f 3
 [ -f $OUT/adaptive_cell.json ] && python3 benchmarks/merge_suite.py $OUT/adaptive_ab.json $OUT/adaptive_cell.json /tmp/u/adaptive_graph.json >/dev/null && rm -f $OUT/adaptive_cell.json
 [ -f $OUT/adaptive_ab.json ] || cp /tmp/u/adaptive_graph.json $OUT/adaptive_ab.json
+fi
+if [ "${MAP_S:-0}" != 0 ]; then  # MAP_S=SECONDS: the stability map on the GPU (benchmarks/stability_map.py; JSON after every cell)
+el "stability map"
+timeout $MAP_S python3 benchmarks/stability_map.py --device cuda:0 --jobs ${MAP_JOBS:-8} --spacing ${MAP_SPACING:-0.01} --cell-timeout ${MAP_CELL_S:-60} \
+  --out $OUT/stability_map_gpu.json 2>&1 | grep -v "^Module\|^Warp" | tail -4
 fi
 if [ "${CMP_S:-50}" != 0 ]; then
 el compare
