@@ -158,7 +158,7 @@ def test_deep_coarse_tank_at_rest():
     assert max(s.avg_density_error for s in steps) <= scene.solver.tolerance * 1.0001
 
 
-@pytest.mark.xfail(strict=True, reason="the default one-step density correction keeps a deep tank jittering; docs/validation.md")
+@pytest.mark.xfail(strict=True, reason="the default one-step density correction keeps a deep tank jittering; docs/validation.md (wall_density_relaxation = 0.5 settles it)")
 def test_deep_coarse_tank_at_rest_with_default_solver():
     """The same tank with the default density_relaxation = 1: the floor layer jitters (p99 0.36-0.49 m/s at 1 s in two runs)."""
     scene = _deep_tank()
@@ -167,3 +167,27 @@ def test_deep_coarse_tank_at_rest_with_default_solver():
     v = np.linalg.norm(sim.particles()["velocity"], axis=1)
     print(f"default solver at 1 s: p99 {np.percentile(v, 99):.4f} m/s")
     assert np.percentile(v, 99) < 0.01 * np.sqrt(G * 0.6)
+
+
+def test_deep_coarse_tank_at_rest_with_wall_relaxation():
+    """The same tank with only the wall layer relaxed ([solver] wall_density_relaxation = 0.5,
+    iisph.particle_kappa), the cheaper setting for pools: at rest as with density_relaxation 0.3
+    (measured, CPU: p99 0.010-0.021 m/s over 0.1-1.0 s at 23.9 sweeps per step, against 42.5 with
+    density_relaxation 0.3 and 0.2-0.5 m/s with neither)."""
+    scene = _deep_tank(wall_density_relaxation=0.5)
+    sim = Simulation(scene, device=DEVICE)
+    sim.advance(0.8)
+    c = np.sqrt(G * 0.6)
+    steps = []
+    worst = []
+    for _ in range(10):
+        steps += sim.advance(0.02)
+        v = np.linalg.norm(sim.particles()["velocity"], axis=1)
+        worst.append((np.percentile(v, 99), v.mean(), v.max()))
+    p99, mean, vmax = (max(w[k] for w in worst) for k in range(3))
+    errs = [s.avg_density_error for s in steps]
+    print(f"over the last 0.2 s: p99 {p99:.4f} mean {mean:.4f} max {vmax:.4f} m/s (c = {c:.3f} m/s); "
+          f"average error {100 * max(errs):.4f} % at most, {np.mean([s.iterations for s in steps]):.1f} sweeps per step")
+    assert p99 < 0.01 * c and mean < 0.003 * c and vmax < 0.1 * c
+    # the exit test admits the relaxed layer's fixed-point error: about 1 % over the tolerance at most
+    assert max(errs) <= scene.solver.tolerance * 1.02

@@ -23,7 +23,8 @@ tolerance is the predicted error of the real density,
 (rho_i + dt drho/dt + (A p)_i - rho_0) / rho_0 = relaxed residual + (1 - kappa) clamp(rho_i - rho_0, -b, b) / rho_0,
 so kappa < 1 costs iterations (the relaxed system must be solved to about kappa times the
 tolerance), and a step that starts off rest density ends above the tolerance, by at most
-(1 - kappa) b (pressure_convergence_kernel).
+(1 - kappa) b (pressure_convergence_kernel).  [solver] wall_density_relaxation sets a smaller
+kappa within one support radius of a wall only (particle_kappa), where the jitter starts.
 
 where gw_i = rho_0 grad lambda_i is the walls' counterpart of sum_j m_j grad W_ij
 (boundary.py) and the wall pressure is the particle's own, mirrored.  The
@@ -418,6 +419,22 @@ def advect_kernel(
     v_adv[i] = vi + dti * (fp.gravity + a_wall + ap) + fp.xsph * dv
 
 
+@wp.func
+def particle_kappa(gwi: wp.vec3, kappa: float, kappa_wall: float) -> float:
+    """kappa of particle i: [solver] density_relaxation, or wall_density_relaxation where smaller
+    within one support of a wall (gw_i = rho_0 grad lambda_i != 0, exactly zero farther away).
+
+    The wall layer is where the one-step correction (kappa = 1) is unstable: the mirrored wall
+    pressure of SPEC 6 (-2 P_i gw_i) accelerates a floor particle by its own pressure 460 x more
+    per pascal than a bulk particle, while its own motion hardly changes its own density, so an
+    odd-even pressure mode along the floor grows (a 2-D tank 20 particles deep: p99 speed
+    0.2-0.5 m/s after 1 s; docs/validation.md, "Deep tanks")."""
+    k = kappa
+    if wp.length_sq(gwi) > 0.0:
+        k = wp.min(kappa, kappa_wall)
+    return k
+
+
 @wp.kernel
 def iisph_setup(
     nbr_start: wp.array(dtype=wp.int32),
@@ -434,6 +451,7 @@ def iisph_setup(
     dt: wp.array(dtype=float),
     warm_start: wp.array(dtype=float),
     kappa: float,
+    kappa_wall: float,
     band: float,
     pair_mode: int,
     rho_adv: wp.array(dtype=float),
@@ -482,7 +500,8 @@ def iisph_setup(
     rho_i = rho[i]
     dti = dt[0]
     rho0 = fp.rest_density
-    rho_adv[i] = rho_i - (1.0 - kappa) * wp.clamp(rho_i - rho0, -band, band) + dti * div / om
+    ki = particle_kappa(gwi, kappa, kappa_wall)
+    rho_adv[i] = rho_i - (1.0 - ki) * wp.clamp(rho_i - rho0, -band, band) + dti * div / om
     c = 1.0 / (rho_i * rho_i * om)
     d_i = -c * (sum_grad + 2.0 * gwi)
     a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + gwi) - c * m[i] * sum_grad2)
@@ -537,7 +556,7 @@ def jacobi_finish(
     fp: FluidParams,
     dt: wp.array(dtype=float),
     relaxation: float,
-    kappa: float,
+    ki: float,
     band: float,
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
@@ -546,7 +565,8 @@ def jacobi_finish(
     p_prev: wp.array(dtype=float),
 ):
     """The Jacobi update of particle i from acc = sum_j m_j (a_i - a_j) . grad W_ij + a_i . gw_i
-    (its (A p)_i = dt^2 acc / Omega_i, SPEC 8), and its two density errors (pressure_update)."""
+    (its (A p)_i = dt^2 acc / Omega_i, SPEC 8), and its two density errors (pressure_update);
+    ki: the particle's kappa (particle_kappa)."""
     dti = dt[0]
     rho_i = rho[i]
     om = omega[i]
@@ -555,7 +575,7 @@ def jacobi_finish(
     rho_pred = rho_adv[i] + ap
     pi = p[i]
     res = (rho_pred - rho0) / rho0
-    err = res + (1.0 - kappa) * wp.clamp(rho_i - rho0, -band, band) / rho0
+    err = res + (1.0 - ki) * wp.clamp(rho_i - rho0, -band, band) / rho0
     if pi <= 0.0:
         err = wp.max(err, 0.0)
         res = wp.max(res, 0.0)
@@ -566,13 +586,15 @@ def jacobi_finish(
     # would let the many fine particles hide an unconverged coarse interior
     # spread over ERROR_SLOTS addresses: one address taking every thread's float64 atomics
     # serialises them (pressure_convergence_kernel adds the slots up and clears them)
-    # (err_sum: ERROR_SLOTS slots of sum m e, then of sum m, then of sum m r)
+    # (err_sum: ERROR_SLOTS slots of sum m e, then of sum m, then of sum m (r / kappa_i - e)
+    # over the relaxed particles: r / kappa_i is the error at the relaxed update's fixed point,
+    # and it is e where kappa_i = 1, so only relaxed particles add to it)
     slot = i % ERROR_SLOTS
     mi = wp.float64(m[i])
     wp.atomic_add(err_sum, slot, mi * wp.float64(err))
     wp.atomic_add(err_sum, ERROR_SLOTS + slot, mi)
-    if kappa < 1.0:  # kappa = 1: r = e (the convergence kernel uses e); no third atomic
-        wp.atomic_add(err_sum, 2 * ERROR_SLOTS + slot, mi * wp.float64(res))
+    if ki < 1.0:
+        wp.atomic_add(err_sum, 2 * ERROR_SLOTS + slot, mi * wp.float64(res / ki - err))
     wp.atomic_max(err_max, slot, err)
     p_prev[i] = pi
     diag = a_ii[i]
@@ -602,6 +624,7 @@ def pressure_update(
     dt: wp.array(dtype=float),
     relaxation: float,
     kappa: float,
+    kappa_wall: float,
     band: float,
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
@@ -632,8 +655,10 @@ def pressure_update(
             hij = pair_support(hi, h[j])
             if r < hij:
                 acc += m[j] * wp.dot(ai - a_p[j], kernel_grad_w(xij, r, hij, fp.dim))
-    acc += wp.dot(ai, gw[i])
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, kappa, band, p, pw, err_sum, err_max, p_prev)
+    gwi = gw[i]
+    acc += wp.dot(ai, gwi)
+    ki = particle_kappa(gwi, kappa, kappa_wall)
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev)
 
 
 @wp.kernel
@@ -682,6 +707,7 @@ def pressure_update_coef(
     dt: wp.array(dtype=float),
     relaxation: float,
     kappa: float,
+    kappa_wall: float,
     band: float,
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
@@ -697,8 +723,10 @@ def pressure_update_coef(
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         acc += pair_coef[k] * wp.dot(ai - a_p[j], xi - x[j])
-    acc += wp.dot(ai, gw[i])
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, kappa, band, p, pw, err_sum, err_max, p_prev)
+    gwi = gw[i]
+    acc += wp.dot(ai, gwi)
+    ki = particle_kappa(gwi, kappa, kappa_wall)
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev)
 
 
 @wp.kernel
@@ -841,7 +869,6 @@ def pressure_convergence_kernel(
     tolerance: float,
     accel_tolerance: float,
     dt: wp.array(dtype=float),
-    kappa: float,
     it: wp.array(dtype=wp.int32),
     avg_out: wp.array(dtype=float),
     max_out: wp.array(dtype=float),
@@ -858,11 +885,13 @@ def pressure_convergence_kernel(
     a 100 k step.
 
     SPEC 5: at least min_iterations, at most max_iterations, until the average density
-    error is at most the tolerance: the real error e, or, with kappa < 1, the relaxed
-    residual r at most kappa * tolerance.  The second ends a step that starts with a large
-    error (a splash): its real error cannot drop below (1 - kappa) e_0 within the step, and
-    at the fixed point of the relaxed update (e = (1 - kappa) e + r) it is r / kappa, the
-    tolerance.
+    error is at most the tolerance: the real error e, or, where particles are relaxed
+    (kappa_i < 1, particle_kappa), the error at the relaxed update's fixed point, r_i / kappa_i
+    (e_i where kappa_i = 1), on average at most the tolerance.  The second ends a step that
+    starts with a large error (a splash): its real error cannot drop below (1 - kappa) e_0
+    within the step, and at the fixed point of the relaxed update (e = (1 - kappa) e + r) it
+    is r / kappa.  With one kappa everywhere this is session 3's test, relaxed residual at
+    most kappa * tolerance.
 
     The best iterate (lowest average error e; best[0] its error, best[1] its maximum) is
     kept: improved[0] = 1 tells keep_best_kernel to copy it.  The relaxed Jacobi iteration
@@ -904,9 +933,8 @@ def pressure_convergence_kernel(
         avg_res = float(0.0)
         if den > wp.float64(0.0):
             avg = float(num / den)
-            avg_res = float(res / den)
-            if kappa >= 1.0:
-                avg_res = avg
+            # res: sum m (r / kappa_i - e) over the relaxed particles (0 when none is)
+            avg_res = float((num + res) / den)
         avg_out[0] = avg
         max_out[0] = emax
         imp = 0
@@ -916,7 +944,7 @@ def pressure_convergence_kernel(
             imp = 1
         improved[0] = imp
         go = 1
-        converged = n >= min_iterations and (avg <= tol or avg_res <= kappa * tol)
+        converged = n >= min_iterations and (avg <= tol or avg_res <= tol)
         if converged:
             go = 0
         elif n >= max_iterations or (n >= DIVERGENCE_MIN_ITERATIONS and avg > DIVERGENCE_FACTOR * best[0]):

@@ -158,6 +158,18 @@ class SolverConfig:
     (floor layer at 0.4-0.8 m/s), with 0.3 it is at rest, at about 2.5 x the iterations;
     on the 2-D dam break 0.3 costs 2.2 x the wall time at the same front error and ends
     most steps above the tolerance (docs/validation.md)"""
+    wall_density_relaxation: float = 1.0
+    """kappa within one support radius of a wall, where smaller than density_relaxation
+    (iisph.particle_kappa; 1 = off, SPEC 5's source term there too).  The one-step correction
+    is unstable in the wall layer of a deep resting pool: the mirrored wall pressure (SPEC 6)
+    moves a floor particle by its own pressure, which hardly changes its own density, and an
+    odd-even mode along the floor grows (a 2-D tank 20 particles deep: floor layer at
+    0.2-0.5 m/s after 1 s).  0.5 brings that tank to rest at 24 sweeps per step where
+    density_relaxation = 0.3 takes 43; on the 2-D dam break it costs 17 % more sweeps (0.6
+    does not settle the tank).  With it the average error a step ends on may exceed the
+    tolerance by about 1 % (the exit test of iisph.pressure_convergence_kernel).  Off by
+    default: with it the same tank started from zero pressure at Jacobi relaxation 0.8, which
+    holds without it, no longer converges (docs/validation.md, "Deep tanks")"""
     cfl: float = 0.2
     """CFL factor lambda: dt = lambda min_i h_i / |v_i| (SPEC 5; h_i the support radius, about
     2.2 spacings in 3-D and 2.5 in 2-D, so 0.2 moves the fastest particle about 0.45 spacings per
@@ -498,7 +510,7 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         if min(hi[k] - lo[k] for k in range(dim)) < dx:
             raise SceneError(name, f"smaller than one particle spacing ({dx})")
     sv = _table(doc, "solver")
-    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h", "gravity_cfl", "gravity_tolerance", "dt_growth", "dt_start"})
+    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "wall_density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h", "gravity_cfl", "gravity_tolerance", "dt_growth", "dt_start"})
     solver = SolverConfig(
         tolerance=_number(sv, "tolerance", "solver", 0.001, positive=True),
         max_iterations=_number(sv, "max_iterations", "solver", 100, positive=True, integer=True),
@@ -506,6 +518,7 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         relaxation=_number(sv, "relaxation", "solver", 0.5, positive=True),
         warm_start=_number(sv, "warm_start", "solver", 0.5, nonneg=True),
         density_relaxation=_number(sv, "density_relaxation", "solver", SolverConfig.density_relaxation, positive=True),
+        wall_density_relaxation=_number(sv, "wall_density_relaxation", "solver", SolverConfig.wall_density_relaxation, positive=True),
         cfl=_number(sv, "cfl", "solver", SolverConfig.cfl, positive=True),
         dt_min=_number(sv, "dt_min", "solver", 1.0e-6, positive=True),
         dt_max=_number(sv, "dt_max", "solver", 0.005, positive=True),
@@ -528,6 +541,8 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         raise SceneError("solver.relaxation", f"must be in (0, 1], got {solver.relaxation}")
     if solver.density_relaxation > 1.0:
         raise SceneError("solver.density_relaxation", f"must be in (0, 1], got {solver.density_relaxation}")
+    if solver.wall_density_relaxation > 1.0:
+        raise SceneError("solver.wall_density_relaxation", f"must be in (0, 1], got {solver.wall_density_relaxation}")
 
     ad = _table(doc, "adaptivity")
     _no_unknown(ad, "adaptivity", {"enabled", "ratio", "phi_max", "blending", "split_patterns", "density_offset"})

@@ -350,7 +350,7 @@ class Solver:
         wp.launch(
             iisph.iisph_setup,
             dim=state.n,
-            inputs=[nl.start, nl.end, nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, self.relaxation_band, self.pair_mode],
+            inputs=[nl.start, nl.end, nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode],
             outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef],
             device=m.device,
         )
@@ -414,7 +414,7 @@ class Solver:
         fp = m.params
         self._pressure_accel(state)
         nl = self.nl
-        sweep_args = [state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, self.relaxation_band]
+        sweep_args = [state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band]
         if self.pair_mode == 2:
             kernel, head = iisph.pressure_update_coef, [nl.start, nl.end, nl.index, nl.coef, state.x, state.m]
         else:
@@ -424,7 +424,7 @@ class Solver:
         wp.launch_tiled(
             iisph.pressure_convergence_kernel,
             dim=[1],
-            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt, cfg.density_relaxation],
+            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt],
             outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag, self.best_err, self.best_flags],
             block_dim=int(iisph.ERROR_SLOTS),
             device=dev,
