@@ -60,7 +60,7 @@ def base_scene(dim: int) -> dict:
         "obstacle": [{"min": v(0.45, 0.0, 0.1), "max": v(0.5, 0.1, 0.4)}],
         "solver": {
             "tolerance": 0.001, "max_iterations": 100, "min_iterations": 2, "relaxation": 0.5, "warm_start": 0.5,
-            "density_relaxation": 1.0, "cfl": 0.2, "dt_min": 1e-6, "dt_max": 0.005, "velocity_floor": 0.1, "grad_h": False,
+            "density_relaxation": 1.0, "wall_density_relaxation": 1.0, "cfl": 0.2, "dt_min": 1e-6, "dt_max": 0.005, "velocity_floor": 0.1, "grad_h": False,
             "dt_growth": 1.1, "dt_start": 0.0,
         },
         "adaptivity": {"enabled": dim == 3, "ratio": 16.0, "phi_max": 0.2},
@@ -125,7 +125,7 @@ VECTORS = ["simulation.domain_min", "simulation.domain_max", "simulation.gravity
            "obstacle[0].min", "obstacle[0].max"]
 POSITIVE = ["simulation.end_time", "simulation.fps", "simulation.max_particles", "fluid.spacing", "fluid.rest_density",
             "fluid.sphere[0].radius", "solver.tolerance", "solver.max_iterations", "solver.min_iterations",
-            "solver.relaxation", "solver.density_relaxation", "solver.cfl", "solver.dt_min", "solver.dt_max", "solver.velocity_floor",
+            "solver.relaxation", "solver.density_relaxation", "solver.wall_density_relaxation", "solver.cfl", "solver.dt_min", "solver.dt_max", "solver.velocity_floor",
             "solver.dt_growth", "adaptivity.ratio", "adaptivity.phi_max"]
 NONNEG = ["fluid.viscosity", "solver.warm_start", "solver.dt_start"]
 NUMBERS = POSITIVE + NONNEG
@@ -272,7 +272,7 @@ def generate_cases() -> list[Case]:
         for path, bad, problem in (
             ("solver.max_iterations", 2.5, "must be an integer"), ("simulation.max_particles", 1e3 + 0.5, "must be an integer"),
             ("solver.warm_start", 1.5, "must be in [0, 1]"), ("solver.relaxation", 1.5, "must be in (0, 1]"),
-            ("solver.density_relaxation", 1.5, "must be in (0, 1]"),
+            ("solver.density_relaxation", 1.5, "must be in (0, 1]"), ("solver.wall_density_relaxation", 1.5, "must be in (0, 1]"),
             ("adaptivity.ratio", 0.5, "must be >= 1"), ("solver.min_iterations", 500, "must not exceed max_iterations"),
             ("solver.dt_min", 0.01, "must not exceed dt_max"), ("output.schema", "mesh", "must be one of"),
             ("fluid.initial_pressure", "hydrodynamic", "must be one of"),
