@@ -202,12 +202,14 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
             sim.advance(frame)
         untimed = sim.step_count
         caps0 = int(getattr(sim.solver, "graph_captures", 0))
-        walls, nst, its_f, dts_f, avg, mx, its = [], [], [], [], [], [], []
+        walls, nst, its_f, dts_f, avg, mx, its, caps_f = [], [], [], [], [], [], [], []
         while sum(nst) < steps and len(walls) < 200:
+            c0 = int(getattr(sim.solver, "graph_captures", 0))
             t0 = time.perf_counter()
             out = sim.advance(frame)
             wp.synchronize_device(sim.device)
             walls.append(time.perf_counter() - t0)
+            caps_f.append(int(getattr(sim.solver, "graph_captures", 0)) - c0)
             nst.append(len(out))
             its_f.append(sum(st.iterations for st in out))
             dts_f.append(sum(st.dt for st in out))
@@ -218,6 +220,9 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
                 break
         walls, nst, its_f = np.array(walls), np.maximum(np.array(nst), 1), np.array(its_f)
         per_step = walls / nst
+        # frames without a graph capture (a capture costs tens of ms; session 12's only timed frame
+        # likely held one: 51 ms over its 22 steps' kernels, docs/performance.md, session 14)
+        clean = np.array(caps_f) == 0
         rec.update(
             {
                 "frame_s": frame,
@@ -225,6 +230,8 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
                 # graphs captured during the timed frames (each costs tens of ms: they should be 0)
                 "graph_captures_timed": int(getattr(sim.solver, "graph_captures", 0)) - caps0,
                 "ms_per_frame": [1000 * float(w) for w in walls],
+                "graph_captures_per_frame": caps_f,
+                "ms_per_step_median_no_capture": 1000 * float(np.median(per_step[clean])) if clean.any() else None,
                 "steps_per_frame": [int(k) for k in nst],
                 "untimed_steps": untimed,
                 "start_time_reached": True,
