@@ -27,7 +27,8 @@ Sweep: CFL factor x adaptivity ratio (1 = uniform particles), and for the
 adaptive cells the variants ``default``, ``no_blending`` ([adaptivity]
 blending = false) and ``naive_patterns`` (split_patterns = "naive"), and for
 every cell ``relaxed`` ([solver] density_relaxation = 0.3, the setting for
-settling scenes: does it survive a violent one?).
+settling scenes: does it survive a violent one?) and ``wall_relaxed`` ([solver]
+wall_density_relaxation = 0.5, the cheaper setting for pools: the wall layer only).
 
 The time step is the CFL condition's alone: dt = CFL h_min / max(|v|_max, v_floor)
 with the velocity floor at the pool's gravity-wave speed sqrt(g H) = 1.98 m/s
@@ -89,6 +90,7 @@ VARIANTS = {
     "no_blending": {"adaptivity": {"blending": False}},
     "naive_patterns": {"adaptivity": {"split_patterns": "naive"}},
     "relaxed": {"solver": {"density_relaxation": 0.3}},
+    "wall_relaxed": {"solver": {"wall_density_relaxation": 0.5}},
 }
 REASONS = ("held", "NaN", "escape", "density", "not converged", "dt collapse", "error", "timeout")
 
@@ -300,7 +302,7 @@ def plot(doc: dict, png: Path) -> None:
         ax.set_xticks(np.arange(len(cfls)) + 0.5, [f"{c:g}" for c in cfls])
         ax.set_yticks(np.arange(len(ratios)) + 0.5, ["uniform" if r == 1 else f"1:{r:,.0f}" for r in ratios])
         ax.set_xlabel("CFL factor")
-        ax.set_title({"default": "default (blending, optimised patterns)", "no_blending": "blending off", "naive_patterns": "naive split patterns", "relaxed": "density_relaxation 0.3 (uniform row too)"}[var], fontsize=9)
+        ax.set_title({"default": "default (blending, optimised patterns)", "no_blending": "blending off", "naive_patterns": "naive split patterns", "relaxed": "density_relaxation 0.3 (uniform row too)", "wall_relaxed": "wall_density_relaxation 0.5 (uniform row too)"}[var], fontsize=9)
         ax.set_aspect("auto")
     axes[0][0].set_ylabel("adaptivity ratio [adaptivity] ratio")
     seen = sorted({c["outcome"] for c in cells}, key=REASONS.index)
