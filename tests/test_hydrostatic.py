@@ -134,6 +134,21 @@ def _deep_tank(**solver):
     })
 
 
+def _settle_deep_tank(scene):
+    """Run the deep tank 0.8 s, then watch 10 frames of 0.02 s.  Returns the worst p99, mean
+    and largest speed over those frames [m/s], the wave speed sqrt(g H) and the watched steps."""
+    sim = Simulation(scene, device=DEVICE)
+    sim.advance(0.8)
+    steps = []
+    worst = []
+    for _ in range(10):
+        steps += sim.advance(0.02)
+        v = np.linalg.norm(sim.particles()["velocity"], axis=1)
+        worst.append((np.percentile(v, 99), v.mean(), v.max()))
+    p99, mean, vmax = (max(w[k] for w in worst) for k in range(3))
+    return p99, mean, vmax, np.sqrt(G * 0.6), steps
+
+
 def test_deep_coarse_tank_at_rest():
     """A 2-D tank 20 particles deep (1.2 x 0.6 m at 0.03 m) settles at the default tolerance.
 
@@ -143,16 +158,7 @@ def test_deep_coarse_tank_at_rest():
     solver documents for settling scenes is what this checks.
     """
     scene = _deep_tank(density_relaxation=0.3)
-    sim = Simulation(scene, device=DEVICE)
-    sim.advance(0.8)
-    c = np.sqrt(G * 0.6)
-    steps = []
-    worst = []
-    for _ in range(10):
-        steps += sim.advance(0.02)
-        v = np.linalg.norm(sim.particles()["velocity"], axis=1)
-        worst.append((np.percentile(v, 99), v.mean(), v.max()))
-    p99, mean, vmax = (max(w[k] for w in worst) for k in range(3))
+    p99, mean, vmax, c, steps = _settle_deep_tank(scene)
     print(f"over the last 0.2 s: p99 {p99:.4f} mean {mean:.4f} max {vmax:.4f} m/s (c = {c:.3f} m/s)")
     assert p99 < 0.01 * c and mean < 0.003 * c and vmax < 0.1 * c
     assert max(s.avg_density_error for s in steps) <= scene.solver.tolerance * 1.0001
@@ -175,16 +181,7 @@ def test_deep_coarse_tank_at_rest_with_wall_relaxation():
     (measured, CPU: p99 0.010-0.021 m/s over 0.1-1.0 s at 23.9 sweeps per step, against 42.5 with
     density_relaxation 0.3 and 0.2-0.5 m/s with neither)."""
     scene = _deep_tank(wall_density_relaxation=0.5)
-    sim = Simulation(scene, device=DEVICE)
-    sim.advance(0.8)
-    c = np.sqrt(G * 0.6)
-    steps = []
-    worst = []
-    for _ in range(10):
-        steps += sim.advance(0.02)
-        v = np.linalg.norm(sim.particles()["velocity"], axis=1)
-        worst.append((np.percentile(v, 99), v.mean(), v.max()))
-    p99, mean, vmax = (max(w[k] for w in worst) for k in range(3))
+    p99, mean, vmax, c, steps = _settle_deep_tank(scene)
     errs = [s.avg_density_error for s in steps]
     print(f"over the last 0.2 s: p99 {p99:.4f} mean {mean:.4f} max {vmax:.4f} m/s (c = {c:.3f} m/s); "
           f"average error {100 * max(errs):.4f} % at most, {np.mean([s.iterations for s in steps]):.1f} sweeps per step")
