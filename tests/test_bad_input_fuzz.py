@@ -54,8 +54,10 @@ def base_scene(dim: int) -> dict:
             "rest_density": 1000.0,
             "viscosity": 0.01,
             "initial_pressure": "hydrostatic",
+            "jitter": 0.0,
             "block": [{"min": v(0.0, 0.0, 0.0), "max": v(0.3, 0.3, 0.3), "velocity": v(0.0, 0.0, 0.0)}],
-            "sphere": [{"center": v(0.75, 0.4, 0.25), "radius": 0.1, "velocity": v(0.0, -1.0, 0.0)}],
+            "sphere": [{"center": v(0.75, 0.4, 0.25), "radius": 0.1, "velocity": v(0.0, -1.0, 0.0),
+                        "velocity_gradient": [v(-1.0, 0.0, 0.0), v(0.0, 1.0, 0.0), v(0.0, 0.0, 0.0)][:dim]}],
         },
         "obstacle": [{"min": v(0.45, 0.0, 0.1), "max": v(0.5, 0.1, 0.4)}],
         "solver": {
@@ -127,7 +129,8 @@ POSITIVE = ["simulation.end_time", "simulation.fps", "simulation.max_particles",
             "fluid.sphere[0].radius", "solver.tolerance", "solver.max_iterations", "solver.min_iterations",
             "solver.relaxation", "solver.density_relaxation", "solver.wall_density_relaxation", "solver.cfl", "solver.dt_min", "solver.dt_max", "solver.velocity_floor",
             "solver.dt_growth", "adaptivity.ratio", "adaptivity.phi_max"]
-NONNEG = ["fluid.viscosity", "solver.warm_start", "solver.dt_start"]
+NONNEG = ["fluid.viscosity", "fluid.jitter", "solver.warm_start", "solver.dt_start"]
+MATRICES = ["fluid.sphere[0].velocity_gradient", "fluid.block[0].velocity_gradient"]
 NUMBERS = POSITIVE + NONNEG
 BOOLS = ["solver.grad_h", "adaptivity.enabled", "output.preview"]
 STRINGS = ["output.usd", "output.schema", "fluid.initial_pressure"]
@@ -238,6 +241,22 @@ def generate_cases() -> list[Case]:
         ):
             add(f"type-{label}-{path}", mutated(path, bad), key, problem)
 
+        # velocity gradients: not a dim x dim matrix of finite numbers
+        for path in MATRICES:
+            good = [[0.0] * dim for _ in range(dim)]
+            for label, bad in (("number", 1.0), ("string", "0"), ("table", {"x": 0.0})):
+                add(f"type-{label}-{path}", mutated(path, bad), path, f"must be a list of {dim} rows")
+            for n in sorted({0, 1, dim + 1} - {dim}):
+                add(f"rows{n}-{path}", mutated(path, [[0.0] * dim] * n), path, f"must be a list of {dim} rows")
+            k = rng.randrange(dim)
+            for label, row, key, problem in (("short", [0.0] * (dim - 1), f"{path}[{k}]", f"must have {dim} entries"),
+                                             ("number", 0.0, f"{path}[{k}]", "must be a list"),
+                                             ("nan", [math.nan] + [0.0] * (dim - 1), f"{path}[{k}][0]", "must be finite"),
+                                             ("string", ["1"] + [0.0] * (dim - 1), f"{path}[{k}][0]", "must be a number")):
+                m = copy.deepcopy(good)
+                m[k] = row
+                add(f"row-{label}-{path}", mutated(path, m), key, problem)
+
         # NaN and inf: every number, every vector entry
         for path in NUMBERS + ["simulation.dimension"]:
             for label, bad in (("nan", math.nan), ("inf", math.inf), ("-inf", -math.inf)):
@@ -275,7 +294,7 @@ def generate_cases() -> list[Case]:
             ("solver.density_relaxation", 1.5, "must be in (0, 1]"), ("solver.wall_density_relaxation", 1.5, "must be in (0, 1]"),
             ("adaptivity.ratio", 0.5, "must be >= 1"), ("solver.min_iterations", 500, "must not exceed max_iterations"),
             ("solver.dt_min", 0.01, "must not exceed dt_max"), ("output.schema", "mesh", "must be one of"),
-            ("fluid.initial_pressure", "hydrodynamic", "must be one of"),
+            ("fluid.initial_pressure", "hydrodynamic", "must be one of"), ("fluid.jitter", 0.3, "must be at most"),
             ("output.usd", "fluid.vdb", "must end in"), ("output.usd", "sub/fluid.usdc", "not a path"),
             ("output.usd", "fl\x00uid.usdc", "control characters"), ("output.usd", "fluid\n.usdc", "control characters"),
             ("simulation.end_time", 1e9, "frames"), ("simulation.fps", 1e12, "frames"),
@@ -360,8 +379,10 @@ def generate_cases() -> list[Case]:
     cases.append(Case("toml-invalid-utf8", b"[simulation]\ndimension = 2\n# \xff\xfe\n", None, "unreadable"))
     cases.append(Case("toml-binary", bytes(random.Random(5).randrange(256) for _ in range(300)), None, "unreadable"))
     cases.append(Case("toml-empty", "", "simulation", "missing"))
-    for k in range(12):  # truncated at seeded offsets before the first fluid shape: unreadable, or a key missing
-        cut = rng.randrange(1, text.index("[[fluid.block]]"))
+    cuts = set()
+    while len(cuts) < 12:  # truncated at 12 seeded offsets before the first fluid shape: unreadable, or a key missing
+        cuts.add(rng.randrange(1, text.index("[[fluid.block]]")))
+    for cut in sorted(cuts):
         cases.append(Case(f"toml-truncated-{cut}", text[:cut], "?", ""))
     return cases
 

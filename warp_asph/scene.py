@@ -16,6 +16,8 @@ from pathlib import Path
 
 #: more output frames than this (end_time x fps) is taken for a typo, not a run
 MAX_FRAMES = 1_000_000
+#: largest [fluid] jitter, a share of the particle spacing
+MAX_JITTER = 0.25
 
 
 class SceneError(ValueError):
@@ -35,6 +37,9 @@ class Box:
     """upper corner [m]"""
     velocity: tuple[float, ...] | None = None
     """initial velocity [m/s] (fluid shapes only)"""
+    velocity_gradient: tuple[tuple[float, ...], ...] | None = None
+    """initial velocity gradient G [1/s], rows d v_k / d x (fluid shapes only): the velocity at x is
+    velocity + G (x - c), c the box's centre (None: uniform velocity)"""
 
 
 @dataclass
@@ -45,6 +50,22 @@ class Sphere:
     """radius [m]"""
     velocity: tuple[float, ...] | None = None
     """initial velocity [m/s]"""
+    velocity_gradient: tuple[tuple[float, ...], ...] | None = None
+    """initial velocity gradient G [1/s], rows d v_k / d x: the velocity at x is velocity + G (x - center)
+    (None: uniform velocity; Monaghan's elliptical drop is G = diag(-A0, A0))"""
+
+
+def shape_velocity(shape: Box | Sphere, x):
+    """Initial velocity of a fluid shape at the points x (n, d) [m/s]: velocity + G (x - c), with c the
+    sphere's centre or the box's centre and G the shape's velocity_gradient (absent: uniform)."""
+    import numpy as np
+
+    x = np.asarray(x, dtype=np.float64)
+    v = np.broadcast_to(np.asarray(shape.velocity, dtype=np.float64), x.shape).copy()
+    if shape.velocity_gradient is not None:
+        c = np.asarray(shape.center if isinstance(shape, Sphere) else 0.5 * (np.asarray(shape.min) + np.asarray(shape.max)), dtype=np.float64)
+        v += (x - c) @ np.asarray(shape.velocity_gradient, dtype=np.float64).T
+    return v
 
 
 @dataclass
@@ -116,6 +137,11 @@ class FluidConfig:
     wall or obstacle, 0 elsewhere; hydrostatic.py) or "zero".  With "zero" a column more than
     about 100 particles tall released from rest explodes in its first frames (docs/validation.md,
     "Step control"), unless [solver] dt_start is small"""
+    jitter: float = 0.0
+    """random displacement of every seeded particle, uniform within +-jitter of its own spacing on each
+    axis (0 <= jitter <= 0.25; a fixed seed, so a scene always seeds the same particles).  A square
+    lattice resists strong anisotropic strain: Monaghan's elliptical drop seeded on one ends 5 % too
+    wide at R/40, and with jitter 0.15 within 0.6 % (docs/validation.md, "Elliptical drop")"""
     blocks: list[Box] = field(default_factory=list)
     spheres: list[Sphere] = field(default_factory=list)
 
@@ -319,7 +345,21 @@ def _vector(tab: dict, key: str, where: str, dim: int, default=None) -> tuple[fl
         if default is None:
             raise SceneError(full, "missing (required)")
         return tuple(default)
+    return _row(tab[key], full, dim)
+
+
+def _matrix(tab: dict, key: str, where: str, dim: int) -> tuple[tuple[float, ...], ...] | None:
+    """A dim x dim matrix of finite numbers (a list of dim rows), or None where the key is absent."""
+    full = f"{where}.{key}"
+    if key not in tab:
+        return None
     v = tab[key]
+    if not isinstance(v, list) or len(v) != dim:
+        raise SceneError(full, f"must be a list of {dim} rows of {dim} numbers (dimension = {dim}), got {_show(v)}")
+    return tuple(_row(row, f"{full}[{k}]", dim) for k, row in enumerate(v))
+
+
+def _row(v, full: str, dim: int) -> tuple[float, ...]:
     if not isinstance(v, list):
         raise SceneError(full, f"must be a list of {dim} numbers, got {_show(v)}")
     if len(v) != dim:
@@ -376,14 +416,15 @@ def _no_unknown(tab: dict, where: str, allowed: set[str]) -> None:
 def _box(tab, where: str, dim: int, fluid: bool) -> Box:
     if not isinstance(tab, dict):
         raise SceneError(where, "must be a table")
-    _no_unknown(tab, where, {"min", "max", "velocity"} if fluid else {"min", "max"})
+    _no_unknown(tab, where, {"min", "max", "velocity", "velocity_gradient"} if fluid else {"min", "max"})
     lo = _vector(tab, "min", where, dim)
     hi = _vector(tab, "max", where, dim)
     for k in range(dim):
         if hi[k] <= lo[k]:
             raise SceneError(f"{where}.max", f"must exceed min in every axis (axis {k}: max {hi[k]} <= min {lo[k]}): inverted or empty box")
     vel = _vector(tab, "velocity", where, dim, default=[0.0] * dim) if fluid else None
-    return Box(lo, hi, vel)
+    grad = _matrix(tab, "velocity_gradient", where, dim) if fluid else None
+    return Box(lo, hi, vel, grad)
 
 
 def _overlap(a_lo, a_hi, b_lo, b_hi) -> bool:
@@ -432,13 +473,16 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         )
 
     f = _table(doc, "fluid", required=True)
-    _no_unknown(f, "fluid", {"spacing", "rest_density", "viscosity", "initial_pressure", "block", "sphere"})
+    _no_unknown(f, "fluid", {"spacing", "rest_density", "viscosity", "initial_pressure", "jitter", "block", "sphere"})
     fluid = FluidConfig(
         spacing=_number(f, "spacing", "fluid", positive=True),
         rest_density=_number(f, "rest_density", "fluid", 1000.0, positive=True),
         viscosity=_number(f, "viscosity", "fluid", 0.01, nonneg=True),
         initial_pressure=_string(f, "initial_pressure", "fluid", "hydrostatic", choices=("hydrostatic", "zero")),
+        jitter=_number(f, "jitter", "fluid", 0.0, nonneg=True),
     )
+    if fluid.jitter > MAX_JITTER:
+        raise SceneError("fluid.jitter", f"must be at most {MAX_JITTER} (a share of the spacing: more lets neighbours swap or overlap), got {_show(fluid.jitter)}")
     for key in ("block", "sphere"):
         if key in f and not isinstance(f[key], list):
             raise SceneError(f"fluid.{key}", "must be an array of tables ([[fluid." + key + "]])")
@@ -448,12 +492,13 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         where = f"fluid.sphere[{n}]"
         if not isinstance(sp, dict):
             raise SceneError(where, "must be a table")
-        _no_unknown(sp, where, {"center", "radius", "velocity"})
+        _no_unknown(sp, where, {"center", "radius", "velocity", "velocity_gradient"})
         fluid.spheres.append(
             Sphere(
                 _vector(sp, "center", where, dim),
                 _number(sp, "radius", where, positive=True),
                 _vector(sp, "velocity", where, dim, default=[0.0] * dim),
+                _matrix(sp, "velocity_gradient", where, dim),
             )
         )
     for key in ("emitter", "outflow"):

@@ -15,7 +15,7 @@ import warp as wp
 
 from .kernels import ETA, w_np
 from .particles import ParticleArrays
-from .scene import Scene
+from .scene import Scene, shape_velocity
 from .emitters import Sources
 from .hydrostatic import hydrostatic_pressure
 from .mesh_boundary import inside_mesh, remove_inside
@@ -67,14 +67,14 @@ def seed_fluid(scene: Scene) -> dict[str, np.ndarray]:
     dim = sim.dimension
     dx = lattice_spacing(scene)
     origin = np.array(sim.domain_min, dtype=np.float64) + 0.5 * dx
-    keys, vels = [], []
+    keys, shapes = [], []
     for b in fluid.blocks:
         lo = np.ceil((np.array(b.min) - origin) / dx - 1e-9).astype(np.int64)
         hi = np.floor((np.array(b.max) - origin) / dx + 1e-9).astype(np.int64)
         axes = [np.arange(lo[k], hi[k] + 1) for k in range(dim)]
         idx = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
         keys.append(idx)
-        vels.append(np.broadcast_to(np.array(b.velocity, dtype=np.float64), idx.shape))
+        shapes.append(np.full(len(idx), len(shapes)))
     for sp in fluid.spheres:
         c = np.array(sp.center)
         lo = np.ceil((c - sp.radius - origin) / dx - 1e-9).astype(np.int64)
@@ -85,15 +85,19 @@ def seed_fluid(scene: Scene) -> dict[str, np.ndarray]:
         inside = np.sum((pos - c) ** 2, axis=1) <= sp.radius**2 * (1 + 1e-9)
         idx = idx[inside]
         keys.append(idx)
-        vels.append(np.broadcast_to(np.array(sp.velocity, dtype=np.float64), idx.shape))
+        shapes.append(np.full(len(idx), len(shapes)))
     if not keys:  # emitters only: no initial fluid
-        keys, vels = [np.zeros((0, dim), np.int64)], [np.zeros((0, dim))]
+        keys, shapes = [np.zeros((0, dim), np.int64)], [np.zeros(0, np.int64)]
     idx = np.concatenate(keys)
-    vel = np.concatenate(vels)
+    owner = np.concatenate(shapes)
     _, first = np.unique(idx, axis=0, return_index=True)
     first.sort()
-    idx, vel = idx[first], vel[first]
+    idx, owner = idx[first], owner[first]
     pos = origin + idx * dx
+    vel = np.zeros_like(pos)
+    for k, shape in enumerate(list(fluid.blocks) + list(fluid.spheres)):
+        mine = owner == k
+        vel[mine] = shape_velocity(shape, pos[mine])
     # keep only points strictly inside the domain (shapes touching a wall) and outside obstacles
     keep = np.all((pos > np.array(sim.domain_min)) & (pos < np.array(sim.domain_max)), axis=1)
     for o in scene.obstacles:
@@ -120,6 +124,37 @@ def seed_fluid(scene: Scene) -> dict[str, np.ndarray]:
         "cls": np.full(n, 2),
         "phi": np.zeros(n),
     }
+
+
+#: seed of [fluid] jitter's displacements (fixed: a scene always seeds the same particles)
+JITTER_SEED = 20170730
+
+
+def jitter_positions(scene: Scene, data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """[fluid] jitter: move every seeded particle by a uniform random share (within +-jitter) of its
+    own lattice spacing ((m S / rho_0)^(1/d), S = lattice_density_factor) on each axis.
+
+    A particle that would leave the domain or enter a box obstacle keeps its lattice position (the
+    mesh obstacles' test, remove_inside, runs after this).  Velocities stay those of the lattice
+    point: a linear field moves by at most jitter spacings x |G|.
+    """
+    jit = scene.fluid.jitter
+    n = len(data["x"])
+    if jit <= 0.0 or n == 0:
+        return data
+    dim = scene.simulation.dimension
+    s = lattice_density_factor(dim, ETA[dim])
+    spacing = (np.asarray(data["m"], dtype=np.float64) * s / scene.fluid.rest_density) ** (1.0 / dim)
+    rng = np.random.default_rng(JITTER_SEED)
+    x = np.array(data["x"], dtype=np.float64)
+    moved = x.copy()
+    moved[:, :dim] += rng.uniform(-jit, jit, (n, dim)) * spacing[:, None]
+    sim = scene.simulation
+    ok = np.all((moved[:, :dim] > np.array(sim.domain_min)) & (moved[:, :dim] < np.array(sim.domain_max)), axis=1)
+    for o in scene.obstacles:
+        ok &= ~np.all((moved[:, :dim] >= np.array(o.min)) & (moved[:, :dim] <= np.array(o.max)), axis=1)
+    x[ok] = moved[ok]
+    return {**data, "x": x}
 
 
 def _saved_particles(saved: dict) -> dict[str, np.ndarray]:
@@ -162,6 +197,7 @@ class Simulation:
         else:
             data = seed_fluid(scene)
         if saved is None:
+            data = jitter_positions(scene, data)
             data = remove_inside(data, self.model.mesh_obstacles)
         #: emitters and outflow regions (emitters.py), or None
         self.sources = Sources(scene, self.device, lattice_density_factor(self.dim, ETA[self.dim])) if scene.emitters or scene.outflows else None

@@ -73,3 +73,42 @@ def run_dam_break_front(scene, device=None, t_end_T: float = 2.6, shift: float =
         fs.append(surge_front(p["position"][:, 0], 2 * p["radius"]))
         ns.append(sim.particle_count)
     return front_errors(ts, fs, a, g=g, shift=shift), sim, float(np.mean(ns)) if ns else float(sim.particle_count)
+
+
+def elliptical_drop_axes(a0_rate: float, radius: float, t: float, steps_per_unit: int = 4000) -> tuple[float, float]:
+    """Semi-axes (a, b) at time t [s] of Monaghan's (1994) elliptical drop (VALIDATION.md): a disc of
+    radius R with u = -A0 x, v = A0 y, no gravity.  Incompressible and inviscid:
+    a b = R^2, da/dt = -A a, dA/dt = A^2 (a^2 - b^2) / (a^2 + b^2), a(0) = b(0) = R, A(0) = A0;
+    integrated with classical Runge-Kutta, steps_per_unit steps per unit of A0 t (the error is
+    below 1e-9 relative at A0 t = 1)."""
+    n = max(1, int(np.ceil(steps_per_unit * abs(a0_rate) * t)))
+    dt = t / n
+    r2 = radius * radius
+
+    def rate(a, big_a):
+        b = r2 / a
+        return -big_a * a, big_a * big_a * (a * a - b * b) / (a * a + b * b)
+
+    a, big_a = float(radius), float(a0_rate)
+    for _ in range(n):
+        k1 = rate(a, big_a)
+        k2 = rate(a + 0.5 * dt * k1[0], big_a + 0.5 * dt * k1[1])
+        k3 = rate(a + 0.5 * dt * k2[0], big_a + 0.5 * dt * k2[1])
+        k4 = rate(a + dt * k3[0], big_a + dt * k3[1])
+        a += dt / 6.0 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+        big_a += dt / 6.0 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+    return a, r2 / a
+
+
+def ellipse_semi_axes(x, m) -> tuple[float, float]:
+    """Semi-axes (smaller, larger) of the uniform ellipse with the same mass-weighted second moments
+    as the particles x (n, 2) of masses m: a uniform ellipse of semi-axes a, b has principal
+    variances a^2 / 4 and b^2 / 4.  Robust against single particles off the surface, and exact for
+    a uniform density however the particles are arranged inside."""
+    x = np.asarray(x, dtype=np.float64)
+    w = np.asarray(m, dtype=np.float64)
+    c = (w[:, None] * x).sum(0) / w.sum()
+    d = x - c
+    cov = (w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0) / w.sum()
+    lo, hi = np.linalg.eigvalsh(cov)
+    return 2.0 * float(np.sqrt(lo)), 2.0 * float(np.sqrt(hi))

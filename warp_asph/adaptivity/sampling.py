@@ -109,6 +109,7 @@ import math
 import numpy as np
 
 from ..kernels import ETA
+from ..scene import shape_velocity
 
 __all__ = ["seed_adaptive", "FluidGeometry", "optimal_mass", "target_spacing", "adaptive_masses"]
 
@@ -174,8 +175,8 @@ class FluidGeometry:
         self.dom_hi = np.array(sim.domain_max, dtype=np.float64)
         self.tol = 1e-9 * float(np.max(self.dom_hi - self.dom_lo))
         self.phi_far = float(np.linalg.norm(self.dom_hi - self.dom_lo))
-        self.blocks = [(np.array(b.min, float), np.array(b.max, float), np.array(b.velocity, float)) for b in fluid.blocks]
-        self.spheres = [(np.array(s.center, float), float(s.radius), np.array(s.velocity, float)) for s in fluid.spheres]
+        self.blocks = [(np.array(b.min, float), np.array(b.max, float), b) for b in fluid.blocks]
+        self.spheres = [(np.array(s.center, float), float(s.radius), s) for s in fluid.spheres]
         self.obstacles = [(np.array(o.min, float), np.array(o.max, float)) for o in scene.obstacles]
         # per block: list of faces (axis, side, plane, covers); covers = list of (clo, chi, lo_interior, hi_interior)
         # over the other axes; a face that is dropped entirely is left out
@@ -244,9 +245,9 @@ class FluidGeometry:
         done = np.zeros(len(x), dtype=bool)
         tests = [(self.in_block, i, b[2]) for i, b in enumerate(self.blocks)]
         tests += [(self.in_sphere, i, s[2]) for i, s in enumerate(self.spheres)]
-        for fn, i, vel in tests:
+        for fn, i, shape in tests:
             m = fn(x, i) & ~done
-            v[m] = vel
+            v[m] = shape_velocity(shape, x[m])
             done |= m
         return v
 

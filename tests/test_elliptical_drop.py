@@ -1,0 +1,113 @@
+"""Monaghan's (1994) elliptical drop (VALIDATION.md): a free-surface flow without gravity or walls
+whose semi-axes follow an exact ODE for an incompressible inviscid fluid
+(validation.elliptical_drop_axes).  The shipped example (R = 0.1 m, A0 = 10 1/s, spacing R/40,
+jitter 0.15) to A0 t = 0.8, where the drop is 4:1; uniform and adaptive."""
+
+from pathlib import Path
+
+from conftest import DEVICE
+import numpy as np
+import pytest
+
+from warp_asph import Simulation, load_scene
+from warp_asph.scene import Sphere, shape_velocity
+from warp_asph.validation import ellipse_semi_axes, elliptical_drop_axes
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "elliptical_drop_2d.toml"
+FRAMES = 8
+
+
+def _scene(spacing=None, jitter=None, ratio=None):
+    scene = load_scene(EXAMPLE)
+    if spacing is not None:
+        scene.fluid.spacing = spacing
+    if jitter is not None:
+        scene.fluid.jitter = jitter
+    if ratio is not None:
+        scene.adaptivity.enabled = True
+        scene.adaptivity.ratio = float(ratio)
+    return scene
+
+
+def _run(scene):
+    """Relative errors of the semi-axes against the exact ones and a b / R^2, per frame of A0 t = 0.1;
+    and the masses at the start and the end."""
+    sp = scene.fluid.spheres[0]
+    a0, radius = -sp.velocity_gradient[0][0], sp.radius
+    sim = Simulation(scene, device=DEVICE)
+    m0 = sim.particles()["mass"].astype(np.float64).sum()
+    rows = []
+    for _ in range(FRAMES):
+        sim.advance(scene.simulation.end_time / FRAMES)
+        p = sim.particles()
+        a, b = ellipse_semi_axes(p["position"][:, :2], p["mass"])
+        ae, be = elliptical_drop_axes(a0, radius, sim.time)
+        rows.append((sim.time, a / ae - 1.0, b / be - 1.0, a * b / radius**2))
+        print(f"t {sim.time:.3f} s: a {a:.5f} (exact {ae:.5f}, {100 * (a / ae - 1):+.2f} %), b {b:.5f} (exact {be:.5f}, "
+              f"{100 * (b / be - 1):+.2f} %), a b / R^2 {a * b / radius**2:.4f}, {sim.particle_count} particles")
+    return np.array(rows), m0, sim.particles()["mass"].astype(np.float64).sum()
+
+
+@pytest.fixture(scope="module")
+def example_run():
+    return _run(_scene())
+
+
+def test_exact_solution_keeps_the_area_and_matches_a_closed_form_start():
+    # a b = R^2 by construction; the start: da/dt = -A0 R, and A'(0) = 0, so a = R (1 - A0 t + (A0 t)^2 / 2 + O(t^3))
+    a, b = elliptical_drop_axes(10.0, 0.1, 0.001)
+    assert a * b == pytest.approx(0.01, rel=1e-12)
+    assert a == pytest.approx(0.1 * (1 - 0.01 + 0.5 * 0.01**2), rel=2e-6)
+    # the end of the shipped example, against the integrator at 4 x the steps
+    assert elliptical_drop_axes(10.0, 0.1, 0.08) == pytest.approx(elliptical_drop_axes(10.0, 0.1, 0.08, steps_per_unit=16000), rel=1e-10)
+
+
+def test_ellipse_axes_of_a_uniformly_filled_ellipse():
+    # a fine lattice clipped to an ellipse of semi-axes 0.05 and 0.2, rotated by 30 degrees
+    g = np.arange(-0.2, 0.2, 0.0005)
+    x = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    x = x[(x[:, 0] / 0.05) ** 2 + (x[:, 1] / 0.2) ** 2 <= 1.0]
+    c, s = np.cos(np.pi / 6), np.sin(np.pi / 6)
+    a, b = ellipse_semi_axes(x @ np.array([[c, s], [-s, c]]) + 0.3, np.ones(len(x)))
+    assert a == pytest.approx(0.05, rel=2e-3) and b == pytest.approx(0.2, rel=2e-3)
+
+
+def test_velocity_gradient_seeds_the_linear_field():
+    sp = Sphere((0.2, -0.1), 0.1, (1.0, 0.0), ((-10.0, 0.0), (0.0, 10.0)))
+    v = shape_velocity(sp, np.array([[0.2, -0.1], [0.3, 0.0]]))
+    assert np.allclose(v, [[1.0, 0.0], [0.0, 1.0]])
+    # without jitter (a jittered particle keeps its lattice point's velocity: jitter_positions)
+    sim = Simulation(_scene(spacing=0.01, jitter=0.0), device=DEVICE)
+    p = sim.particles()
+    assert np.allclose(p["velocity"][:, 0], -10.0 * p["position"][:, 0], atol=2e-6)
+    assert np.allclose(p["velocity"][:, 1], 10.0 * p["position"][:, 1], atol=2e-6)
+
+
+def test_elliptical_drop_follows_the_exact_semi_axes(example_run):
+    """Uniform, R/40, jitter 0.15 (the example): both semi-axes within 1.5 % of the exact ones at every
+    frame up to A0 t = 0.8 (measured: at most 0.7 %, the minor axis at the end; seeded on the plain
+    square lattice it ends 5.0 % too wide, docs/validation.md), and the area a b within 1.5 %."""
+    rows, m0, m1 = example_run
+    assert np.abs(rows[:, 1:3]).max() < 0.015, rows
+    assert np.abs(rows[:, 3] - 1.0).max() < 0.015, rows
+    assert m1 == pytest.approx(m0, rel=1e-12)
+
+
+def test_elliptical_drop_converges_with_resolution(example_run):
+    """Halving the spacing (R/20 -> R/40) cuts the worst semi-axis error at least by half
+    (measured: 4.0 % -> 0.7 %)."""
+    coarse, _, _ = _run(_scene(spacing=0.005))
+    fine = example_run[0]
+    worst = lambda r: np.abs(r[:, 1:3]).max()
+    assert worst(fine) < 0.5 * worst(coarse), (worst(coarse), worst(fine))
+
+
+@pytest.mark.parametrize("ratio", [10, 100])
+def test_adaptive_elliptical_drop(ratio):
+    """Adaptive, the same finest spacing (R/40), on the square lattice (adaptive seeding and the
+    operations break it anyway): both semi-axes within 3 % at every frame (measured: at most 1.7 %
+    at 1:10 and 2.0 % at 1:100 with 1,940-1,980 and 1,840 particles, against 5,024 uniform), and
+    the mass kept to float64 rounding through the splits and merges."""
+    rows, m0, m1 = _run(_scene(jitter=0.0, ratio=ratio))
+    assert np.abs(rows[:, 1:3]).max() < 0.03, rows
+    assert m1 == pytest.approx(m0, rel=1e-6)
