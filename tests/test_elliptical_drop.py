@@ -104,10 +104,30 @@ def test_elliptical_drop_converges_with_resolution(example_run):
 
 @pytest.mark.parametrize("ratio", [10, 100])
 def test_adaptive_elliptical_drop(ratio):
-    """Adaptive, the same finest spacing (R/40), on the square lattice (adaptive seeding and the
-    operations break it anyway): both semi-axes within 3 % at every frame (measured: at most 1.7 %
-    at 1:10 and 2.0 % at 1:100 with 1,940-1,980 and 1,840 particles, against 5,024 uniform), and
-    the mass kept to float64 rounding through the splits and merges."""
-    rows, m0, m1 = _run(_scene(jitter=0.0, ratio=ratio))
-    assert np.abs(rows[:, 1:3]).max() < 0.03, rows
+    """Adaptive at the example's finest spacing (R/40) and jitter: both semi-axes within 2.5 % at
+    every frame (measured: at most 1.4 % at 1:10 and 1.6 % at 1:100 with 1,941-1,960 and
+    1,840-1,855 particles, against 5,024 uniform), and the mass kept to rounding through the
+    splits, merges and redistributions."""
+    rows, m0, m1 = _run(_scene(ratio=ratio))
+    assert np.abs(rows[:, 1:3]).max() < 0.025, rows
     assert m1 == pytest.approx(m0, rel=1e-6)
+
+
+def test_adaptive_drop_at_rest_stays_at_rest():
+    """The example's drop without its velocity field, adaptive 1:10, for 0.2 s: nothing should move
+    (no gravity, no walls).  The adaptive sample's excess density where sizes meet (up to 3.5 %)
+    is the operations' offset from the start (Adaptivity.offset_seed_compression): measured mean
+    speed 2.2 mm/s, largest 8 mm/s, area +0.7 %.  Left to the first pressure solve, the excess
+    was removed by an expansion: 28 mm/s on the mean and +14 % of area after 0.2 s."""
+    scene = _scene(ratio=10, jitter=0.0)
+    scene.fluid.spheres[0].velocity_gradient = None
+    sim = Simulation(scene, device=DEVICE)
+    p = sim.particles()
+    a0, b0 = ellipse_semi_axes(p["position"][:, :2], p["mass"])
+    sim.advance(0.2)
+    p = sim.particles()
+    a, b = ellipse_semi_axes(p["position"][:, :2], p["mass"])
+    speed = np.linalg.norm(p["velocity"], axis=1)
+    print(f"mean speed {speed.mean():.4f} m/s, max {speed.max():.4f} m/s, area {a * b / (a0 * b0):.4f} of the start")
+    assert speed.mean() < 0.005 and speed.max() < 0.02
+    assert a * b / (a0 * b0) == pytest.approx(1.0, abs=0.015)

@@ -307,6 +307,17 @@ def raw_density(
 
 
 @wp.kernel
+def seed_offset_kernel(rest_density: float, max_bias: float, rho: wp.array(dtype=float), rho_bias: wp.array(dtype=float)):
+    """The seeded state's excess density as the operations' offset (controller.Adaptivity.offset_seed_compression):
+    rho_bias_i = min(max(rho_i - rho_0, 0), max_bias), and rho_i loses it.  rho holds the kernel sum
+    (no offset yet)."""
+    i = wp.tid()
+    b = wp.min(wp.max(rho[i] - rest_density, 0.0), max_bias)
+    rho_bias[i] = b
+    rho[i] = rho[i] - b
+
+
+@wp.kernel
 def adaptivity_bias_pre_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),

@@ -225,6 +225,7 @@ class Simulation:
         if self.adaptive:
             self.solver.adaptivity.surface_distance(self.solver, self.state, initial=True)
             self.solver.adaptivity.relax_initial_masses(self.solver, self.state)
+            self.solver.adaptivity.offset_seed_compression(self.state)
         if scene.fluid.initial_pressure == "hydrostatic":
             self._seed_hydrostatic_pressure()
 

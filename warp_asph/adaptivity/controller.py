@@ -158,6 +158,27 @@ class Adaptivity:
         solver.neighbours(state)
         solver.density(state)
 
+    def offset_seed_compression(self, state: ParticleArrays) -> None:
+        """Setup only, after relax_initial_masses: the sample's remaining excess density becomes the
+        operations' offset (iisph.seed_offset_kernel), which then fades by [adaptivity]
+        density_offset per step like an operation's.
+
+        The adaptive sample sits up to 3.5 % above rest density where sizes meet (the mixed-size
+        kernel sum is biased, as after a split), not compressed matter.  Left to the first pressure
+        solve, the excess was removed by an expansion at once: a 2-D drop at rest without gravity
+        (R = 0.1 m, 1:10) then coasted apart at 0.03 m/s on the mean and grew by 14 % in area in
+        0.2 s, against 0.002 m/s and 0.7 % with the offset (docs/validation.md, "Elliptical drop").
+        Rarefied particles keep their density (the solve's clamp p >= 0 does not act on them)."""
+        if self.bias_decay is None or state.n == 0:
+            return
+        wp.launch(
+            iisph.seed_offset_kernel,
+            dim=state.n,
+            inputs=[self.model.params.rest_density, self.bias_max * self.model.params.rest_density],
+            outputs=[state.rho, state.rho_bias],
+            device=self.device,
+        )
+
     def apply(self, solver, state: ParticleArrays) -> AdaptivityCounters:
         """One adaptivity stage on the state after integration; leaves a valid hash grid.
 
