@@ -1,6 +1,7 @@
 """Stability map of issue 4 (benchmark script, not a test): where does the solver hold?
 
-    python benchmarks/stability_map.py --device cpu --jobs 2   # the committed map (spacing 0.01 m), ~6 min on 2 cores
+    python benchmarks/stability_map.py --device cpu --jobs 2 --starts 3   # the committed map (spacing 0.01 m), ~15 min on 2 cores
+    python benchmarks/stability_map.py --plot-only A.json B.json C.json --out M.json   # runs of single starts merged as one map
     python benchmarks/stability_map.py --device cuda:0 --spacing 0.0025 --out docs/stability_map_gpu.json --png docs/stability_map_gpu.png
     python benchmarks/stability_map.py --plot-only docs/stability_map.json   # redraw the PNG
 
@@ -52,6 +53,13 @@ Each cell is classified per step:
 - ``error``: an exception (e.g. the adaptivity stage's capacity check);
 - ``held``: none of these up to t_end.
 
+``--starts K`` runs every cell K times, start k with the fluid jittered by k x ``--jitter-step``
+(0.01) spacings ([fluid] jitter, seeded): a perturbation of 1 % of a spacing is far below anything
+a scene specifies, so a cell that holds for one start and fails for another is a matter of chance
+there, not a boundary (session 15: of the 84 cells at CFL >= 0.8, 20 changed their outcome between
+jitter 0 and 0.01 on the same code).  The map then marks each cell held (every start), failed (no
+start; the first reason shown) or "held in some starts".
+
 The recorded time of failure is the simulated time of the first step of the
 triggering streak.  With the default phi_max (adaptivity/controller.py: a gentle
 size gradient) the mass ratio a scene reaches is capped by its depth in finest
@@ -95,7 +103,7 @@ VARIANTS = {
 REASONS = ("held", "NaN", "escape", "density", "not converged", "dt collapse", "error", "timeout")
 
 
-def scene_doc(spacing: float, cfl: float, ratio: float, variant: str, phi_max: float | None = None) -> dict:
+def scene_doc(spacing: float, cfl: float, ratio: float, variant: str, phi_max: float | None = None, jitter: float = 0.0) -> dict:
     doc = {
         "simulation": {"dimension": 2, "domain_min": DOMAIN[0], "domain_max": DOMAIN[1], "gravity": [0.0, -G]},
         "fluid": {
@@ -107,6 +115,8 @@ def scene_doc(spacing: float, cfl: float, ratio: float, variant: str, phi_max: f
         "solver": {"tolerance": TOLERANCE, "max_iterations": MAX_ITERATIONS, "cfl": cfl, "dt_max": DT_MAX, "velocity_floor": VELOCITY_FLOOR},
     }
     doc["solver"].update(VARIANTS[variant].get("solver", {}))
+    if jitter > 0.0:
+        doc["fluid"]["jitter"] = jitter
     if ratio > 1:
         doc["adaptivity"] = {"enabled": True, "ratio": float(ratio), **VARIANTS[variant].get("adaptivity", {})}
         if phi_max is not None:
@@ -181,14 +191,14 @@ def run_cell(job: dict) -> dict:
     from warp_asph.scene import parse_scene
 
     spacing, cfl, ratio, variant = job["spacing"], job["cfl"], job["ratio"], job["variant"]
-    rec = {"cfl": cfl, "ratio": ratio, "variant": variant, "spacing": spacing}
+    rec = {"cfl": cfl, "ratio": ratio, "variant": variant, "spacing": spacing, "jitter": job.get("jitter", 0.0)}
     t_wall = time.perf_counter()
     reason, t_fail, detail = "held", None, ""
     steps = 0
     its, avg_err, max_err = [], [], []
     sim = None
     try:
-        sim = Simulation(parse_scene(scene_doc(spacing, cfl, ratio, variant, job.get("phi_max"))), device=job["device"])
+        sim = Simulation(parse_scene(scene_doc(spacing, cfl, ratio, variant, job.get("phi_max"), job.get("jitter", 0.0))), device=job["device"])
         m = sim.state.numpy("m")
         rec["particles_initial"] = sim.particle_count
         rec["mass_ratio_initial"] = float(m.max() / m.min())
@@ -265,7 +275,27 @@ COLOURS = {
     "dt collapse": "#1976d2",
     "error": "#616161",
     "timeout": "#bdbdbd",
+    "held in some starts": "#c0ca33",
 }
+
+
+def cell_groups(cells: list) -> dict:
+    """Cells by (variant, cfl, ratio): one per start (--starts: the same cell from starts jittered
+    by 0, 1, 2 ... x --jitter-step spacings)."""
+    groups: dict = {}
+    for c in cells:
+        groups.setdefault((c["variant"], c["cfl"], c["ratio"]), []).append(c)
+    return groups
+
+
+def group_outcome(group: list) -> str:
+    """held (every start held), the first failure's reason (none held), or 'held in some starts'."""
+    held = sum(c["outcome"] == "held" for c in group)
+    if held == len(group):
+        return "held"
+    if held == 0:
+        return next(c["outcome"] for c in group if c["outcome"] != "held")
+    return "held in some starts"
 
 
 def plot(doc: dict, png: Path) -> None:
@@ -276,6 +306,7 @@ def plot(doc: dict, png: Path) -> None:
     from matplotlib.patches import Patch
 
     cells = doc["cells"]
+    groups = cell_groups(cells)
     cfls = sorted({c["cfl"] for c in cells})
     ratios = sorted({c["ratio"] for c in cells})
     variants = [v for v in VARIANTS if any(c["variant"] == v for c in cells if c["ratio"] > 1)]
@@ -284,19 +315,29 @@ def plot(doc: dict, png: Path) -> None:
         for iy, r in enumerate(ratios):
             for ix, cfl in enumerate(cfls):
                 want = var if (r > 1 or "solver" in VARIANTS.get(var, {})) else "default"
-                c = next((c for c in cells if c["cfl"] == cfl and c["ratio"] == r and c["variant"] == want), None)
-                if c is None:
+                group = groups.get((want, cfl, r))
+                if not group:
                     continue
-                ax.add_patch(plt.Rectangle((ix, iy), 1, 1, facecolor=COLOURS[c["outcome"]], edgecolor="white", lw=2))
-                if c["outcome"] == "held":
-                    txt = f"held\nit {c['iterations_mean']:.0f}\nerr {100 * c['avg_density_error_max']:.1f}%"
-                    if c.get("max_density_error_median") is not None:
-                        txt += f"\nmax {100 * c['max_density_error_median']:.1f}%"
+                outcome = group_outcome(group)
+                held = [c for c in group if c["outcome"] == "held"]
+                ax.add_patch(plt.Rectangle((ix, iy), 1, 1, facecolor=COLOURS[outcome], edgecolor="white", lw=2))
+                if held:
+                    txt = "held" if len(group) == 1 else f"held {len(held)}/{len(group)}"
+                    txt += f"\nit {np.mean([c['iterations_mean'] for c in held]):.0f}\nerr {100 * max(c['avg_density_error_max'] for c in held):.1f}%"
+                    if len(group) == 1 and group[0].get("max_density_error_median") is not None:
+                        txt += f"\nmax {100 * group[0]['max_density_error_median']:.1f}%"
+                    if len(held) < len(group):
+                        failed = [c for c in group if c["outcome"] != "held"]
+                        txt += f"\n{failed[0]['outcome']} t={min(c['t_fail'] or 0.0 for c in failed):.2f}s"
                 else:
-                    txt = f"{c['outcome']}\nt={c['t_fail']:.2f}s" if c.get("t_fail") is not None else c["outcome"]
+                    fails = [c["t_fail"] for c in group if c.get("t_fail") is not None]
+                    txt = f"{outcome}\nt={min(fails):.2f}s" if fails else outcome
+                    if len(group) > 1:
+                        txt = f"0/{len(group)} " + txt
+                c = group[0]
                 if r > 1 and c.get("mass_ratio_final"):
                     txt += f"\nm {c['mass_ratio_final']:.0f}x"
-                ax.text(ix + 0.5, iy + 0.5, txt, ha="center", va="center", fontsize=6, color="white" if c["outcome"] not in ("timeout",) else "black")
+                ax.text(ix + 0.5, iy + 0.5, txt, ha="center", va="center", fontsize=6, color="white" if outcome not in ("timeout", "held in some starts") else "black")
         ax.set_xlim(0, len(cfls))
         ax.set_ylim(0, len(ratios))
         ax.set_xticks(np.arange(len(cfls)) + 0.5, [f"{c:g}" for c in cfls])
@@ -305,12 +346,12 @@ def plot(doc: dict, png: Path) -> None:
         ax.set_title({"default": "default (blending, optimised patterns)", "no_blending": "blending off", "naive_patterns": "naive split patterns", "relaxed": "density_relaxation 0.3 (uniform row too)", "wall_relaxed": "wall_density_relaxation 0.5 (uniform row too)"}[var], fontsize=9)
         ax.set_aspect("auto")
     axes[0][0].set_ylabel("adaptivity ratio [adaptivity] ratio")
-    seen = sorted({c["outcome"] for c in cells}, key=REASONS.index)
+    seen = sorted({group_outcome(g) for g in groups.values()}, key=(REASONS + ("held in some starts",)).index)
     fig.legend(handles=[Patch(color=COLOURS[k], label=k) for k in seen], loc="lower center", ncol=len(seen), fontsize=8, frameon=False)
     meta = doc["meta"]
     fig.suptitle(
         f"Stability map: 2-D geyser (pool, column launched at {meta['jet_speed']:g} m/s), finest spacing {meta['spacing']:g} m, {meta['t_end']:g} s simulated "
-        f"({meta['device_label']})\n'it' = mean pressure iterations, 'err' = peak average density error (tolerance {100 * meta['tolerance']:g} %), "
+        f"({meta['device_label']}{starts_label(meta)})\n'it' = mean pressure iterations, 'err' = peak average density error (tolerance {100 * meta['tolerance']:g} %), "
         f"'max' = median over the steps of the largest particle's density error, 'm' = mass ratio reached",
         fontsize=9,
     )
@@ -318,6 +359,13 @@ def plot(doc: dict, png: Path) -> None:
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=130)
     plt.close(fig)
+
+
+def starts_label(meta: dict) -> str:
+    k = int(meta.get("starts", 1))
+    if k <= 1:
+        return ""
+    return f"; {k} starts per cell, jittered by 0 ... {(k - 1) * meta['jitter_step']:g} spacings"
 
 
 # ---------------------------------------------------------------------------
@@ -345,6 +393,9 @@ def main(argv=None):
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--phi-max", type=float, default=None, help="[adaptivity] phi_max [m] (default: the solver's default)")
     ap.add_argument("--t-end", type=float, default=0.7, help="simulated seconds per cell")
+    ap.add_argument("--jitter", type=float, default=0.0, help="[fluid] jitter of the first start (share of the spacing): a seeded perturbation")
+    ap.add_argument("--starts", type=int, default=1, help="runs per cell, start k jittered by --jitter + k x --jitter-step spacings: which outcomes are a matter of chance")
+    ap.add_argument("--jitter-step", type=float, default=0.01)
     ap.add_argument("--frame", type=float, default=0.02, help="particle checks (escape, NaN) every this many simulated seconds")
     ap.add_argument("--max-steps", type=int, default=4000, help="more steps than this in one cell: 'dt collapse'")
     ap.add_argument("--cell-timeout", type=float, default=180.0, help="wall seconds per cell before 'timeout'")
@@ -352,13 +403,27 @@ def main(argv=None):
     ap.add_argument("--out", default="docs/stability_map.json")
     ap.add_argument("--png", default=None, help="figure (default: the JSON's name with .png)")
     ap.add_argument("--label", default=None, help="device label in the title (default: 'CPU, N cores' or the GPU's name)")
-    ap.add_argument("--plot-only", metavar="JSON", default=None, help="redraw the figure of an existing JSON")
+    ap.add_argument("--plot-only", metavar="JSON", nargs="+", default=None, help="redraw the figure of an existing JSON; several: their cells merged as starts of one map (written to --out)")
     args = ap.parse_args(argv)
     if args.plot_only:
-        doc = json.loads(Path(args.plot_only).read_text())
-        png = Path(args.png) if args.png else Path(args.plot_only).with_suffix(".png")
+        docs = [json.loads(Path(f).read_text()) for f in args.plot_only]
+        doc = docs[0]
+        if len(docs) > 1:
+            jit = sorted({float(c.get("jitter", d["meta"].get("jitter", 0.0))) for d in docs for c in d["cells"]})
+            for d in docs:
+                for c in d["cells"]:
+                    c.setdefault("jitter", d["meta"].get("jitter", 0.0))
+            doc = {"meta": {**docs[0]["meta"], "starts": len(docs), "jitter": jit[0], "jitter_step": (jit[-1] - jit[0]) / max(len(jit) - 1, 1),
+                            "merged_from": list(args.plot_only)},
+                   "cells": [c for d in docs for c in d["cells"]]}  # fmt: skip
+            out = Path(args.out)
+            out.write_text(json.dumps(doc, indent=1))
+            png = Path(args.png) if args.png else out.with_suffix(".png")
+        else:
+            png = Path(args.png) if args.png else Path(args.plot_only[0]).with_suffix(".png")
         plot(doc, png)
         print(png)
+        summary(doc)
         return
     out = Path(args.out)
     png = Path(args.png) if args.png else out.with_suffix(".png")
@@ -366,16 +431,18 @@ def main(argv=None):
     for r in args.ratios:
         for var in ([v for v in args.variants if v == "default" or "solver" in VARIANTS[v]] if r == 1 else args.variants):
             for cfl in args.cfl:
-                jobs.append(
-                    {"spacing": args.spacing, "cfl": cfl, "ratio": r, "variant": var, "device": args.device, "phi_max": args.phi_max,
-                     "t_end": args.t_end, "frame": args.frame, "max_steps": args.max_steps, "cell_timeout": args.cell_timeout}
-                )  # fmt: skip
+                for k in range(max(args.starts, 1)):
+                    jobs.append(
+                        {"spacing": args.spacing, "cfl": cfl, "ratio": r, "variant": var, "device": args.device, "phi_max": args.phi_max,
+                         "t_end": args.t_end, "frame": args.frame, "max_steps": args.max_steps, "cell_timeout": args.cell_timeout,
+                         "jitter": args.jitter + k * args.jitter_step}
+                    )  # fmt: skip
     doc = {
         "meta": {
             "scene": "2-D geyser: pool with a column launched upward",
             "domain": DOMAIN, "pool": POOL, "jet": JET, "jet_speed": JET_SPEED,
             "spacing": args.spacing, "t_end": args.t_end, "tolerance": TOLERANCE, "max_iterations": MAX_ITERATIONS,
-            "dt_max": DT_MAX, "velocity_floor": VELOCITY_FLOOR, "phi_max": args.phi_max, "device": args.device,
+            "dt_max": DT_MAX, "velocity_floor": VELOCITY_FLOOR, "phi_max": args.phi_max, "jitter": args.jitter, "starts": max(args.starts, 1), "jitter_step": args.jitter_step, "device": args.device,
             "device_label": device_label(args.device, args.label), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         },
         "cells": [],
@@ -407,7 +474,20 @@ def main(argv=None):
             done(run_cell(job))
     plot(doc, png)
     held = sum(c["outcome"] == "held" for c in doc["cells"])
-    print(f"{out}, {png}: {held}/{len(doc['cells'])} cells held, {time.perf_counter() - t0:.0f} s")
+    print(f"{out}, {png}: {held}/{len(doc['cells'])} runs held, {time.perf_counter() - t0:.0f} s")
+    summary(doc)
+
+
+def summary(doc: dict) -> None:
+    """Per variant: cells held in every start, in some, in none; and per CFL factor."""
+    groups = cell_groups(doc["cells"])
+    for key in sorted({k[0] for k in groups}, key=list(VARIANTS).index):
+        gs = [g for k, g in groups.items() if k[0] == key]
+        outs = [group_outcome(g) for g in gs]
+        print(f"  {key:15s} held {outs.count('held')}/{len(gs)}, in some starts {outs.count('held in some starts')}")
+    for cfl in sorted({k[1] for k in groups}):
+        outs = [group_outcome(g) for k, g in groups.items() if k[1] == cfl]
+        print(f"  CFL {cfl:<4g} held {outs.count('held')}/{len(outs)}, in some starts {outs.count('held in some starts')}")
 
 
 if __name__ == "__main__":
