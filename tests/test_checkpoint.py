@@ -42,7 +42,7 @@ def adaptive_full(tmp_path_factory):
 
 
 # ---------------------------------------------------------------------------
-@pytest.mark.parametrize("example", ["dam_break_2d.toml", "dam_break_2d_adaptive.toml", "dam_break_3d_adaptive.toml"])
+@pytest.mark.parametrize("example", ["dam_break_2d.toml", "dam_break_2d_adaptive.toml", "dam_break_3d_adaptive.toml", "elliptical_drop_2d.toml"])
 def test_scene_document_round_trip(example):
     """The scene stored in a checkpoint parses back to the same scene (resume needs no scene file)."""
     scene = load_scene(ROOT / "examples" / example)
