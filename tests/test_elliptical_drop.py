@@ -131,3 +131,44 @@ def test_adaptive_drop_at_rest_stays_at_rest():
     print(f"mean speed {speed.mean():.4f} m/s, max {speed.max():.4f} m/s, area {a * b / (a0 * b0):.4f} of the start")
     assert speed.mean() < 0.005 and speed.max() < 0.02
     assert a * b / (a0 * b0) == pytest.approx(1.0, abs=0.015)
+
+
+@pytest.mark.parametrize("adaptive", [False, True], ids=["uniform", "adaptive"])
+def test_jitter_is_bounded_seeded_and_stays_out_of_walls(adaptive):
+    """[fluid] jitter: every particle within +-jitter of its own spacing of its lattice point on each
+    axis, the same particles every time, none outside the domain or inside an obstacle, and the
+    mass unchanged.  A block against two walls and an obstacle beside it, whose face lies 0.1 spacings
+    from the nearest lattice points (so that jitter would carry some of them in)."""
+    from warp_asph.scene import parse_scene
+    from warp_asph.simulation import jitter_positions, lattice_density_factor, seed_fluid
+    from warp_asph.kernels import ETA
+
+    doc = {
+        "simulation": {"dimension": 2, "domain_min": [0.0, 0.0], "domain_max": [0.5, 0.4]},
+        "fluid": {"spacing": 0.02, "jitter": 0.25, "block": [{"min": [0.0, 0.0], "max": [0.292, 0.3]}]},
+        "obstacle": [{"min": [0.292, 0.0], "max": [0.34, 0.1]}],
+    }
+    if adaptive:
+        doc["adaptivity"] = {"enabled": True, "ratio": 10.0}
+    scene = parse_scene(doc)
+    if adaptive:
+        from warp_asph.adaptivity.controller import base_masses
+        from warp_asph.adaptivity.sampling import seed_adaptive
+
+        data = seed_adaptive(scene, base_masses(scene, lattice_density_factor(2, ETA[2]))[2])
+    else:
+        data = seed_fluid(scene)
+    moved = jitter_positions(scene, data)
+    again = jitter_positions(scene, data)
+    assert np.array_equal(moved["x"], again["x"])
+    spacing = (data["m"] * lattice_density_factor(2, ETA[2]) / 1000.0) ** 0.5
+    d = np.abs(moved["x"][:, :2] - data["x"][:, :2])
+    assert np.all(d <= 0.25 * spacing[:, None] * (1 + 1e-9))
+    assert np.mean(d.max(axis=1) > 0.05 * spacing) > 0.5  # most particles did move
+    x = moved["x"][:, :2]
+    assert np.all((x > 0.0) & (x < [0.5, 0.4]))
+    assert not np.any((x[:, 0] >= 0.292) & (x[:, 0] <= 0.34) & (x[:, 1] <= 0.1))
+    if not adaptive:  # the lattice column 0.1 spacings from the face: some kept their lattice point
+        near = (data["x"][:, 0] > 0.285) & (data["x"][:, 1] < 0.1)
+        assert near.any() and np.any(moved["x"][near, 0] == data["x"][near, 0])
+    assert np.array_equal(moved["m"], data["m"]) and moved["x"].shape == data["x"].shape
