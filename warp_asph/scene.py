@@ -141,7 +141,7 @@ class FluidConfig:
     """random displacement of every seeded particle, uniform within +-jitter of its own spacing on each
     axis (0 <= jitter <= 0.25; a fixed seed, so a scene always seeds the same particles).  A square
     lattice resists strong anisotropic strain: Monaghan's elliptical drop seeded on one ends 5 % too
-    wide at R/40, and with jitter 0.15 within 0.6 % (docs/validation.md, "Elliptical drop")"""
+    wide at R/40, and with jitter 0.15 within 0.7 % (docs/validation.md, "Elliptical drop")"""
     blocks: list[Box] = field(default_factory=list)
     spheres: list[Sphere] = field(default_factory=list)
 
