@@ -172,3 +172,38 @@ def test_jitter_is_bounded_seeded_and_stays_out_of_walls(adaptive):
         near = (data["x"][:, 0] > 0.285) & (data["x"][:, 1] < 0.1)
         assert near.any() and np.any(moved["x"][near, 0] == data["x"][near, 0])
     assert np.array_equal(moved["m"], data["m"]) and moved["x"].shape == data["x"].shape
+
+
+@pytest.mark.parametrize("adaptive", [False, True], ids=["uniform", "adaptive"])
+def test_velocity_gradient_in_3d_blocks(adaptive):
+    """3-D, a block with a rotation about z around its centre (v = omega x (x - c)) next to a block at
+    rest: every seeded particle gets the field of the first shape it lies in, in both seeders."""
+    from warp_asph.scene import parse_scene
+    from warp_asph.simulation import seed_fluid, lattice_density_factor
+    from warp_asph.kernels import ETA
+
+    w = 4.0
+    doc = {
+        "simulation": {"dimension": 3, "domain_min": [0.0, 0.0, 0.0], "domain_max": [0.8, 0.4, 0.4]},
+        "fluid": {"spacing": 0.04, "block": [
+            {"min": [0.0, 0.0, 0.0], "max": [0.4, 0.4, 0.4], "velocity": [0.0, 0.0, 0.5], "velocity_gradient": [[0.0, -w, 0.0], [w, 0.0, 0.0], [0.0, 0.0, 0.0]]},
+            {"min": [0.4, 0.0, 0.0], "max": [0.8, 0.4, 0.4]},
+        ]},
+    }
+    if adaptive:
+        doc["adaptivity"] = {"enabled": True, "ratio": 8.0}
+    scene = parse_scene(doc)
+    if adaptive:
+        from warp_asph.adaptivity.controller import base_masses
+        from warp_asph.adaptivity.sampling import seed_adaptive
+
+        data = seed_adaptive(scene, base_masses(scene, lattice_density_factor(3, ETA[3]))[2])
+    else:
+        data = seed_fluid(scene)
+    x, v = data["x"], data["v"]
+    first = x[:, 0] <= 0.4
+    d = x[first] - [0.2, 0.2, 0.2]
+    want = np.stack([-w * d[:, 1], w * d[:, 0], np.full(len(d), 0.5)], axis=1)
+    assert first.sum() > 100 and (~first).sum() > 100
+    assert np.allclose(v[first], want, atol=1e-9)
+    assert np.allclose(v[~first], 0.0)
