@@ -201,7 +201,6 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
         for _ in range(max(1, warmup // 5)):
             sim.advance(frame)
         untimed = sim.step_count
-        caps0 = int(getattr(sim.solver, "graph_captures", 0))
         walls, nst, its_f, dts_f, avg, mx, its, caps_f = [], [], [], [], [], [], [], []
         while sum(nst) < steps and len(walls) < 200:
             c0 = int(getattr(sim.solver, "graph_captures", 0))
@@ -228,7 +227,7 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
                 "frame_s": frame,
                 "timed_frames": len(walls),
                 # graphs captured during the timed frames (each costs tens of ms: they should be 0)
-                "graph_captures_timed": int(getattr(sim.solver, "graph_captures", 0)) - caps0,
+                "graph_captures_timed": int(sum(caps_f)),
                 "ms_per_frame": [1000 * float(w) for w in walls],
                 "graph_captures_per_frame": caps_f,
                 "ms_per_step_median_no_capture": 1000 * float(np.median(per_step[clean])) if clean.any() else None,

@@ -140,7 +140,7 @@ def test_jitter_is_bounded_seeded_and_stays_out_of_walls(adaptive):
     mass unchanged.  A block against two walls and an obstacle beside it, whose face lies 0.1 spacings
     from the nearest lattice points (so that jitter would carry some of them in)."""
     from warp_asph.scene import parse_scene
-    from warp_asph.simulation import jitter_positions, lattice_density_factor, seed_fluid
+    from warp_asph.simulation import jitter_positions, lattice_density_factor, seed_particles
     from warp_asph.kernels import ETA
 
     doc = {
@@ -151,13 +151,7 @@ def test_jitter_is_bounded_seeded_and_stays_out_of_walls(adaptive):
     if adaptive:
         doc["adaptivity"] = {"enabled": True, "ratio": 10.0}
     scene = parse_scene(doc)
-    if adaptive:
-        from warp_asph.adaptivity.controller import base_masses
-        from warp_asph.adaptivity.sampling import seed_adaptive
-
-        data = seed_adaptive(scene, base_masses(scene, lattice_density_factor(2, ETA[2]))[2])
-    else:
-        data = seed_fluid(scene)
+    data = seed_particles(scene)
     moved = jitter_positions(scene, data)
     again = jitter_positions(scene, data)
     assert np.array_equal(moved["x"], again["x"])
@@ -179,8 +173,7 @@ def test_velocity_gradient_in_3d_blocks(adaptive):
     """3-D, a block with a rotation about z around its centre (v = omega x (x - c)) next to a block at
     rest: every seeded particle gets the field of the first shape it lies in, in both seeders."""
     from warp_asph.scene import parse_scene
-    from warp_asph.simulation import seed_fluid, lattice_density_factor
-    from warp_asph.kernels import ETA
+    from warp_asph.simulation import seed_particles
 
     w = 4.0
     doc = {
@@ -193,13 +186,7 @@ def test_velocity_gradient_in_3d_blocks(adaptive):
     if adaptive:
         doc["adaptivity"] = {"enabled": True, "ratio": 8.0}
     scene = parse_scene(doc)
-    if adaptive:
-        from warp_asph.adaptivity.controller import base_masses
-        from warp_asph.adaptivity.sampling import seed_adaptive
-
-        data = seed_adaptive(scene, base_masses(scene, lattice_density_factor(3, ETA[3]))[2])
-    else:
-        data = seed_fluid(scene)
+    data = seed_particles(scene)
     x, v = data["x"], data["v"]
     first = x[:, 0] <= 0.4
     d = x[first] - [0.2, 0.2, 0.2]

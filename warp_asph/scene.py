@@ -13,6 +13,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 
 #: more output frames than this (end_time x fps) is taken for a typo, not a run
 MAX_FRAMES = 1_000_000
@@ -58,8 +60,6 @@ class Sphere:
 def shape_velocity(shape: Box | Sphere, x):
     """Initial velocity of a fluid shape at the points x (n, d) [m/s]: velocity + G (x - c), with c the
     sphere's centre or the box's centre and G the shape's velocity_gradient (absent: uniform)."""
-    import numpy as np
-
     x = np.asarray(x, dtype=np.float64)
     v = np.broadcast_to(np.asarray(shape.velocity, dtype=np.float64), x.shape).copy()
     if shape.velocity_gradient is not None:

@@ -126,6 +126,19 @@ def seed_fluid(scene: Scene) -> dict[str, np.ndarray]:
     }
 
 
+def seed_particles(scene: Scene) -> dict[str, np.ndarray]:
+    """The scene's initial particles before [fluid] jitter: the lattice (seed_fluid), or with
+    adaptivity the adaptive sample (adaptivity/sampling.seed_adaptive at the default or given phi_max)."""
+    if not scene.adaptivity.enabled:
+        return seed_fluid(scene)
+    from .adaptivity.controller import base_masses
+    from .adaptivity.sampling import seed_adaptive
+
+    dim = scene.simulation.dimension
+    _, _, phi_max = base_masses(scene, lattice_density_factor(dim, ETA[dim]))
+    return seed_adaptive(scene, phi_max)
+
+
 #: seed of [fluid] jitter's displacements (fixed: a scene always seeds the same particles)
 JITTER_SEED = 20170730
 
@@ -186,16 +199,7 @@ class Simulation:
         self.dim = scene.simulation.dimension
         self.model = Model(scene, self.device)
         self.adaptive = bool(scene.adaptivity.enabled)
-        if saved is not None:
-            data = _saved_particles(saved)
-        elif self.adaptive:
-            from .adaptivity.controller import base_masses
-            from .adaptivity.sampling import seed_adaptive
-
-            _, _, phi_max = base_masses(scene, lattice_density_factor(self.dim, ETA[self.dim]))
-            data = seed_adaptive(scene, phi_max)
-        else:
-            data = seed_fluid(scene)
+        data = _saved_particles(saved) if saved is not None else seed_particles(scene)
         if saved is None:
             data = jitter_positions(scene, data)
             data = remove_inside(data, self.model.mesh_obstacles)
