@@ -1026,9 +1026,26 @@ def fit_dt_kernel(
 
 
 @wp.kernel
+def fit_dt_limit_kernel(dt_limit: wp.float64, close: wp.float64, dt: wp.array(dtype=float), out: wp.array(dtype=wp.float64)):
+    """The host step's CFL step dt[0] (clamp_dt_kernel) fitted to the time left to the frame end,
+    dt_limit, on the device: the rule of Solver.compute_dt (a remainder under two steps is split in
+    two halves, not clipped), in float64 as the host computed it.  out[3] = the step in float64 (the
+    host advances its clock by it: exactly dt_limit on a frame's last step), read with the step's
+    statistics (step_stats_kernel) instead of a read of its own before the step."""
+    d = wp.float64(dt[0])
+    if dt_limit <= d * close:
+        d = dt_limit
+        dt[0] = float(d)
+    elif dt_limit < wp.float64(2.0) * d:
+        d = wp.float64(0.5) * dt_limit
+        dt[0] = float(d)
+    out[3] = d
+
+
+@wp.kernel
 def step_stats_kernel(it: wp.array(dtype=wp.int32), err_avg: wp.array(dtype=float), err_max: wp.array(dtype=float), out: wp.array(dtype=wp.float64)):
-    """The host step's statistics (iterations, average and largest density error) in one array:
-    one host read instead of three."""
+    """The host step's statistics (iterations, average and largest density error; out[3], the step,
+    from fit_dt_limit_kernel) in one array: one host read instead of four."""
     out[0] = wp.float64(it[0])
     out[1] = wp.float64(err_avg[0])
     out[2] = wp.float64(err_max[0])

@@ -311,6 +311,8 @@ class NeighbourLists:
         #: entries of ``index`` allocated by the last build, the slices' padding included (what
         #: the pair capacity must hold; the neighbours found are ``counts``' sum, see ``totals``)
         self.total = wp.zeros(1, dtype=wp.int64, device=device)
+        #: the pair total the last checked build read (None: none since the lists may have changed)
+        self.last_total: int | None = None
         self.reserve(capacity, capacity * self.pairs_per_particle)
 
     def reserve(self, capacity: int, pair_capacity: int) -> None:
@@ -335,10 +337,14 @@ class NeighbourLists:
             #: read by every pressure sweep (positions, masses and radii do not change within the solve)
             self.coef = wp.zeros(self.pair_capacity if self.pair_mode == 2 else 1, dtype=float, device=self.device)
 
-    def build(self, grid: wp.HashGrid, x, h, n: int, h_max: float, check: bool, levels: LevelGrids | None = None) -> None:
+    def build(self, grid: wp.HashGrid, x, h, n: int, h_max: float, check: bool, levels: LevelGrids | None = None,
+              headroom: float = 1.0, growth: float = 1.25) -> None:
         """Count, allocate slice blocks, fill.  ``check``: read the total on the host and grow first (host step).
 
         ``levels``: query the level grids instead of the one grid of cell h_max.
+        ``headroom``, ``growth``: a checked build grows the pair capacity to ``growth`` x the
+        total when ``headroom`` x the total exceeds it (headroom > 1: room for unchecked builds
+        after it, Adaptivity.apply); ``last_total`` keeps the total it read.
         """
         dev = self.device
         if n > self.capacity:
@@ -355,8 +361,9 @@ class NeighbourLists:
         self._allocate(n)
         if check:
             total = int(self.total.numpy()[0])
-            if total > self.pair_capacity:
-                self.reserve(self.capacity, self.capped_pairs(int(1.25 * total) + 1, n))
+            self.last_total = total
+            if headroom * total > self.pair_capacity:
+                self.reserve(self.capacity, self.capped_pairs(int(growth * total) + 1, n))
                 tail[2] = self.index
                 self._allocate(n)  # again, clamped to the grown capacity
         wp.launch(kernel, dim=n, inputs=head + [1, self.start, self.pair_capacity] + tail, device=dev)

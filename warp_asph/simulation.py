@@ -21,6 +21,9 @@ from .hydrostatic import hydrostatic_pressure
 from .mesh_boundary import inside_mesh, remove_inside
 from .solver import Model, Solver, StepStats, lattice_spacing_over_h
 
+#: initial particle capacity of an adaptive scene, as a multiple of its seeded particles
+ADAPTIVE_CAPACITY = 2
+
 
 @functools.lru_cache(maxsize=None)
 def lattice_density_factor(dim: int, eta: float) -> float:
@@ -205,7 +208,10 @@ class Simulation:
             data = remove_inside(data, self.model.mesh_obstacles)
         #: emitters and outflow regions (emitters.py), or None
         self.sources = Sources(scene, self.device, lattice_density_factor(self.dim, ETA[self.dim])) if scene.emitters or scene.outflows else None
-        self.state = ParticleArrays(max(len(data["x"]), 1), self.device)
+        # adaptive: room for the splits from the start (operations.split_kernel refuses a split
+        # that does not fit and the stage grows the capacity after it, without a host read
+        # before the split; the old read grew it to 2 x at the first split)
+        self.state = ParticleArrays(max(len(data["x"]), 1) * (ADAPTIVE_CAPACITY if scene.adaptivity.enabled else 1), self.device)
         self.state.set_from_numpy(data)
         h_max = float(np.max(data["h"])) if len(data["h"]) else 0.0
         self.model.set_h_max(max(h_max, self.sources.max_support if self.sources else 0.0))

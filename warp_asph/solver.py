@@ -189,8 +189,9 @@ class Solver:
         self.bias_pending = False
         #: the last host step's captured pressure solve (host_solve_graph), kept while it may run
         self._host_solve_graph = None
-        #: iisph.step_stats_kernel's output for the host step (iterations, average and largest error)
-        self.step_stats = wp.zeros(3, dtype=wp.float64, device=dev)
+        #: the host step's statistics, read once at its end: iterations, average and largest error
+        #: (iisph.step_stats_kernel) and the step in float64 (iisph.fit_dt_limit_kernel)
+        self.step_stats = wp.zeros(4, dtype=wp.float64, device=dev)
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
@@ -275,13 +276,22 @@ class Solver:
         self.dt.fill_(dt_new)
         return dt_new
 
-    def neighbours(self, state: ParticleArrays, check: bool = True) -> None:
+    @property
+    def lists_sized(self) -> bool:
+        """The pair lists hold LIST_HEADROOM x the total of the last checked build: an unchecked
+        build may follow (Adaptivity.apply; its overflow counter is read with the stage's summary)."""
+        t = self.nl.last_total
+        return t is not None and self.nl.pair_capacity >= LIST_HEADROOM * t
+
+    def neighbours(self, state: ParticleArrays, check: bool = True, headroom: bool = False) -> None:
         """The CSR neighbour lists of the current positions, from one hash grid (cell h_max) or,
         where sizes vary by more than 2, the size-level grids (neighbors.LevelGrids; the one
         grid is then not built: nothing else reads it).
 
         ``check``: size the pair capacity from the count on the host (one integer read);
         the captured device loop passes False and relies on the overflow counter.
+        ``headroom``: a checked build leaves room for LIST_HEADROOM x its pairs (growing to
+        LIST_GROWTH x), so that the next adaptivity stage's first build can go unchecked.
         """
         if state.capacity > self.nl.capacity:
             self.nl.reserve(state.capacity, state.capacity * self.nl.pairs_per_particle)
@@ -292,7 +302,10 @@ class Solver:
             lv = self.levels
         else:
             self.grid.build(state.x[: state.n], GRID_CELL * h_max)
-        self.nl.build(self.grid, state.x, state.h, state.n, h_max, check, levels=lv)
+        if headroom:
+            self.nl.build(self.grid, state.x, state.h, state.n, h_max, check, levels=lv, headroom=LIST_HEADROOM, growth=LIST_GROWTH)
+        else:
+            self.nl.build(self.grid, state.x, state.h, state.n, h_max, check, levels=lv)
 
     def walls(self, state: ParticleArrays) -> None:
         """lambda_i, grad lambda_i and d lambda_i / dh of every wall (SPEC 6): the boxes, then the
@@ -360,11 +373,26 @@ class Solver:
         """Density error [kg/m^3] up to which density_relaxation applies (iisph.RELAXATION_BAND tolerances)."""
         return iisph.RELAXATION_BAND * self.model.scene.solver.tolerance * self.model.params.rest_density
 
+    def _fit_dt_on_device(self, state: ParticleArrays, dt_limit: float) -> None:
+        """compute_dt without its host read: the CFL step fitted to dt_limit on the device, the step
+        (float64) into step_stats[3] for the read at the end of the step."""
+        cfg = self.model.scene.solver
+        dev = self.model.device
+        self._cfl_minima(state)
+        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[self.dt_slots, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=dev)
+        wp.launch(iisph.fit_dt_limit_kernel, dim=1, inputs=[wp.float64(dt_limit), wp.float64(1.0001), self.dt], outputs=[self.step_stats], device=dev)
+
     def step(self, state: ParticleArrays, dt_limit: float = float("inf")) -> StepStats:
-        """Advance ``state`` (in place) by one CFL time step of at most dt_limit seconds."""
-        dt_host = self.compute_dt(state, dt_limit)
+        """Advance ``state`` (in place) by one CFL time step of at most dt_limit seconds.
+
+        Host reads: the statistics at the end (one array, with the step length); with adaptivity
+        they come with the stage's summary, and the stage reads the pair count of its second list
+        build (controller.Adaptivity.distribute).  Session 16: 5.4 reads per adaptive step before
+        (the step length, two list sizes, the children asked for, the summary, the statistics)."""
+        self._fit_dt_on_device(state, dt_limit)
         if not self.grid_valid:
-            self.neighbours(state)
+            # with adaptivity: room for the stage's unchecked first build (Adaptivity.apply)
+            self.neighbours(state, headroom=self.adaptivity is not None)
         self.grid_valid = False
         self._predict(state)
         if self.host_solve_graph and self.model.device.is_cuda:
@@ -381,12 +409,15 @@ class Solver:
         wp.launch(iisph.step_stats_kernel, dim=1, inputs=[self.it, self.err_avg, self.err_last_max], outputs=[self.step_stats], device=self.model.device)
         c = None
         if self.adaptivity is not None:
-            # queued behind the solve: the host launches the stage while the GPU still solves
+            # queued behind the solve: the host launches the stage while the GPU still solves;
+            # its one summary read carries the solve's statistics too
             c = self.adaptivity.apply(self, state)
             self.grid_valid = True
-        # the solve's statistics, one read at the end of the step
-        s = self.step_stats.numpy()
-        stats = StepStats(dt_host, int(s[0]), float(s[1]), float(s[2]))
+            s = self.adaptivity.last_step_stats
+        else:
+            # the solve's statistics, one read at the end of the step
+            s = self.step_stats.numpy()
+        stats = StepStats(float(s[3]), int(s[0]), float(s[1]), float(s[2]))
         if c is not None:
             stats.splits, stats.merges, stats.redistributions = c.splits, c.merges, c.redistributions
         return stats

@@ -1,9 +1,12 @@
 """The adaptivity stage of a step (SPEC 7): surface distance -> classification ->
 split / merge / redistribute -> compaction.
 
-Host reads per step: the number of children asked for (to grow the capacity
-before any split: a split is never dropped) and the particle count after the
-topology change (kernel launch sizes).  Both are single integers.
+Host reads per step: one summary after the compaction (counters, the particle count for the
+next launches, the mass range for the hash-grid cell, the children asked for, the solve's
+statistics), and the pair count of the list build after the operations (to size the lists:
+none when no operation changed anything).  The splits run without a read before them: one whose
+children do not fit the capacity is refused and retried in a later step after the host has grown
+the capacity (operations.split_kernel), never dropped.
 """
 
 from __future__ import annotations
@@ -22,6 +25,10 @@ from .. import iisph
 #: largest growth of the particle spacing per unit depth at the surface, d s / d phi
 #: (sets the default phi_max: see base_masses)
 SPACING_GRADIENT = 0.1
+
+#: free particle slots the adaptivity stage keeps, as a share of the particle count: with fewer, the
+#: children asked for are read from the device and the capacity grown before the splits
+SPLIT_HEADROOM = 0.25
 
 #: largest magnitude of the operations' density offset (Adaptivity._bias), as a share of rest
 #: density (its decay per step is [adaptivity] density_offset)
@@ -99,16 +106,25 @@ class Adaptivity:
         model.params.size_phi_max = phi_max
         self.pat_offsets, self.pat_start, nmax = ops.pattern_arrays(dim, self.device, scene.adaptivity.split_patterns)
         self.children_total = wp.zeros(1, dtype=wp.int32, device=self.device)
+        #: steps with splits so far (the split rotation's seed; saved in checkpoints as step_index)
+        self.split_steps = wp.zeros(1, dtype=wp.int32, device=self.device)
+        #: split_kernel's end of the granted children (the particle count after the splits)
+        self.split_end = wp.zeros(1, dtype=wp.int32, device=self.device)
+        #: splits refused for capacity so far (each retried in a later step)
+        self.refused_splits = 0
+        #: the solve's statistics of the last step, read with the stage's summary (Solver.step)
+        self.last_step_stats = None
         #: splits, merges, redistributions, refused (must stay 0)
         self.counters = wp.zeros(4, dtype=wp.int32, device=self.device)
         #: mass_extrema_kernel's partial (min m, max m, max h), one row per slot
         self.extrema = wp.zeros((256, 3), dtype=float, device=self.device)
         self._extrema_start = wp.array(np.tile(np.array([1e30, 0.0, 0.0], dtype=np.float32), (256, 1)), dtype=float, device=self.device)
         #: stage_summary_kernel's output: counters, particle count, mass range (one host read per stage)
-        self.summary = wp.zeros(8, dtype=wp.float64, device=self.device)
+        self.summary = wp.zeros(14, dtype=wp.float64, device=self.device)
+        self._no_overflow = wp.zeros(1, dtype=wp.int32, device=self.device)  # (setup summaries)
+        self._no_stats = wp.zeros(4, dtype=wp.float64, device=self.device)
         self.surface = SurfaceDistance(self.device, 1)
         self.seed = seed
-        self.step_index = 0
         #: the operations' density offset (_bias): share kept per step ([adaptivity] density_offset;
         #: None: off), and its clamp as a share of rest density
         d = float(scene.adaptivity.density_offset)
@@ -116,19 +132,37 @@ class Adaptivity:
         self.bias_max = BIAS_MAX
 
     # ------------------------------------------------------------------
+    @property
+    def step_index(self) -> int:
+        """Steps with splits so far (host read: checkpoints only)."""
+        return int(self.split_steps.numpy()[0])
+
+    @step_index.setter
+    def step_index(self, value: int) -> None:
+        self.split_steps.fill_(int(value))
+
     def update_h_max(self, state: ParticleArrays) -> tuple[float, float, float]:
         """Largest support radius (hash grid cell) and the mass range, from the device."""
-        self._queue_summary(state, skip_deleted=0)
+        self._queue_summary(state, state.n, use_keep=0, solver=None)
         summary = self.summary.numpy()
         self._set_h_max(summary)
         return float(summary[5]), float(summary[6]), float(summary[7])
 
-    def _queue_summary(self, state: ParticleArrays, skip_deleted: int) -> None:
-        """Mass range of the particles (skip_deleted = 1: those no merge removed), with the
-        counters and state.count, into self.summary (ops.stage_summary_kernel); the host reads it."""
+    def _queue_summary(self, state: ParticleArrays, n: int, use_keep: int, solver) -> None:
+        """Mass range of the first n particles (use_keep = 1: those keep_flags_kernel kept), with
+        the counters, state.count, the children asked for, the first list build's cut entries
+        and the solve's statistics, into self.summary (ops.stage_summary_kernel); the host reads it."""
         wp.copy(self.extrema, self._extrema_start)
-        wp.launch(ops.mass_extrema_kernel, dim=state.n, inputs=[state.m, state.h, state.deleted, skip_deleted], outputs=[self.extrema], device=self.device)
-        wp.launch(ops.stage_summary_kernel, dim=1, inputs=[self.counters, state.count, self.extrema], outputs=[self.summary], device=self.device)
+        wp.launch(ops.mass_extrema_kernel, dim=n, inputs=[state.m, state.h, state.keep, use_keep], outputs=[self.extrema], device=self.device)
+        overflow = solver.nl.overflow if solver is not None else self._no_overflow
+        stats = solver.step_stats if solver is not None else self._no_stats
+        wp.launch(
+            ops.stage_summary_kernel,
+            dim=1,
+            inputs=[self.counters, state.count, self.extrema, self.children_total, overflow, stats],
+            outputs=[self.summary],
+            device=self.device,
+        )
 
     def _set_h_max(self, summary) -> None:
         """Hash-grid cell (largest support) and the finest support, from a read summary."""
@@ -193,15 +227,28 @@ class Adaptivity:
         """
         if solver.reorder and state.n > 1:
             solver.reorder_particles(state)
-        solver.neighbours(state)
+        # unchecked: the lists hold LIST_HEADROOM x the pairs of the last checked build (the one
+        # after the operations, Solver.neighbours(headroom=...)); entries past the capacity are cut
+        # and counted, and the summary's read shows them (distribute)
+        unchecked = solver.lists_sized
+        if unchecked:
+            solver.nl.overflow.zero_()
+        solver.neighbours(state, check=not unchecked)
         self.surface_distance(solver, state)
-        return self.distribute(solver, state)
+        return self.distribute(solver, state, lists_unchecked=unchecked)
 
-    def distribute(self, solver, state: ParticleArrays) -> AdaptivityCounters:
+    def distribute(self, solver, state: ParticleArrays, lists_unchecked: bool = False) -> AdaptivityCounters:
         """Classification, split, merge, redistribution and compaction for the current phi.
 
         Expects neighbour lists of the current positions (the merge partners come from them);
-        leaves lists and hash grid of the new particles.
+        leaves lists and hash grid of the new particles.  One host read (the summary) before the
+        lists are rebuilt; the particle count after the splits lives on the device until then, so
+        the compaction's kernels are launched over the capacity.  ``lists_unchecked``: the lists
+        came from an unchecked build (apply) whose cut entries, if any, the summary shows.
+
+        Capacity: with less than SPLIT_HEADROOM x n free slots the children asked for are read
+        and the capacity grown before the splits (one read more, as before session 16); the stage
+        keeps that much free after it, so a run reads this only where one step asks for more.
         """
         dev = self.device
         ap = self.params
@@ -217,50 +264,68 @@ class Adaptivity:
             outputs=[state.m_opt, state.cls, state.split_wait, state.n_split, state.claim, self.children_total],
             device=dev,
         )
-        need = int(self.children_total.numpy()[0])
-        if n + need > state.capacity:
-            state.grow(max(int(1.5 * (n + need)), state.capacity * 2))
-        if need > 0:
-            self.step_index += 1
-            wp.launch(
-                ops.split_kernel,
-                dim=n,
-                inputs=[state.n_split, self.pat_offsets, self.pat_start, ap, self.model.obstacles_lo, self.model.obstacles_hi, self.seed * 7919 + self.step_index, state.capacity],
-                outputs=[
-                    state.x, state.v, state.m, state.h, state.rho, state.p, state.omega, state.id, state.beta, state.cls,
-                    state.phi, state.rho_o, state.v_o, state.split_wait, state.claim, state.count, state.next_id, self.counters,
-                ],
-                device=dev,
-            )  # fmt: skip
-            # every requested child was placed (the capacity was grown for them above; a
-            # refusal is counted and raised below): the count is n + need without a read
-            state.n = n + need
+        if n + max(1, int(SPLIT_HEADROOM * n)) > state.capacity:
+            need = int(self.children_total.numpy()[0])
+            if n + need > state.capacity:
+                state.grow(max(int(1.5 * (n + need)), state.capacity * 2))
+        wp.launch(ops.split_prepare_kernel, dim=1, inputs=[self.children_total, state.count, self.split_steps], outputs=[self.split_end], device=dev)
+        wp.launch(
+            ops.split_kernel,
+            dim=n,
+            inputs=[state.n_split, self.pat_offsets, self.pat_start, ap, self.model.obstacles_lo, self.model.obstacles_hi, self.seed * 7919, self.split_steps, state.capacity],
+            outputs=[
+                state.x, state.v, state.m, state.h, state.rho, state.p, state.omega, state.id, state.beta, state.cls,
+                state.phi, state.rho_o, state.v_o, state.split_wait, state.claim, state.count, state.next_id, self.counters, self.split_end,
+            ],
+            device=dev,
+        )  # fmt: skip
+        wp.launch(ops.split_finish_kernel, dim=1, inputs=[self.split_end], outputs=[state.count], device=dev)
         n_listed = n  # the particles the stage's neighbour lists hold (a split appends after them)
-        n = state.n
         state.deleted.zero_()
         nl = solver.nl
         for mode in (0, 1):
+            # donors and partners are listed particles (the children have no lists): dim n_listed
             wp.launch(
                 ops.merge_redistribute_kernel,
-                dim=n,
+                dim=n_listed,
                 inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.m_opt, state.cls, state.split_wait, state.beta, state.rho],
                 outputs=[state.x, state.v, state.m, state.h, state.rho_o, state.v_o, state.claim, state.deleted, self.counters],
                 device=dev,
             )
-        # the counters, the survivors' count (compaction index) and their mass range, read at once
-        # (three host reads before: each drains the GPU's queue while the host waits)
-        ops.compaction_index(state)
-        self._queue_summary(state, skip_deleted=1)
+        # the counters, the survivors' count (compaction index), their mass range, the children
+        # asked for, the first list build's cut entries and the solve's statistics, read at once
+        # (each read drains the GPU's queue while the host waits)
+        ops.compaction_index(state, state.capacity)
+        self._queue_summary(state, state.capacity, use_keep=1, solver=solver)
         summary = self.summary.numpy()
+        self.last_step_stats = summary[10:14]
         c = summary[:4].astype(np.int64)
-        if c[3] != 0:
-            raise RuntimeError(f"{c[3]} splits found no capacity (capacity {state.capacity}, n {n})")
+        n_after = int(summary[4])
+        asked = int(summary[8])
+        cut = int(summary[9]) if lists_unchecked else 0
         if c[1] > 0:
-            state.permute(state.perm, int(summary[4]))
-        if c[0] or c[1] or c[2]:
+            state.permute(state.perm, n_after)
+        else:
+            state.n = n_after  # the children appended by the splits (no gaps to close)
+        if c[3] != 0 or n_after + max(asked, int(SPLIT_HEADROOM * n_after)) > state.capacity:
+            # refused splits are retried in a later step (SPEC 8: never dropped); grow now so that
+            # a request like this step's fits the next one without a read
+            self.refused_splits += int(c[3])
+            state.grow(max(int(1.5 * (n_after + asked)), state.capacity * 2))
+        if cut:
+            # the stage's unchecked build cut entries (a compression beyond the headroom): its
+            # surface distance and merge partners saw cut lists this step; the lists are grown and
+            # rebuilt, checked, below, so no pressure solve uses them
+            nl.overflow.zero_()
+            solver.lists_overflowed += cut
+            nl.last_total = None  # sized again by the checked build below
+            import warnings
+
+            warnings.warn(f"neighbour lists overflowed by {cut} pairs in an adaptivity stage; rebuilt with a checked size", RuntimeWarning)
+        if c[0] or c[1] or c[2] or cut:
             self._set_h_max(summary)
-            solver.neighbours(state)
-            if self.bias_decay is not None:
+            solver.neighbours(state, check=True, headroom=True)
+            if self.bias_decay is not None and (c[0] or c[1] or c[2]):
                 # after the operations the offset is kernel sum - rho (rho holds every particle's
                 # density before them): the next step's density pass sets it (density_pairs_kernel,
                 # bias_set), the same kernel sum on the same positions and lists, so no pair loop

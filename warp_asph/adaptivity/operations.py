@@ -150,7 +150,8 @@ def split_kernel(
     ap: AdaptParams,
     obstacles_lo: wp.array(dtype=wp.vec3),
     obstacles_hi: wp.array(dtype=wp.vec3),
-    seed: int,
+    seed_base: int,
+    split_steps: wp.array(dtype=wp.int32),
     capacity: int,
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -170,12 +171,20 @@ def split_kernel(
     count: wp.array(dtype=wp.int32),
     next_id: wp.array(dtype=wp.int32),
     counters: wp.array(dtype=wp.int32),
+    split_end: wp.array(dtype=wp.int32),
 ):
     """Split particle i into n children of mass m_i / n at the rotated optimised pattern.
 
     The parent becomes child 0 (keeps its id); children 1..n-1 take fresh slots and ids.
     The pattern is scaled by the parent's support radius h_o; children are kept inside
     the domain and out of obstacles (SPEC 8: children inside a wall).
+
+    A split whose children do not fit the capacity is refused, not dropped (SPEC 8): the
+    parent is left whole, counted in counters[3], and splits in a later step, after the host
+    has grown the capacity (controller.Adaptivity.distribute; no host read before this launch).
+    The slots are handed out in claim order, so the granted ones are a prefix: split_end, their
+    end (atomic max), is the new particle count (split_finish_kernel).  The random rotation's
+    seed is seed_base + split_steps[0], the number of steps with splits so far.
     """
     i = wp.tid()
     ns = n_split[i]
@@ -183,12 +192,12 @@ def split_kernel(
         return
     base = wp.atomic_add(count, 0, ns - 1)
     if base + ns - 1 > capacity:
-        # the host grew the capacity for children_total before this launch: cannot happen
         wp.atomic_add(counters, 3, 1)
         return
+    wp.atomic_max(split_end, 0, base + ns - 1)
     first_id = wp.atomic_add(next_id, 0, ns - 1)
     wp.atomic_add(counters, 0, 1)
-    state = wp.rand_init(seed, i)
+    state = wp.rand_init(seed_base + split_steps[0], i)
     R = random_rotation(state, ap.dim)
     xo = x[i]
     vo = v[i]
@@ -223,6 +232,22 @@ def split_kernel(
         beta[j] = ap.beta_split
         split_wait[j] = 0
         claim[j] = 1
+
+
+@wp.kernel
+def split_prepare_kernel(children_total: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), split_steps: wp.array(dtype=wp.int32), split_end: wp.array(dtype=wp.int32)):
+    """One thread, before split_kernel: count this step if it asks for children (the rotation
+    seed's step index) and start split_end at the particle count."""
+    if children_total[0] > 0:
+        split_steps[0] = split_steps[0] + 1
+    split_end[0] = count[0]
+
+
+@wp.kernel
+def split_finish_kernel(split_end: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32)):
+    """One thread, after split_kernel: the particle count is the end of the granted children
+    (split_kernel's atomic counter also holds the refused claims)."""
+    count[0] = split_end[0]
 
 
 @wp.kernel
@@ -353,9 +378,13 @@ def initial_mass_correction_kernel(
 
 
 @wp.kernel
-def keep_flags_kernel(deleted: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
+def keep_flags_kernel(deleted: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32)):
+    """keep = 1 for the particles below the device count that no merge or outflow deleted."""
     i = wp.tid()
-    keep[i] = 1 - deleted[i]
+    k = int(0)
+    if i < count[0]:
+        k = 1 - deleted[i]
+    keep[i] = k
 
 
 @wp.kernel
@@ -369,13 +398,13 @@ def scatter_index_kernel(keep: wp.array(dtype=wp.int32), offsets: wp.array(dtype
 
 
 @wp.kernel
-def mass_extrema_kernel(m: wp.array(dtype=float), h: wp.array(dtype=float), deleted: wp.array(dtype=wp.int32), skip_deleted: int, out: wp.array2d(dtype=float)):
+def mass_extrema_kernel(m: wp.array(dtype=float), h: wp.array(dtype=float), keep: wp.array(dtype=wp.int32), use_keep: int, out: wp.array2d(dtype=float)):
     """out[k] = (min m, max m, max h) over the particles i = k mod out.shape[0] (the caller reduces
     the rows): three atomic addresses for every particle took 0.31 ms per step at 390 k particles
-    on the H200 (the atomics serialise; docs/performance.md, session 12).  skip_deleted = 1: over
-    the particles a merge has not removed (before the compaction)."""
+    on the H200 (the atomics serialise; docs/performance.md, session 12).  use_keep = 1: over
+    the particles keep_flags_kernel kept (before the compaction; launched over the capacity)."""
     i = wp.tid()
-    if skip_deleted == 1 and deleted[i] == 1:
+    if use_keep == 1 and keep[i] == 0:
         return
     k = i % out.shape[0]
     mi = m[i]
@@ -405,9 +434,23 @@ def pattern_arrays(dim: int, device, kind: str = "optimised"):
 
 
 @wp.kernel
-def stage_summary_kernel(counters: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), extrema: wp.array2d(dtype=float), out: wp.array(dtype=wp.float64)):
+def stage_summary_kernel(
+    counters: wp.array(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+    extrema: wp.array2d(dtype=float),
+    children_total: wp.array(dtype=wp.int32),
+    list_overflow: wp.array(dtype=wp.int32),
+    step_stats: wp.array(dtype=wp.float64),
+    out: wp.array(dtype=wp.float64),
+):
     """One thread: the adaptivity stage's four counters, the particle count after compaction and
-    the reduced mass range (min m, max m, max h) in one array, so the host reads them at once."""
+    the reduced mass range (min m, max m, max h) in one array, so the host reads them at once;
+    out[8] the children asked for, out[9] the pair entries cut from the stage's first (unchecked)
+    list build, out[10:14] the step's statistics (Solver.step_stats: iterations, errors, dt)."""
+    out[8] = wp.float64(children_total[0])
+    out[9] = wp.float64(list_overflow[0])
+    for k in range(4):
+        out[10 + k] = step_stats[k]
     mn = float(1e30)
     mx = float(0.0)
     hx = float(0.0)
@@ -423,11 +466,14 @@ def stage_summary_kernel(counters: wp.array(dtype=wp.int32), count: wp.array(dty
     out[7] = wp.float64(hx)
 
 
-def compaction_index(state) -> None:
-    """perm (new index -> old) of the particles with deleted = 0, and their number in state.count:
-    exclusive scan of the keep flags on the device (state.n unchanged; state.permute applies it)."""
-    n = state.n
+def compaction_index(state, n: int | None = None) -> None:
+    """perm (new index -> old) of the particles below state.count with deleted = 0, and their
+    number in state.count: exclusive scan of the keep flags on the device (state.n unchanged;
+    state.permute applies it).  ``n``: the launch size, at least the device count (default
+    state.n; the adaptivity stage passes the capacity, its count after the splits being on the
+    device only)."""
+    n = state.n if n is None else int(n)
     dev = state.device
-    wp.launch(keep_flags_kernel, dim=n, inputs=[state.deleted], outputs=[state.keep], device=dev)
+    wp.launch(keep_flags_kernel, dim=n, inputs=[state.deleted, state.count], outputs=[state.keep], device=dev)
     wp.utils.array_scan(state.keep[:n], state.scan[:n], inclusive=False)
     wp.launch(scatter_index_kernel, dim=n, inputs=[state.keep[:n], state.scan[:n]], outputs=[state.perm, state.count], device=dev)
