@@ -44,7 +44,7 @@ def test_pressure_forces_sum_to_zero(dim):
     wp.launch(
         iisph.pressure_accel,
         dim=st.n,
-        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.m, st.h, st.pw, st.gw, model.params],
+        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.m, st.h, st.pw, st.gw, model.params, solver._one],
         outputs=[st.a_p],
         device=DEVICE,
     )

@@ -532,13 +532,17 @@ def pressure_accel(
     pw: wp.array(dtype=float),
     gw: wp.array(dtype=wp.vec3),
     fp: FluidParams,
+    active: wp.array(dtype=wp.int32),
     a_p: wp.array(dtype=wp.vec3),
 ):
     """SPEC (8) with the walls' mirrored pressure.
 
     pw = P_i, kept by iisph_setup and pressure_update: one gather per neighbour where
-    p, rho and Omega would be three.
+    p, rho and Omega would be three.  ``active[0] == 0``: nothing (a sweep launched after the
+    solve converged, Solver.pressure_solve's batches; the final call passes an array holding 1).
     """
+    if active[0] == 0:
+        return
     i = wp.tid()
     xi = x[i]
     hi = h[i]
@@ -637,6 +641,7 @@ def pressure_update(
     kappa: float,
     kappa_wall: float,
     band: float,
+    active: wp.array(dtype=wp.int32),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
     err_sum: wp.array(dtype=wp.float64),
@@ -651,8 +656,11 @@ def pressure_update(
     the relaxed system's residual r_i = (rho_adv_i + (A p)_i - rho_0) / rho_0; e_i - r_i is
     the share of the current error left for later steps (module docstring).
     Each counts where the particle is compressed or carries pressure (a free-surface
-    particle below rest density with p = 0 is not an error).
+    particle below rest density with p = 0 is not an error).  ``active[0] == 0``: nothing
+    (pressure_accel).
     """
+    if active[0] == 0:
+        return
     i = wp.tid()
     xi = x[i]
     hi = h[i]
@@ -681,6 +689,7 @@ def pressure_accel_coef(
     x: wp.array(dtype=wp.vec3),
     pw: wp.array(dtype=float),
     gw: wp.array(dtype=wp.vec3),
+    active: wp.array(dtype=wp.int32),
     a_p: wp.array(dtype=wp.vec3),
 ):
     """pressure_accel from the kept scalars m_j (dW/dr) / r: m_j grad W_ij = (x_i - x_j) c_ij.
@@ -689,7 +698,10 @@ def pressure_accel_coef(
     pressure_accel's x, h and m and its spline.  The sweeps' default (solver.Solver.pair_mode):
     on an H200 at 1 M particles 28 % faster per step than keeping the vec3 m_j grad W_ij (12 B
     per pair; removed in session 8) and 0.8 GB smaller (docs/performance.md, session 7).
+    ``active``: as pressure_accel.
     """
+    if active[0] == 0:
+        return
     i = wp.tid()
     xi = x[i]
     Pi = pw[i]
@@ -720,6 +732,7 @@ def pressure_update_coef(
     kappa: float,
     kappa_wall: float,
     band: float,
+    active: wp.array(dtype=wp.int32),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
     err_sum: wp.array(dtype=wp.float64),
@@ -727,6 +740,8 @@ def pressure_update_coef(
     p_prev: wp.array(dtype=float),
 ):
     """pressure_update from the kept scalars (pressure_accel_coef)."""
+    if active[0] == 0:
+        return
     i = wp.tid()
     xi = x[i]
     ai = a_p[i]
@@ -922,6 +937,12 @@ def pressure_convergence_kernel(
     at 0.1-3 x rho_0 g d, docs/validation.md); the cap bounds it at gravity_tolerance |g|.
     """
     _block, lane = wp.tid()
+    if flag[0] == 0:
+        # a sweep launched after the solve ended (Solver.pressure_solve's batches): its kernels did
+        # nothing and the slots are clear; only keep_best_kernel must not copy again
+        if lane == 0:
+            improved[0] = 0
+        return
     num = wp.tile_sum(wp.tile_load(err_sum, shape=ERROR_SLOTS, offset=0))[0]
     den = wp.tile_sum(wp.tile_load(err_sum, shape=ERROR_SLOTS, offset=ERROR_SLOTS))[0]
     res = wp.tile_sum(wp.tile_load(err_sum, shape=ERROR_SLOTS, offset=2 * ERROR_SLOTS))[0]

@@ -34,6 +34,9 @@ RECORD_CAPACITY = 4096
 #: start (the device loop cannot grow them), and when they must grow, to LIST_GROWTH x
 LIST_HEADROOM = 1.5
 LIST_GROWTH = float(os.environ.get("WARP_ASPH_LIST_GROWTH", "2.0"))  # 1.5: session 11 (the A/B of docs/performance.md)
+#: sweeps per host read of the loop flag in an eager solve on CUDA (Solver.pressure_solve; 1: a read
+#: before every sweep, as wp.capture_while)
+SOLVE_BATCH = int(os.environ.get("WARP_ASPH_SOLVE_BATCH", "4"))
 
 #: the hash grid's cell as a share of h_max (WARP_ASPH_GRID_CELL; an A/B knob of the list build):
 #: 1 = cells of the largest support, 27 cells per query covering 27 h^3; 0.5 = 125 cells per
@@ -192,6 +195,10 @@ class Solver:
         #: the host step's statistics, read once at its end: iterations, average and largest error
         #: (iisph.step_stats_kernel) and the step in float64 (iisph.fit_dt_limit_kernel)
         self.step_stats = wp.zeros(4, dtype=wp.float64, device=dev)
+        #: an "always on" flag for the pressure kernels' ``active`` input outside the sweeps
+        self._one = wp.ones(1, dtype=wp.int32, device=dev)
+        #: sweeps per flag read of an eager solve (pressure_solve): SOLVE_BATCH on CUDA, 1 (wp.capture_while) on the CPU
+        self.solve_batch = SOLVE_BATCH if dev.is_cuda else 1
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
@@ -423,16 +430,18 @@ class Solver:
         return stats
 
     # ------------------------------------------------------------------
-    def _pressure_accel(self, state: ParticleArrays) -> None:
-        """a_p of SPEC (8) from the kept pressure terms pw (each sweep and the final one)."""
+    def _pressure_accel(self, state: ParticleArrays, active=None) -> None:
+        """a_p of SPEC (8) from the kept pressure terms pw (each sweep and the final one).
+        ``active``: the sweeps pass the loop flag (nothing once the solve has ended); None: always."""
         nl = self.nl
+        active = self._one if active is None else active
         if self.pair_mode == 2:
-            wp.launch(iisph.pressure_accel_coef, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.x, state.pw, state.gw], outputs=[state.a_p], device=self.model.device)
+            wp.launch(iisph.pressure_accel_coef, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.x, state.pw, state.gw, active], outputs=[state.a_p], device=self.model.device)
             return
         wp.launch(
             iisph.pressure_accel,
             dim=state.n,
-            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.pw, state.gw, self.model.params],
+            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.pw, state.gw, self.model.params, active],
             outputs=[state.a_p],
             device=self.model.device,
         )
@@ -443,9 +452,10 @@ class Solver:
         dev = m.device
         n = state.n
         fp = m.params
-        self._pressure_accel(state)
+        self._pressure_accel(state, self.loop_flag)
         nl = self.nl
-        sweep_args = [state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band]
+        sweep_args = [state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band,
+                      self.loop_flag]
         if self.pair_mode == 2:
             kernel, head = iisph.pressure_update_coef, [nl.start, nl.end, nl.index, nl.coef, state.x, state.m]
         else:
@@ -466,14 +476,26 @@ class Solver:
         """Relaxed Jacobi until converged (SPEC 5), as a device-controlled loop.
 
         wp.capture_while: on CUDA inside a captured graph a conditional node, no host
-        read at all; run eagerly it reads the one-int flag per sweep.
+        read at all.  Run eagerly on CUDA (the host step) the sweeps go in batches of
+        SOLVE_BATCH with one read of the loop flag after each batch (capture_while eagerly reads
+        it before every sweep: 4-5 reads in an adaptive step's 3-4 sweeps); the sweeps of a
+        batch launched after the solve ended do nothing (their kernels test the flag), and the
+        iteration count and result are those of the one-read-per-sweep loop.  On the CPU reads
+        cost nothing and idle sweeps would not be free: capture_while as it is.
         """
         dev = self.model.device
         wp.launch(iisph.pressure_loop_start_kernel, dim=1, outputs=[self.it, self.loop_flag, self.best_err, self.best_flags], device=dev)
         # the error slots start at zero; each sweep's convergence check clears them again
         self.err_sum.zero_()
         self.err_max.zero_()
-        wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
+        if self.solve_batch > 1 and not dev.is_capturing:
+            while True:
+                for _ in range(self.solve_batch):
+                    self._pressure_sweep(state)
+                if not int(self.loop_flag.numpy()[0]):
+                    break
+        else:
+            wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
         # an unconverged solve hands back its best iterate (iisph.pressure_convergence_kernel)
         wp.launch(iisph.restore_best_kernel, dim=state.n, inputs=[self.best_flags, state.p_best, state.rho, state.omega], outputs=[state.p, state.pw], device=dev)
 

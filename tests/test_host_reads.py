@@ -1,0 +1,116 @@
+"""The host step's reads (session 16): what an adaptive step reads back from the device, and the
+batched eager pressure solve, against the loops they replace.
+
+An adaptive step read 5.4 values per step on the 2-D adaptive example before (the step length, the
+pair count of two list builds, the children asked for, the stage's summary, the solve's
+statistics); now the stage's summary carries the statistics and the step length, the stage's first
+list build runs unchecked within its headroom, and the splits need no read before them.  On CUDA
+the eager pressure loop reads its flag once per SOLVE_BATCH sweeps instead of before every sweep.
+None of it may change a result: the trajectories must be the same to the bit.
+"""
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from conftest import DEVICE
+from warp_asph import Simulation, load_scene
+from warp_asph.scene import parse_scene
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def _fingerprint(sim) -> str:
+    p = sim.particles()
+    h = hashlib.sha1()
+    for k in sorted(p):
+        h.update(np.ascontiguousarray(p[k]).tobytes())
+    return h.hexdigest()
+
+
+def _geyser(ratio: float = 100.0) -> dict:
+    """The stability map's geyser at spacing 0.02 m (benchmarks/stability_map.py): splits from the depth and merges."""
+    return {
+        "simulation": {"dimension": 2, "domain_min": [0.0, 0.0], "domain_max": [1.0, 1.2], "gravity": [0.0, -9.81]},
+        "fluid": {"spacing": 0.02, "viscosity": 0.01,
+                  "block": [{"min": [0.4, 0.0], "max": [0.6, 0.4], "velocity": [0.0, 3.0]}, {"min": [0.0, 0.0], "max": [1.0, 0.4]}]},
+        "solver": {"tolerance": 0.001, "max_iterations": 100, "cfl": 0.4, "dt_max": 0.1, "velocity_floor": 1.98},
+        "adaptivity": {"enabled": True, "ratio": ratio},
+    }  # fmt: skip
+
+
+def test_adaptive_step_reads_the_device_at_most_twice(monkeypatch):
+    """At most one summary read and one list-size read per adaptive step (the second only in steps
+    whose operations changed the particles)."""
+    sim = Simulation(load_scene(EXAMPLES / "dam_break_2d_adaptive.toml"), device=DEVICE)
+    sim.advance(0.02)
+    reads = [0]
+    numpy = wp.array.numpy
+
+    def counted(self):
+        reads[0] += 1
+        return numpy(self)
+
+    monkeypatch.setattr(wp.array, "numpy", counted)
+    changed = 0
+    steps = 20
+    for _ in range(steps):
+        st = sim.step()
+        changed += bool(st.splits or st.merges or st.redistributions)
+    monkeypatch.setattr(wp.array, "numpy", numpy)
+    print(f"{reads[0] / steps:.2f} reads per step, {changed} of {steps} steps with operations")
+    assert reads[0] <= steps + changed
+
+
+def test_batched_eager_solve_gives_the_same_trajectory():
+    """Sweeps in batches of 4 with one flag read after each (the CUDA host step's loop, run here on
+    the CPU), against wp.capture_while's read before every sweep: the idle sweeps after the solve
+    has ended change nothing, so the adaptive geyser (splits, merges, redistributions) comes out
+    the same to the bit, step count and iterations included."""
+    runs = []
+    for batch in (1, 4):
+        sim = Simulation(parse_scene(_geyser()), device=DEVICE)
+        sim.solver.solve_batch = batch
+        its = [st.iterations for st in sim.advance(0.25)]
+        runs.append((_fingerprint(sim), its, sim.particle_count))
+    assert runs[0][1] == runs[1][1]
+    assert runs[0] == runs[1]
+
+
+def test_refused_splits_are_retried_after_the_capacity_grows():
+    """SPEC 8: running out of capacity must never drop a split.  With no free slot at all the stage
+    reads the children asked for and grows first (nothing is refused); with fewer free slots than a
+    step asks for, but more than SPLIT_HEADROOM, the excess splits are refused and counted, the
+    capacity grows after the stage, and the same particles split in the next stage."""
+    from warp_asph.adaptivity import controller
+    from warp_asph.adaptivity import operations as ops
+
+    sim = Simulation(parse_scene(_geyser()), device=DEVICE)
+    ad = sim.solver.adaptivity
+    st = sim.state
+    n0 = st.n
+    # every particle 3 x its optimal mass: each asks for 3 children (2 new particles), 2 n in all
+    m_opt = ad.m_base * (ad.params.alpha + (1.0 - ad.params.alpha) * np.minimum(st.numpy("phi"), ad.phi_max) / ad.phi_max)
+    m = st.m.numpy()
+    m[:n0] = 3.0 * m_opt
+    st.m.assign(m)
+    st.split_wait.assign(np.full(st.capacity, 10, dtype=np.int32))
+    st.cls.assign(np.full(st.capacity, ops.CLASS_L, dtype=np.int32))  # the age carries over
+    st.beta.zero_()
+    assert st.capacity >= n0 * (1 + controller.SPLIT_HEADROOM)
+    sim.solver.neighbours(st)
+    c1 = ad.distribute(sim.solver, st)
+    mass1 = float(np.sum(st.numpy("m").astype(np.float64)))
+    assert ad.refused_splits > 0, "the capacity held every child: the test does not refuse any"
+    assert c1.splits > 0 and c1.splits + ad.refused_splits == n0
+    assert st.n == n0 + 2 * c1.splits
+    assert st.capacity >= st.n + 2 * ad.refused_splits  # grown for the refused ones
+    refused = ad.refused_splits
+    st.split_wait.assign(np.full(st.capacity, 10, dtype=np.int32))
+    c2 = ad.distribute(sim.solver, st)
+    assert ad.refused_splits == refused  # none refused the second time
+    assert c2.splits >= refused
+    assert abs(float(np.sum(st.numpy("m").astype(np.float64))) - mass1) <= 1e-6 * mass1
+    assert len(np.unique(st.numpy("id"))) == st.n
