@@ -55,13 +55,17 @@ def test_adaptive_step_reads_the_device_at_most_twice(monkeypatch):
 
     monkeypatch.setattr(wp.array, "numpy", counted)
     changed = 0
+    solve_reads = 0  # CUDA: the eager solve's flag, once per batch of sweeps
     steps = 20
+    batch = sim.solver.solve_batch
     for _ in range(steps):
         st = sim.step()
         changed += bool(st.splits or st.merges or st.redistributions)
+        if batch > 1:
+            solve_reads += -(-st.iterations // batch)
     monkeypatch.setattr(wp.array, "numpy", numpy)
-    print(f"{reads[0] / steps:.2f} reads per step, {changed} of {steps} steps with operations")
-    assert reads[0] <= steps + changed
+    print(f"{reads[0] / steps:.2f} reads per step, {changed} of {steps} steps with operations, {solve_reads} solve flag reads")
+    assert reads[0] <= steps + changed + solve_reads
 
 
 def test_batched_eager_solve_gives_the_same_trajectory():
