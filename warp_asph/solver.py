@@ -198,7 +198,7 @@ class Solver:
         #: an "always on" flag for the pressure kernels' ``active`` input outside the sweeps
         self._one = wp.ones(1, dtype=wp.int32, device=dev)
         #: sweeps per flag read of an eager solve (pressure_solve): SOLVE_BATCH on CUDA, 1 (wp.capture_while) on the CPU
-        self.solve_batch = SOLVE_BATCH if dev.is_cuda else 1
+        self.solve_batch = SOLVE_BATCH if wp.get_device(dev).is_cuda else 1
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
@@ -488,7 +488,7 @@ class Solver:
         # the error slots start at zero; each sweep's convergence check clears them again
         self.err_sum.zero_()
         self.err_max.zero_()
-        if self.solve_batch > 1 and not dev.is_capturing:
+        if self.solve_batch > 1 and not wp.get_device(dev).is_capturing:
             while True:
                 for _ in range(self.solve_batch):
                     self._pressure_sweep(state)
