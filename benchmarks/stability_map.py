@@ -99,7 +99,15 @@ VARIANTS = {
     "naive_patterns": {"adaptivity": {"split_patterns": "naive"}},
     "relaxed": {"solver": {"density_relaxation": 0.3}},
     "wall_relaxed": {"solver": {"wall_density_relaxation": 0.5}},
+    # the operations' density offset off ([adaptivity] density_offset = 0; session 16): the offset
+    # takes a split's or merge's density jump out of the pressure solve, which is what blending
+    # and the optimised patterns were for; without it, do they still make the difference?
+    "offset_off": {"adaptivity": {"density_offset": 0.0}},
+    "offset_off_no_blending": {"adaptivity": {"density_offset": 0.0, "blending": False}},
+    "offset_off_naive": {"adaptivity": {"density_offset": 0.0, "split_patterns": "naive"}},
 }
+#: the committed map's variants (--variants picks others)
+DEFAULT_VARIANTS = ["default", "no_blending", "naive_patterns", "relaxed", "wall_relaxed"]
 REASONS = ("held", "NaN", "escape", "density", "not converged", "dt collapse", "error", "timeout")
 
 
@@ -343,7 +351,9 @@ def plot(doc: dict, png: Path) -> None:
         ax.set_xticks(np.arange(len(cfls)) + 0.5, [f"{c:g}" for c in cfls])
         ax.set_yticks(np.arange(len(ratios)) + 0.5, ["uniform" if r == 1 else f"1:{r:,.0f}" for r in ratios])
         ax.set_xlabel("CFL factor")
-        ax.set_title({"default": "default (blending, optimised patterns)", "no_blending": "blending off", "naive_patterns": "naive split patterns", "relaxed": "density_relaxation 0.3 (uniform row too)", "wall_relaxed": "wall_density_relaxation 0.5 (uniform row too)"}[var], fontsize=9)
+        ax.set_title({"default": "default (blending, optimised patterns)", "no_blending": "blending off", "naive_patterns": "naive split patterns", "relaxed": "density_relaxation 0.3 (uniform row too)", "wall_relaxed": "wall_density_relaxation 0.5 (uniform row too)",
+                      "offset_off": "density offset off", "offset_off_no_blending": "offset off, blending off",
+                      "offset_off_naive": "offset off, naive patterns"}[var], fontsize=9)
         ax.set_aspect("auto")
     axes[0][0].set_ylabel("adaptivity ratio [adaptivity] ratio")
     seen = sorted({group_outcome(g) for g in groups.values()}, key=(REASONS + ("held in some starts",)).index)
@@ -390,7 +400,7 @@ def main(argv=None):
     ap.add_argument("--spacing", type=float, default=0.01, help="finest particle spacing [m] (CPU 0.01: 4,000 uniform particles, about 6 minutes on 2 cores; GPU 0.005: 16,000)")
     ap.add_argument("--cfl", type=float, nargs="+", default=[0.2, 0.4, 0.6, 0.8, 1.0, 1.5])
     ap.add_argument("--ratios", type=float, nargs="+", default=[1, 10, 100, 1000, 10000, 100000])
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--variants", nargs="+", default=DEFAULT_VARIANTS, choices=list(VARIANTS))
     ap.add_argument("--phi-max", type=float, default=None, help="[adaptivity] phi_max [m] (default: the solver's default)")
     ap.add_argument("--t-end", type=float, default=0.7, help="simulated seconds per cell")
     ap.add_argument("--jitter", type=float, default=0.0, help="[fluid] jitter of the first start (share of the spacing): a seeded perturbation")
