@@ -30,6 +30,9 @@ blending = false) and ``naive_patterns`` (split_patterns = "naive"), and for
 every cell ``relaxed`` ([solver] density_relaxation = 0.3, the setting for
 settling scenes: does it survive a violent one?) and ``wall_relaxed`` ([solver]
 wall_density_relaxation = 0.5, the cheaper setting for pools: the wall layer only).
+``--variants`` also takes ``offset_off``, ``offset_off_no_blending`` and ``offset_off_naive``
+([adaptivity] density_offset = 0, alone and with the two switches; not in the committed map:
+docs/performance.md, session 16).
 
 The time step is the CFL condition's alone: dt = CFL h_min / max(|v|_max, v_floor)
 with the velocity floor at the pool's gravity-wave speed sqrt(g H) = 1.98 m/s
