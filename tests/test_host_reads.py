@@ -88,7 +88,12 @@ def test_batched_eager_solve_gives_the_same_trajectory():
     if wp.get_device(DEVICE).is_cuda:
         assert runs[0][2] == runs[1][2]
         assert max(abs(a - b) for a, b in zip(runs[0][1], runs[1][1])) <= 1, (runs[0][1], runs[1][1])
-        assert np.abs(runs[0][0] - runs[1][0]).max() < 1e-4
+        # the splits' children take slots and ids in atomic order: compare the particles as sets,
+        # each one's nearest counterpart in the other run (H200, session 16: indices differed by
+        # 0.23 m after a split, the same particles in other slots)
+        a, b = runs[0][0].astype(np.float64), runs[1][0].astype(np.float64)
+        d = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))
+        assert d.min(axis=1).max() < 1e-4 and d.min(axis=0).max() < 1e-4
         return
     assert runs[0][1] == runs[1][1]
     assert runs[0] == runs[1]
