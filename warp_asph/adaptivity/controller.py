@@ -114,7 +114,7 @@ class Adaptivity:
         self.refused_splits = 0
         #: the solve's statistics of the last step, read with the stage's summary (Solver.step)
         self.last_step_stats = None
-        #: splits, merges, redistributions, refused (must stay 0)
+        #: splits, merges, redistributions, and splits refused for capacity (retried in a later step)
         self.counters = wp.zeros(4, dtype=wp.int32, device=self.device)
         #: mass_extrema_kernel's partial (min m, max m, max h), one row per slot
         self.extrema = wp.zeros((256, 3), dtype=float, device=self.device)
@@ -247,8 +247,10 @@ class Adaptivity:
         came from an unchecked build (apply) whose cut entries, if any, the summary shows.
 
         Capacity: with less than SPLIT_HEADROOM x n free slots the children asked for are read
-        and the capacity grown before the splits (one read more, as before session 16); the stage
-        keeps that much free after it, so a run reads this only where one step asks for more.
+        and the capacity grown before the splits (one read more, as before session 16).  The stage
+        grows the capacity after itself to keep that much free, so in a run this read does not
+        happen; a step that asks for more children than there are free slots has the excess
+        refused, counted and done in a later step instead.
         """
         dev = self.device
         ap = self.params
