@@ -37,6 +37,12 @@ LIST_GROWTH = float(os.environ.get("WARP_ASPH_LIST_GROWTH", "2.0"))  # 1.5: sess
 #: sweeps per host read of the loop flag in an eager solve on CUDA (Solver.pressure_solve; 1: a read
 #: before every sweep, as wp.capture_while)
 SOLVE_BATCH = int(os.environ.get("WARP_ASPH_SOLVE_BATCH", "4"))
+#: adaptivity stages per spatial reordering (WARP_ASPH_REORDER_INTERVAL; an A/B knob, default 1 = every
+#: stage): a reordering gathers and copies back each of the 15 persistent fields, 30 launches, which
+#: at small sizes cost more host time than the kernels (docs/performance.md, session 16)
+REORDER_INTERVAL = int(os.environ.get("WARP_ASPH_REORDER_INTERVAL", "1"))
+if REORDER_INTERVAL < 1:
+    raise ValueError(f"WARP_ASPH_REORDER_INTERVAL must be at least 1, got {REORDER_INTERVAL}")
 
 #: the hash grid's cell as a share of h_max (WARP_ASPH_GRID_CELL; an A/B knob of the list build):
 #: 1 = cells of the largest support, 27 cells per query covering 27 h^3; 0.5 = 125 cells per

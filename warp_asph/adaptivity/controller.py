@@ -21,6 +21,7 @@ from ..kernels import ETA, support_radius
 from ..particles import ParticleArrays
 from . import operations as ops
 from .. import iisph
+from ..solver import REORDER_INTERVAL
 
 #: largest growth of the particle spacing per unit depth at the surface, d s / d phi
 #: (sets the default phi_max: see base_masses)
@@ -125,6 +126,8 @@ class Adaptivity:
         self._no_stats = wp.zeros(4, dtype=wp.float64, device=self.device)
         self.surface = SurfaceDistance(self.device, 1)
         self.seed = seed
+        #: adaptivity stages run (the reordering's interval, solver.REORDER_INTERVAL)
+        self.stages = 0
         #: the operations' density offset (_bias): share kept per step ([adaptivity] density_offset;
         #: None: off), and its clamp as a share of rest density
         d = float(scene.adaptivity.density_offset)
@@ -225,8 +228,9 @@ class Adaptivity:
         docs/performance.md, session 13).  This stage builds
         the lists right after it, so the sort costs no extra build.
         """
-        if solver.reorder and state.n > 1:
+        if solver.reorder and state.n > 1 and self.stages % REORDER_INTERVAL == 0:
             solver.reorder_particles(state)
+        self.stages += 1
         # unchecked: the lists hold LIST_HEADROOM x the pairs of the last checked build (the one
         # after the operations, Solver.neighbours(headroom=...)); entries past the capacity are cut
         # and counted, and the summary's read shows them (distribute)
