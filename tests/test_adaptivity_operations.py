@@ -189,6 +189,30 @@ def test_compaction_moves_every_persistent_field():
             assert np.array_equal(after[f.name], before[f.name][keep]), f.name
 
 
+def test_reordering_moves_every_persistent_field_and_keeps_the_buffers():
+    """permute_in_place (the spatial reordering) gathers the persistent fields in groups of one
+    dtype per launch (particles.GATHER_WIDTH): every field must move, none twice, and each array
+    must keep its memory (captured graphs point at it)."""
+    n = 13
+    st = ParticleArrays(n + 3, DEVICE)
+    rng = np.random.default_rng(1)
+    data = {"id": np.arange(n) + 100}
+    for f in FIELDS:
+        if f.persistent and f.name not in data:
+            shape = (n, 3) if f.dtype is wp.vec3 else (n,)
+            data[f.name] = rng.integers(0, 1000, size=shape) if f.dtype is wp.int32 else rng.normal(size=shape)
+    st.set_from_numpy(data)
+    before = {k: v.copy() for k, v in st.state_dict().items()}  # (on the CPU .numpy() is a view)
+    ptrs = {f.name: getattr(st, f.name).ptr for f in FIELDS if f.persistent}
+    perm = rng.permutation(n).astype(np.int32)
+    st.permute_in_place(wp.array(perm, dtype=wp.int32, device=DEVICE))
+    after = st.state_dict()
+    for f in FIELDS:
+        if f.persistent:
+            assert np.array_equal(after[f.name], before[f.name][perm]), f.name
+            assert getattr(st, f.name).ptr == ptrs[f.name], f.name
+
+
 def test_split_and_merge_wait_for_a_persistent_class():
     """SPEC 8: a particle must be L (or S) for several consecutive steps before it splits (merges)."""
     ad, solver, st = _setup(2, 30, seed=9, delay=3)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from typing import Any
+
 import numpy as np
 import warp as wp
 
@@ -145,22 +147,35 @@ class ParticleArrays:
     def permute_in_place(self, perm: wp.array) -> None:
         """Reorder every persistent field by ``perm`` (n entries) keeping each array's memory.
 
-        Gather into one scratch array per dtype, then copy back: captured CUDA graphs
-        keep pointing at the same buffers (Solver.advance_to reorders between replays).
+        Gather into scratch arrays, then copy back: captured CUDA graphs keep pointing at the
+        same buffers (Solver.advance_to reorders between replays).  The fields go GATHER_WIDTH
+        of one dtype per launch (_gather4, _copy4): 10 launches for the 15 persistent fields,
+        where one gather and one copy per field were 30 (the adaptivity stage reorders every
+        step, and at small sizes a launch's host cost exceeds its kernel: docs/performance.md,
+        session 16).
         """
         n = self.n
         if not hasattr(self, "_scratch"):
             self._scratch = {}
+        groups: dict = {}
         for f in FIELDS:
-            if not f.persistent:
-                continue
-            src = getattr(self, f.name)
-            tmp = self._scratch.get(f.dtype)
-            if tmp is None or tmp.shape[0] < src.shape[0]:
-                tmp = wp.empty(src.shape[0], dtype=f.dtype, device=self.device)
-                self._scratch[f.dtype] = tmp
-            wp.launch(_gather_kernel(f.dtype), dim=n, inputs=[src, perm], outputs=[tmp], device=self.device)
-            wp.copy(src, tmp, count=n)
+            if f.persistent:
+                groups.setdefault(f.dtype, []).append(getattr(self, f.name))
+        for dtype, arrays in groups.items():
+            for k0 in range(0, len(arrays), GATHER_WIDTH):
+                srcs = arrays[k0 : k0 + GATHER_WIDTH]
+                used = len(srcs)
+                tmps = []
+                for q in range(GATHER_WIDTH):
+                    key = (dtype, q)
+                    tmp = self._scratch.get(key)
+                    if tmp is None or tmp.shape[0] < self.capacity:
+                        tmp = wp.empty(self.capacity, dtype=dtype, device=self.device)
+                        self._scratch[key] = tmp
+                    tmps.append(tmp)
+                padded = srcs + [srcs[0]] * (GATHER_WIDTH - used)  # unused slots: never written (used)
+                wp.launch(_gather4, dim=n, inputs=[perm, used] + padded, outputs=tmps, device=self.device)
+                wp.launch(_copy4, dim=n, inputs=[used] + tmps, outputs=padded, device=self.device)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         return {f.name: self.numpy(f.name) for f in FIELDS if f.persistent}
@@ -184,9 +199,52 @@ def _gather_int(src: wp.array(dtype=wp.int32), perm: wp.array(dtype=wp.int32), d
     dst[i] = src[perm[i]]
 
 
+#: persistent fields of one dtype per launch of permute_in_place's group kernels
+GATHER_WIDTH = 4
+
+
+@wp.kernel
+def _gather4(perm: wp.array(dtype=wp.int32), used: int, s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any), s3: wp.array(dtype=Any),
+             d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):  # fmt: skip
+    """d_q[i] = s_q[perm[i]] for the first ``used`` of GATHER_WIDTH arrays of one dtype (a generic
+    kernel: one overload per dtype)."""
+    i = wp.tid()
+    j = perm[i]
+    d0[i] = s0[j]
+    if used > 1:
+        d1[i] = s1[j]
+    if used > 2:
+        d2[i] = s2[j]
+    if used > 3:
+        d3[i] = s3[j]
+
+
+@wp.kernel
+def _copy4(used: int, s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any), s3: wp.array(dtype=Any),
+           d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):  # fmt: skip
+    """d_q[i] = s_q[i] for the first ``used`` of GATHER_WIDTH arrays of one dtype."""
+    i = wp.tid()
+    d0[i] = s0[i]
+    if used > 1:
+        d1[i] = s1[i]
+    if used > 2:
+        d2[i] = s2[i]
+    if used > 3:
+        d3[i] = s3[i]
+
+
+# the overloads of the persistent dtypes, declared with the module (not added at the first
+# launch, which would change the module's hash and compile it again per dtype)
+for _T in (wp.vec3, float, wp.int32):
+    wp.overload(_gather4, [wp.array(dtype=wp.int32), int] + [wp.array(dtype=_T)] * 8)
+    wp.overload(_copy4, [int] + [wp.array(dtype=_T)] * 8)
+del _T
+
+
 def _gather_kernel(dtype):
     if dtype is wp.vec3:
         return _gather_vec3
     if dtype is wp.int32:
         return _gather_int
     return _gather_float
+
