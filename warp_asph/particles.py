@@ -203,13 +203,10 @@ def _gather_int(src: wp.array(dtype=wp.int32), perm: wp.array(dtype=wp.int32), d
 GATHER_WIDTH = 4
 
 
-@wp.kernel
-def _gather4(perm: wp.array(dtype=wp.int32), used: int, s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any), s3: wp.array(dtype=Any),
-             d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):  # fmt: skip
-    """d_q[i] = s_q[perm[i]] for the first ``used`` of GATHER_WIDTH arrays of one dtype (a generic
-    kernel: one overload per dtype)."""
-    i = wp.tid()
-    j = perm[i]
+@wp.func
+def _move4(i: int, j: int, used: int, s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any), s3: wp.array(dtype=Any),
+           d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):  # fmt: skip
+    """d_q[i] = s_q[j] for the first ``used`` of GATHER_WIDTH arrays of one dtype."""
     d0[i] = s0[j]
     if used > 1:
         d1[i] = s1[j]
@@ -220,17 +217,19 @@ def _gather4(perm: wp.array(dtype=wp.int32), used: int, s0: wp.array(dtype=Any),
 
 
 @wp.kernel
+def _gather4(perm: wp.array(dtype=wp.int32), used: int, s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any), s3: wp.array(dtype=Any),
+             d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):  # fmt: skip
+    """d_q[i] = s_q[perm[i]] (a generic kernel: one overload per dtype, declared below)."""
+    i = wp.tid()
+    _move4(i, perm[i], used, s0, s1, s2, s3, d0, d1, d2, d3)
+
+
+@wp.kernel
 def _copy4(used: int, s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any), s3: wp.array(dtype=Any),
            d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):  # fmt: skip
-    """d_q[i] = s_q[i] for the first ``used`` of GATHER_WIDTH arrays of one dtype."""
+    """d_q[i] = s_q[i]."""
     i = wp.tid()
-    d0[i] = s0[i]
-    if used > 1:
-        d1[i] = s1[i]
-    if used > 2:
-        d2[i] = s2[i]
-    if used > 3:
-        d3[i] = s3[i]
+    _move4(i, i, used, s0, s1, s2, s3, d0, d1, d2, d3)
 
 
 # the overloads of the persistent dtypes, declared with the module (not added at the first
