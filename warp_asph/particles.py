@@ -128,19 +128,18 @@ class ParticleArrays:
         self.capacity = new_capacity
 
     def permute(self, perm: wp.array, n_new: int | None = None) -> None:
-        """x_new[k] = x_old[perm[k]] for every persistent field, k < n_new (default n).
+        """x_new[k] = x_old[perm[k]] for every persistent field, k < n_new (default n), into new
+        arrays (zero beyond n_new: a split's children start from zero in the fields it does not set).
 
         Reordering (n_new = n) and compaction (n_new < n, perm listing the survivors)
-        are the same gather over the one registry of fields.
+        are the same gather over the one registry of fields (_gather_fields).
         """
         n = self.n if n_new is None else int(n_new)
-        for f in FIELDS:
-            if not f.persistent:
-                continue
-            src = getattr(self, f.name)
-            dst = wp.zeros_like(src)
-            wp.launch(_gather_kernel(f.dtype), dim=n, inputs=[src, perm], outputs=[dst], device=self.device)
-            setattr(self, f.name, dst)
+        names = [f.name for f in FIELDS if f.persistent]
+        dsts = {name: wp.zeros_like(getattr(self, name)) for name in names}
+        self._gather_fields(perm, n, lambda name, dtype, q: dsts[name], copy_back=False)
+        for name in names:
+            setattr(self, name, dsts[name])
         self.n = n
         self.count.fill_(n)
 
@@ -148,58 +147,49 @@ class ParticleArrays:
         """Reorder every persistent field by ``perm`` (n entries) keeping each array's memory.
 
         Gather into scratch arrays, then copy back: captured CUDA graphs keep pointing at the
-        same buffers (Solver.advance_to reorders between replays).  The fields go GATHER_WIDTH
-        of one dtype per launch (_gather4, _copy4): 10 launches for the 15 persistent fields,
-        where one gather and one copy per field were 30 (the adaptivity stage reorders every
-        step, and at small sizes a launch's host cost exceeds its kernel: docs/performance.md,
-        session 16).
+        same buffers (Solver.advance_to reorders between replays).
         """
-        n = self.n
         if not hasattr(self, "_scratch"):
             self._scratch = {}
+
+        def scratch(name, dtype, q):
+            # one scratch array per dtype and slot of a launch group, reused by every group
+            tmp = self._scratch.get((dtype, q))
+            if tmp is None or tmp.shape[0] < self.capacity:
+                tmp = wp.empty(self.capacity, dtype=dtype, device=self.device)
+                self._scratch[(dtype, q)] = tmp
+            return tmp
+
+        self._gather_fields(perm, self.n, scratch, copy_back=True)
+
+    def _gather_fields(self, perm: wp.array, n: int, dst_of, copy_back: bool) -> None:
+        """dst_of(name, dtype, slot)[k] = field[perm[k]] for k < n and every persistent field,
+        GATHER_WIDTH fields of one dtype per launch (_gather4); ``copy_back``: then dst -> field
+        (_copy4).  5 launches (10 with the copy) for the 15 persistent fields, where one per field
+        were 15 (30): the adaptivity stage reorders every step and compacts after merges, and at
+        small sizes a launch's host cost exceeds its kernel (docs/performance.md, session 16)."""
         groups: dict = {}
         for f in FIELDS:
             if f.persistent:
-                groups.setdefault(f.dtype, []).append(getattr(self, f.name))
-        for dtype, arrays in groups.items():
-            for k0 in range(0, len(arrays), GATHER_WIDTH):
-                srcs = arrays[k0 : k0 + GATHER_WIDTH]
-                used = len(srcs)
-                tmps = []
-                for q in range(GATHER_WIDTH):
-                    key = (dtype, q)
-                    tmp = self._scratch.get(key)
-                    if tmp is None or tmp.shape[0] < self.capacity:
-                        tmp = wp.empty(self.capacity, dtype=dtype, device=self.device)
-                        self._scratch[key] = tmp
-                    tmps.append(tmp)
-                padded = srcs + [srcs[0]] * (GATHER_WIDTH - used)  # unused slots: never written (used)
-                wp.launch(_gather4, dim=n, inputs=[perm, used] + padded, outputs=tmps, device=self.device)
-                wp.launch(_copy4, dim=n, inputs=[used] + tmps, outputs=padded, device=self.device)
+                groups.setdefault(f.dtype, []).append(f.name)
+        for dtype, names in groups.items():
+            for k0 in range(0, len(names), GATHER_WIDTH):
+                chunk = names[k0 : k0 + GATHER_WIDTH]
+                used = len(chunk)
+                srcs = [getattr(self, name) for name in chunk]
+                dsts = [dst_of(name, dtype, q) for q, name in enumerate(chunk)]
+                # unused slots repeat the first array: the kernels never write them (``used``)
+                srcs += [srcs[0]] * (GATHER_WIDTH - used)
+                dsts += [dsts[0]] * (GATHER_WIDTH - used)
+                wp.launch(_gather4, dim=n, inputs=[perm, used] + srcs, outputs=dsts, device=self.device)
+                if copy_back:
+                    wp.launch(_copy4, dim=n, inputs=[used] + dsts, outputs=srcs, device=self.device)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         return {f.name: self.numpy(f.name) for f in FIELDS if f.persistent}
 
 
-@wp.kernel
-def _gather_vec3(src: wp.array(dtype=wp.vec3), perm: wp.array(dtype=wp.int32), dst: wp.array(dtype=wp.vec3)):
-    i = wp.tid()
-    dst[i] = src[perm[i]]
-
-
-@wp.kernel
-def _gather_float(src: wp.array(dtype=float), perm: wp.array(dtype=wp.int32), dst: wp.array(dtype=float)):
-    i = wp.tid()
-    dst[i] = src[perm[i]]
-
-
-@wp.kernel
-def _gather_int(src: wp.array(dtype=wp.int32), perm: wp.array(dtype=wp.int32), dst: wp.array(dtype=wp.int32)):
-    i = wp.tid()
-    dst[i] = src[perm[i]]
-
-
-#: persistent fields of one dtype per launch of permute_in_place's group kernels
+#: persistent fields of one dtype per launch of _gather_fields' kernels
 GATHER_WIDTH = 4
 
 
@@ -240,10 +230,4 @@ for _T in (wp.vec3, float, wp.int32):
 del _T
 
 
-def _gather_kernel(dtype):
-    if dtype is wp.vec3:
-        return _gather_vec3
-    if dtype is wp.int32:
-        return _gather_int
-    return _gather_float
 

@@ -270,24 +270,24 @@ class Solver:
         wp.launch(iisph.cfl_kernel, dim=state.n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt_slots], device=dev)
 
     def compute_dt(self, state: ParticleArrays, dt_limit: float = float("inf")) -> float:
-        """CFL time step (SPEC 5) on the device, then fitted to dt_limit (the frame boundary); returns it.
+        """CFL time step (SPEC 5) on the device, then fitted to dt_limit (the frame boundary); returns it
+        (one host read; the host step fits without it, _fit_dt_on_device).
 
         Near a frame boundary the remaining time is split rather than clipped: a
         sliver of a step is dangerous in IISPH, whose pressure corrects the remaining
         density error within one step (velocity ~ error / dt).
         """
+        self._fit_dt_on_device(state, dt_limit)
+        return float(self.step_stats.numpy()[3])
+
+    def _fit_dt_on_device(self, state: ParticleArrays, dt_limit: float) -> None:
+        """The CFL step fitted to dt_limit on the device (iisph.fit_dt_limit_kernel); the step in
+        float64 goes to step_stats[3], read with the step's statistics at its end."""
         cfg = self.model.scene.solver
+        dev = self.model.device
         self._cfl_minima(state)
-        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[self.dt_slots, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=self.model.device)
-        dt = float(self.dt.numpy()[0])
-        if dt_limit <= dt * 1.0001:
-            dt_new = dt_limit
-        elif dt_limit < 2.0 * dt:
-            dt_new = 0.5 * dt_limit
-        else:
-            return dt
-        self.dt.fill_(dt_new)
-        return dt_new
+        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[self.dt_slots, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=dev)
+        wp.launch(iisph.fit_dt_limit_kernel, dim=1, inputs=[wp.float64(dt_limit), wp.float64(1.0001), self.dt], outputs=[self.step_stats], device=dev)
 
     @property
     def lists_sized(self) -> bool:
@@ -315,10 +315,8 @@ class Solver:
             lv = self.levels
         else:
             self.grid.build(state.x[: state.n], GRID_CELL * h_max)
-        if headroom:
-            self.nl.build(self.grid, state.x, state.h, state.n, h_max, check, levels=lv, headroom=LIST_HEADROOM, growth=LIST_GROWTH)
-        else:
-            self.nl.build(self.grid, state.x, state.h, state.n, h_max, check, levels=lv)
+        sizing = {"headroom": LIST_HEADROOM, "growth": LIST_GROWTH} if headroom else {}
+        self.nl.build(self.grid, state.x, state.h, state.n, h_max, check, levels=lv, **sizing)
 
     def walls(self, state: ParticleArrays) -> None:
         """lambda_i, grad lambda_i and d lambda_i / dh of every wall (SPEC 6): the boxes, then the
@@ -385,15 +383,6 @@ class Solver:
     def relaxation_band(self) -> float:
         """Density error [kg/m^3] up to which density_relaxation applies (iisph.RELAXATION_BAND tolerances)."""
         return iisph.RELAXATION_BAND * self.model.scene.solver.tolerance * self.model.params.rest_density
-
-    def _fit_dt_on_device(self, state: ParticleArrays, dt_limit: float) -> None:
-        """compute_dt without its host read: the CFL step fitted to dt_limit on the device, the step
-        (float64) into step_stats[3] for the read at the end of the step."""
-        cfg = self.model.scene.solver
-        dev = self.model.device
-        self._cfl_minima(state)
-        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[self.dt_slots, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=dev)
-        wp.launch(iisph.fit_dt_limit_kernel, dim=1, inputs=[wp.float64(dt_limit), wp.float64(1.0001), self.dt], outputs=[self.step_stats], device=dev)
 
     def step(self, state: ParticleArrays, dt_limit: float = float("inf")) -> StepStats:
         """Advance ``state`` (in place) by one CFL time step of at most dt_limit seconds.

@@ -36,6 +36,12 @@ SPLIT_HEADROOM = 0.25
 BIAS_MAX = 0.3
 
 
+def _grow_for(state: ParticleArrays, n: int, children: int) -> None:
+    """Grow the capacity, to at least 1.5 x (n + children) and 2 x itself, if n + children do not fit."""
+    if n + children > state.capacity:
+        state.grow(max(int(1.5 * (n + children)), state.capacity * 2))
+
+
 @dataclass
 class AdaptivityCounters:
     splits: int = 0
@@ -271,9 +277,7 @@ class Adaptivity:
             device=dev,
         )
         if n + max(1, int(SPLIT_HEADROOM * n)) > state.capacity:
-            need = int(self.children_total.numpy()[0])
-            if n + need > state.capacity:
-                state.grow(max(int(1.5 * (n + need)), state.capacity * 2))
+            _grow_for(state, n, int(self.children_total.numpy()[0]))
         wp.launch(ops.split_prepare_kernel, dim=1, inputs=[self.children_total, state.count, self.split_steps], outputs=[self.split_end], device=dev)
         wp.launch(
             ops.split_kernel,
@@ -313,11 +317,11 @@ class Adaptivity:
             state.permute(state.perm, n_after)
         else:
             state.n = n_after  # the children appended by the splits (no gaps to close)
-        if c[3] != 0 or n_after + max(asked, int(SPLIT_HEADROOM * n_after)) > state.capacity:
-            # refused splits are retried in a later step (SPEC 8: never dropped); grow now so that
-            # a request like this step's fits the next one without a read
-            self.refused_splits += int(c[3])
-            state.grow(max(int(1.5 * (n_after + asked)), state.capacity * 2))
+        # refused splits are retried in a later step (SPEC 8: never dropped); grow now so that a
+        # request like this step's fits the next one without a read (a refusal means n_listed +
+        # asked did not fit, so it always grows)
+        self.refused_splits += int(c[3])
+        _grow_for(state, max(n_listed, n_after), max(asked, int(SPLIT_HEADROOM * n_after)))
         if cut:
             # the stage's unchecked build cut entries (a compression beyond the headroom): its
             # surface distance and merge partners saw cut lists this step; the lists are grown and
