@@ -755,6 +755,118 @@ def pressure_update_coef(
     jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev)
 
 
+# --- the sweeps with 16-byte records (Solver.packed_gathers) ----------------------------------
+# A Warp vec3 / vec4 is a struct of floats with 4-byte alignment, so a gathered x_j is three
+# 4-byte loads, and the sweeps gather per list entry x_j and pw_j (accel) or x_j and a_j (update):
+# 4 and 6 loads whose addresses scatter over tens of cache lines per warp.  Kept as 16-byte
+# records (xp = (x, P), ap4 = (a_p, 0)) read by one 128-bit load each (gather16), the same
+# bytes come in 1 and 2 load instructions (docs/performance.md, session 17).  The arithmetic is
+# that of pressure_accel_coef / pressure_update_coef, term for term: the results are the same
+# to the bit.
+
+_GATHER16 = """
+#if defined(__CUDA_ARCH__)
+    // one 128-bit load through the read-only path (wp.array data is 256-byte aligned, the
+    // elements 16 bytes: every element is 16-byte aligned)
+    const float4 v = __ldg(reinterpret_cast<const float4*>(a.data) + j);
+    return wp::vec4(v.x, v.y, v.z, v.w);
+#else
+    return a.data[j];
+#endif
+"""
+
+
+@wp.func_native(_GATHER16)
+def gather16(a: wp.array(dtype=wp.vec4), j: int) -> wp.vec4:
+    """a[j] in one 128-bit read-only load on CUDA (a must not change during the kernel, except
+    components the caller does not read)."""
+    ...
+
+
+@wp.func
+def xyz(v: wp.vec4):
+    return wp.vec3(v[0], v[1], v[2])
+
+
+@wp.kernel
+def pack_x_pw_kernel(x: wp.array(dtype=wp.vec3), pw: wp.array(dtype=float), xp: wp.array(dtype=wp.vec4)):
+    """xp = (x, P) for the packed sweeps (once per solve; the update sweep keeps P current)."""
+    i = wp.tid()
+    xi = x[i]
+    xp[i] = wp.vec4(xi[0], xi[1], xi[2], pw[i])
+
+
+@wp.kernel
+def pressure_accel_packed(
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    pair_coef: wp.array(dtype=float),
+    xp: wp.array(dtype=wp.vec4),
+    gw: wp.array(dtype=wp.vec3),
+    active: wp.array(dtype=wp.int32),
+    ap4: wp.array(dtype=wp.vec4),
+):
+    """pressure_accel_coef with x_j and P_j from one 16-byte record; a_p written padded."""
+    if active[0] == 0:
+        return
+    i = wp.tid()
+    ri = xp[i]
+    xi = xyz(ri)
+    Pi = ri[3]
+    acc = -2.0 * Pi * gw[i]
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
+        rj = gather16(xp, nbr[k])
+        acc -= ((Pi + rj[3]) * pair_coef[k]) * (xi - xyz(rj))
+    ap4[i] = wp.vec4(acc[0], acc[1], acc[2], 0.0)
+
+
+@wp.kernel
+def pressure_update_packed(
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    pair_coef: wp.array(dtype=float),
+    xp: wp.array(dtype=wp.vec4),
+    m: wp.array(dtype=float),
+    rho: wp.array(dtype=float),
+    omega: wp.array(dtype=float),
+    gw: wp.array(dtype=wp.vec3),
+    ap4: wp.array(dtype=wp.vec4),
+    rho_adv: wp.array(dtype=float),
+    a_ii: wp.array(dtype=float),
+    fp: FluidParams,
+    dt: wp.array(dtype=float),
+    relaxation: float,
+    kappa: float,
+    kappa_wall: float,
+    band: float,
+    active: wp.array(dtype=wp.int32),
+    p: wp.array(dtype=float),
+    pw: wp.array(dtype=float),
+    err_sum: wp.array(dtype=wp.float64),
+    err_max: wp.array(dtype=float),
+    p_prev: wp.array(dtype=float),
+):
+    """pressure_update_coef with x_j and a_j from 16-byte records.  The new P_i goes into
+    xp[i][3] by a 4-byte store: the other threads' gathers of xp read only its x, which no
+    thread changes."""
+    if active[0] == 0:
+        return
+    i = wp.tid()
+    xi = xyz(xp[i])
+    ai = xyz(ap4[i])
+    acc = float(0.0)
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
+        j = nbr[k]
+        acc += pair_coef[k] * wp.dot(ai - xyz(gather16(ap4, j)), xi - xyz(gather16(xp, j)))
+    gwi = gw[i]
+    acc += wp.dot(ai, gwi)
+    ki = particle_kappa(gwi, kappa, kappa_wall)
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev)
+    xp[i][3] = pw[i]
+
+
 @wp.kernel
 def integrate_kernel(
     v_adv: wp.array(dtype=wp.vec3),

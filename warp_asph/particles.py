@@ -56,6 +56,8 @@ FIELDS: tuple[Field, ...] = (
     Field("p_prev", float, "the pressure iterate the last Jacobi sweep measured [Pa]", persistent=False),
     Field("p_best", float, "the pressure solve's best iterate so far [Pa] (iisph.keep_best_kernel)", persistent=False),
     Field("pw", float, "pressure term P_i = p_i / (rho_i^2 Omega_i) of SPEC (8), read by the neighbours", persistent=False),
+    Field("xp", wp.vec4, "(x, P): position and pressure term in one 16-byte record for the packed pressure sweeps (iisph.pressure_accel_packed)", persistent=False),
+    Field("ap4", wp.vec4, "(a_p, 0): the pressure acceleration padded to 16 bytes for the packed sweeps", persistent=False),
     Field("m_opt", float, "optimal mass of SPEC (2)", persistent=False),
     Field("n_split", wp.int32, "children requested by a split", persistent=False),
     Field("claim", wp.int32, "one-operation-per-step claim word (0 = free)", persistent=False),
@@ -69,6 +71,8 @@ FIELDS: tuple[Field, ...] = (
 def _np_dtype(dtype):
     if dtype is wp.vec3:
         return np.float32, (3,)
+    if dtype is wp.vec4:
+        return np.float32, (4,)
     if dtype is wp.int32:
         return np.int32, ()
     return np.float32, ()

@@ -205,6 +205,13 @@ class Solver:
         self._one = wp.ones(1, dtype=wp.int32, device=dev)
         #: sweeps per flag read of an eager solve (pressure_solve): SOLVE_BATCH on CUDA, 1 (wp.capture_while) on the CPU
         self.solve_batch = SOLVE_BATCH if wp.get_device(dev).is_cuda else 1
+        #: the sweeps gather x_j, P_j and a_j as 16-byte records, one 128-bit load each
+        #: (iisph.pressure_accel_packed; same results to the bit as pressure_*_coef);
+        #: WARP_ASPH_PACKED_GATHERS=0 for the vec3 / float gathers (A/B, docs/performance.md session 17)
+        packed = os.environ.get("WARP_ASPH_PACKED_GATHERS", "1")
+        if packed not in ("0", "1"):
+            raise ValueError(f"WARP_ASPH_PACKED_GATHERS must be 0 or 1, got {packed}")
+        self.packed_gathers = packed == "1" and pair_mode == 2
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
@@ -425,12 +432,16 @@ class Solver:
         return stats
 
     # ------------------------------------------------------------------
-    def _pressure_accel(self, state: ParticleArrays, active=None) -> None:
+    def _pressure_accel(self, state: ParticleArrays, active=None, packed: bool = False) -> None:
         """a_p of SPEC (8) from the kept pressure terms pw (each sweep and the final one).
-        ``active``: the sweeps pass the loop flag (nothing once the solve has ended); None: always."""
+        ``active``: the sweeps pass the loop flag (nothing once the solve has ended); None: always.
+        ``packed``: the sweeps' 16-byte records (packed_gathers): from xp into ap4."""
         nl = self.nl
         active = self._one if active is None else active
         if self.pair_mode == 2:
+            if packed:
+                wp.launch(iisph.pressure_accel_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw, active], outputs=[state.ap4], device=self.model.device)
+                return
             wp.launch(iisph.pressure_accel_coef, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.x, state.pw, state.gw, active], outputs=[state.a_p], device=self.model.device)
             return
         wp.launch(
@@ -447,11 +458,14 @@ class Solver:
         dev = m.device
         n = state.n
         fp = m.params
-        self._pressure_accel(state, self.loop_flag)
+        packed = self.packed_gathers
+        self._pressure_accel(state, self.loop_flag, packed)
         nl = self.nl
-        sweep_args = [state.rho, state.omega, state.gw, state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band,
-                      self.loop_flag]
-        if self.pair_mode == 2:
+        sweep_args = [state.rho, state.omega, state.gw, state.ap4 if packed else state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation,
+                      self.relaxation_band, self.loop_flag]
+        if packed:
+            kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, state.xp, state.m]
+        elif self.pair_mode == 2:
             kernel, head = iisph.pressure_update_coef, [nl.start, nl.end, nl.index, nl.coef, state.x, state.m]
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
@@ -480,6 +494,8 @@ class Solver:
         """
         dev = self.model.device
         wp.launch(iisph.pressure_loop_start_kernel, dim=1, outputs=[self.it, self.loop_flag, self.best_err, self.best_flags], device=dev)
+        if self.packed_gathers:
+            wp.launch(iisph.pack_x_pw_kernel, dim=state.n, inputs=[state.x, state.pw], outputs=[state.xp], device=dev)
         # the error slots start at zero; each sweep's convergence check clears them again
         self.err_sum.zero_()
         self.err_max.zero_()
