@@ -44,6 +44,7 @@ import warp as wp
 from .boundary import BoundaryTables, wall_density, wall_density_dh
 from .mesh_boundary import MeshWalls, walls_density_dh
 from .kernels import kernel_dw_dh, kernel_grad_coef, kernel_grad_w, kernel_w, pair_support, pairing_coef
+from .gather import gather16, xyz
 from .neighbors import LIST_SLICE
 
 CLASS_L = 3  # class l of SPEC (3): "too heavy, redistributes" (Omega uses the self term only)
@@ -759,41 +760,10 @@ def pressure_update_coef(
 # A Warp vec3 / vec4 is a struct of floats with 4-byte alignment, so a gathered x_j is three
 # 4-byte loads, and the sweeps gather per list entry x_j and pw_j (accel) or x_j and a_j (update):
 # 4 and 6 loads whose addresses scatter over tens of cache lines per warp.  Kept as 16-byte
-# records (xp = (x, P), ap4 = (a_p, 0)) read by one 128-bit load each (gather16), the same
+# records (xp = (x, P), ap4 = (a_p, 0)) read by one 128-bit load each (gather.gather16), the same
 # bytes come in 1 and 2 load instructions (docs/performance.md, session 17).  The arithmetic is
 # that of pressure_accel_coef / pressure_update_coef, term for term: the results are the same
 # to the bit.
-
-_GATHER16 = """
-#if defined(__CUDA_ARCH__)
-    // one 128-bit load through the read-only path (wp.array data is 256-byte aligned, the
-    // elements 16 bytes: every element is 16-byte aligned)
-    const float4 v = __ldg(reinterpret_cast<const float4*>(a.data) + j);
-    return wp::vec4(v.x, v.y, v.z, v.w);
-#else
-    return a.data[j];
-#endif
-"""
-
-
-@wp.func_native(_GATHER16)
-def gather16(a: wp.array(dtype=wp.vec4), j: int) -> wp.vec4:
-    """a[j] in one 128-bit read-only load on CUDA (a must not change during the kernel, except
-    components the caller does not read)."""
-    ...
-
-
-@wp.func
-def xyz(v: wp.vec4):
-    return wp.vec3(v[0], v[1], v[2])
-
-
-@wp.kernel
-def pack_x_pw_kernel(x: wp.array(dtype=wp.vec3), pw: wp.array(dtype=float), xp: wp.array(dtype=wp.vec4)):
-    """xp = (x, P) for the packed sweeps (once per solve; the update sweep keeps P current)."""
-    i = wp.tid()
-    xi = x[i]
-    xp[i] = wp.vec4(xi[0], xi[1], xi[2], pw[i])
 
 
 @wp.kernel

@@ -37,6 +37,7 @@ import os
 
 import warp as wp
 
+from .gather import gather16, pack_vec3_float_kernel, xyz
 from .kernels import pair_support
 
 #: most size levels of the multi-level build (h from h_min to h_min 2^MAX_LEVELS)
@@ -61,8 +62,7 @@ def visit_candidate(
     j: int,
     xi: wp.vec3,
     hi: float,
-    x: wp.array(dtype=wp.vec3),
-    h: wp.array(dtype=float),
+    xh: wp.array(dtype=wp.vec4),
     fill: int,
     k: int,
     capacity: int,
@@ -75,8 +75,10 @@ def visit_candidate(
 ) -> int:
     """One hash-grid candidate: if inside the pair support, count it; the count pass keeps the
     first ``stride`` neighbours in ``scratch`` (row ``row``; k counts them), the fill pass stores
-    it at k (``index`` position; the next entry of the same particle is ``width`` further)."""
-    if wp.length(xi - x[j]) < pair_support(hi, h[j]):
+    it at k (``index`` position; the next entry of the same particle is ``width`` further).
+    ``xh``: the (x, h) records (NeighbourLists.xh), one 128-bit load per candidate."""
+    rj = gather16(xh, j)
+    if wp.length(xi - xyz(rj)) < pair_support(hi, rj[3]):
         if fill == 1:
             if k < capacity:
                 index[k] = j
@@ -124,8 +126,7 @@ def fill_kept(
 @wp.kernel
 def grid_pass_kernel(
     grid: wp.uint64,
-    x: wp.array(dtype=wp.vec3),
-    h: wp.array(dtype=float),
+    xh: wp.array(dtype=wp.vec4),
     h_max: float,
     fill: int,
     start: wp.array(dtype=wp.int32),
@@ -141,8 +142,9 @@ def grid_pass_kernel(
     """One grid of cell h_max, query radius (h_i + h_max) / 2.  fill = 0: count (keeping lists of
     up to ``stride`` neighbours in ``scratch``); 1: store (copying the kept ones)."""
     i = wp.tid()
-    xi = x[i]
-    hi = h[i]
+    ri = xh[i]
+    xi = xyz(ri)
+    hi = ri[3]
     if fill_kept(i, fill, start, counts, capacity, stride, scratch, index, overflow, width) == 1:
         return
     row = i * stride
@@ -154,7 +156,7 @@ def grid_pass_kernel(
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         cand += 1
-        k = visit_candidate(j, xi, hi, x, h, fill, k, capacity, index, overflow, row, stride, scratch, width)
+        k = visit_candidate(j, xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
     if fill == 0:
         counts[i] = k
         candidates[i] = cand
@@ -215,8 +217,7 @@ def levels_pass_kernel(
     grids: wp.array(dtype=wp.uint64),
     cell: wp.array(dtype=float),
     n_levels: int,
-    x: wp.array(dtype=wp.vec3),
-    h: wp.array(dtype=float),
+    xh: wp.array(dtype=wp.vec4),
     fill: int,
     start: wp.array(dtype=wp.int32),
     capacity: int,
@@ -232,8 +233,9 @@ def levels_pass_kernel(
     h in [h_min 2^L, h_min 2^(L+1)) in a grid of that cell size, queried (group L) with
     the largest pair support against it, (h_i + cell_L) / 2."""
     i = wp.tid()
-    xi = x[i]
-    hi = h[i]
+    ri = xh[i]
+    xi = xyz(ri)
+    hi = ri[3]
     if fill_kept(i, fill, start, counts, capacity, stride, scratch, index, overflow, width) == 1:
         return
     row = i * stride
@@ -246,7 +248,7 @@ def levels_pass_kernel(
         j = int(0)
         while wp.hash_grid_query_next(query, j):
             cand += 1
-            k = visit_candidate(j, xi, hi, x, h, fill, k, capacity, index, overflow, row, stride, scratch, width)
+            k = visit_candidate(j, xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
     if fill == 0:
         counts[i] = k
         candidates[i] = cand
@@ -330,6 +332,8 @@ class NeighbourLists:
             keep = os.environ.get("WARP_ASPH_KEEP_LISTS", "1") != "0"
             self.stride = self.pairs_per_particle if keep and self.capacity * self.pairs_per_particle < 2**31 else 0
             self.scratch = wp.zeros(max(self.capacity * self.stride, 1), dtype=wp.int32, device=self.device)
+            #: (x, h) of every particle as one 16-byte record (gather.py), packed by each build
+            self.xh = wp.zeros(self.capacity, dtype=wp.vec4, device=self.device)
         if pair_capacity > self.pair_capacity:
             self.pair_capacity = int(pair_capacity)
             self.index = wp.zeros(self.pair_capacity, dtype=wp.int32, device=self.device)
@@ -349,10 +353,11 @@ class NeighbourLists:
         dev = self.device
         if n > self.capacity:
             self.reserve(max(n, 2 * self.capacity), max(self.pair_capacity, n * self.pairs_per_particle))
+        wp.launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
         if levels is not None:
-            kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, x, h]
+            kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, self.xh]
         else:
-            kernel, head = grid_pass_kernel, [grid.id, x, h, float(h_max)]
+            kernel, head = grid_pass_kernel, [grid.id, self.xh, float(h_max)]
         tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch, self.slice]
         wp.launch(kernel, dim=n, inputs=head + [0, self.start, self.pair_capacity] + tail, device=dev)
         # blocks by atomic allocation, not a prefix scan: the scan's scratch memory is not

@@ -17,6 +17,7 @@ import warp as wp
 
 from . import iisph
 from .boundary import enforce_walls, make_tables
+from .gather import pack_vec3_float_kernel
 from .neighbors import LevelGrids, NeighbourLists
 from .mesh_boundary import MeshObstacles, density_mesh_walls_kernel, enforce_mesh_walls
 from .particles import ParticleArrays
@@ -495,7 +496,7 @@ class Solver:
         dev = self.model.device
         wp.launch(iisph.pressure_loop_start_kernel, dim=1, outputs=[self.it, self.loop_flag, self.best_err, self.best_flags], device=dev)
         if self.packed_gathers:
-            wp.launch(iisph.pack_x_pw_kernel, dim=state.n, inputs=[state.x, state.pw], outputs=[state.xp], device=dev)
+            wp.launch(pack_vec3_float_kernel, dim=state.n, inputs=[state.x, state.pw], outputs=[state.xp], device=dev)
         # the error slots start at zero; each sweep's convergence check clears them again
         self.err_sum.zero_()
         self.err_max.zero_()
