@@ -70,13 +70,7 @@ def test_xsph_viscosity_conserves_momentum(dim):
     model.params.xsph = 0.5
     dt = wp.array([0.0], dtype=float, device=DEVICE)  # no gravity step: only the viscous exchange
     st.pw.zero_()  # no pressure: no pairing term
-    wp.launch(
-        iisph.advect_kernel,
-        dim=st.n,
-        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.v, st.m, st.h, st.rho, st.pw, st.lam, model.params, dt],
-        outputs=[st.v_adv],
-        device=DEVICE,
-    )
+    solver.advect(st, dt)  # iisph.advect_kernel
     m = st.numpy("m").astype(np.float64)
     p0 = (m[:, None] * v).sum(0)
     p1 = (m[:, None] * st.numpy("v_adv").astype(np.float64)).sum(0)
@@ -108,13 +102,7 @@ def test_pairing_repulsion_conserves_momentum_and_separates_pairs(dim):
     model.params.xsph = 0.0
     model.params.gravity = wp.vec3(0.0, 0.0, 0.0)
     dt = wp.array([1.0e-4], dtype=float, device=DEVICE)
-    wp.launch(
-        iisph.advect_kernel,
-        dim=n,
-        inputs=[solver.nl.start, solver.nl.end, solver.nl.index, st.x, st.v, st.m, st.h, st.rho, st.pw, st.lam, model.params, dt],
-        outputs=[st.v_adv],
-        device=DEVICE,
-    )
+    solver.advect(st, dt)  # iisph.advect_kernel
     m = st.numpy("m").astype(np.float64)
     va = st.numpy("v_adv").astype(np.float64)
     mom = (m[:, None] * va).sum(0)

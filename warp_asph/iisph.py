@@ -189,9 +189,8 @@ def density_pairs_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    x: wp.array(dtype=wp.vec3),
+    xh: wp.array(dtype=wp.vec4),
     m: wp.array(dtype=float),
-    h: wp.array(dtype=float),
     cls: wp.array(dtype=wp.int32),
     beta: wp.array(dtype=float),
     rho_o: wp.array(dtype=float),
@@ -215,10 +214,12 @@ def density_pairs_kernel(
 
     bias_set = 1: the first density after the adaptivity operations (controller.Adaptivity._bias):
     rho holds every particle's density before them, and the offset becomes kernel sum - rho
-    (clamped at +-max_bias), so that this density equals it; rho_bias is written."""
+    (clamped at +-max_bias), so that this density equals it; rho_bias is written.
+    ``xh``: the (x, h) records of the lists' build (neighbors.NeighbourLists.xh, gather.py)."""
     i = wp.tid()
-    xi = x[i]
-    hi = h[i]
+    ri = xh[i]
+    xi = xyz(ri)
+    hi = ri[3]
     dim = fp.dim
     rho_i = float(0.0)
     # SPEC (7): sum_j m_j dW_ij/dh, the derivative with respect to the pair support h_ij
@@ -239,9 +240,10 @@ def density_pairs_kernel(
     tr = float(0.0)
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
-        xij = xi - x[j]
+        rj = gather16(xh, j)
+        xij = xi - xyz(rj)
         r = wp.length(xij)
-        hij = pair_support(hi, h[j])
+        hij = pair_support(hi, rj[3])
         if r < hij:
             rho_i += m[j] * kernel_w(r, hij, dim)
             drho_dh += m[j] * kernel_dw_dh(r, hij, dim)
@@ -367,16 +369,15 @@ def advect_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    m: wp.array(dtype=float),
-    h: wp.array(dtype=float),
+    xh: wp.array(dtype=wp.vec4),
+    vm: wp.array(dtype=wp.vec4),
     rho: wp.array(dtype=float),
     pw: wp.array(dtype=float),
     lam: wp.array(dtype=float),
     fp: FluidParams,
     dt: wp.array(dtype=float),
     v_adv: wp.array(dtype=wp.vec3),
+    vm_adv: wp.array(dtype=wp.vec4),
 ):
     """v_adv = v + dt (g + a_wall + a_pair) + XSPH viscosity (symmetric, momentum conserving).
 
@@ -398,11 +399,16 @@ def advect_kernel(
     went from 106 to 1,698 in 18 ms, and then the pressure solve diverged on the pairs
     (docs/validation.md, session 11).  It is explicit (outside the pressure system), so the
     solve and its wall terms keep the exact kernel gradient.
+
+    Gathers: the (x, h) records of the lists' build (xh) and (v, m) records (vm, packed before
+    it, gather.py); writes v_adv and its (v_adv, m) record for iisph_setup (vm_adv).
     """
     i = wp.tid()
-    xi = x[i]
-    hi = h[i]
-    vi = v[i]
+    ri = xh[i]
+    xi = xyz(ri)
+    hi = ri[3]
+    qi = vm[i]
+    vi = xyz(qi)
     rho_i = rho[i]
     Pi = pw[i]
     dv = wp.vec3(0.0)
@@ -410,14 +416,17 @@ def advect_kernel(
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         if j != i:
-            xij = xi - x[j]
+            rj = gather16(xh, j)
+            xij = xi - xyz(rj)
             r = wp.length(xij)
-            hij = pair_support(hi, h[j])
+            hij = pair_support(hi, rj[3])
             if r < hij:
-                dv += (2.0 * m[j] / (rho_i + rho[j]) * kernel_w(r, hij, fp.dim)) * (v[j] - vi)
+                qj = gather16(vm, j)
+                mj = qj[3]
+                dv += (2.0 * mj / (rho_i + rho[j]) * kernel_w(r, hij, fp.dim)) * (xyz(qj) - vi)
                 c = pairing_coef(r, hij, fp.dim)
                 if c > 0.0:
-                    ap += (m[j] * (Pi + pw[j]) * c) * xij
+                    ap += (mj * (Pi + pw[j]) * c) * xij
     # a regularisation, not a force the flow resolves: at most PAIRING_MAX_SHIFT h_i of
     # displacement per step.  Inactive in a resolved flow (2-D dam break at 2.5 mm: at most
     # ~75 m/s^2 against a cap of ~900); it bounds the term when the pressure it reads has
@@ -428,7 +437,9 @@ def advect_kernel(
     if la > cap:
         ap = ap * (cap / la)
     a_wall = -lam[i] * fp.gravity
-    v_adv[i] = vi + dti * (fp.gravity + a_wall + ap) + fp.xsph * dv
+    va = vi + dti * (fp.gravity + a_wall + ap) + fp.xsph * dv
+    v_adv[i] = va
+    vm_adv[i] = wp.vec4(va[0], va[1], va[2], qi[3])
 
 
 @wp.func
@@ -452,10 +463,8 @@ def iisph_setup(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    x: wp.array(dtype=wp.vec3),
-    v_adv: wp.array(dtype=wp.vec3),
-    m: wp.array(dtype=float),
-    h: wp.array(dtype=float),
+    xh: wp.array(dtype=wp.vec4),
+    vm_adv: wp.array(dtype=wp.vec4),
     rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
     gw: wp.array(dtype=wp.vec3),
@@ -479,11 +488,15 @@ def iisph_setup(
     (A p)_i depends on p_i through a_i^p (coefficient D_i = -(sum_j m_j grad W_ij + 2 gw_i) / (rho_i^2 Omega_i))
     and through every a_j^p (coefficient +m_i grad W_ij / (rho_i^2 Omega_i)), so
     a_ii = dt^2/Omega_i [ D_i . (sum_j m_j grad W_ij + gw_i) - m_i/(rho_i^2 Omega_i) sum_j m_j |grad W_ij|^2 ].
+
+    Gathers the (x, h) and (v_adv, m) records (xh of the lists' build, vm_adv of advect_kernel).
     """
     i = wp.tid()
-    xi = x[i]
-    hi = h[i]
-    vi = v_adv[i]
+    ri = xh[i]
+    xi = xyz(ri)
+    hi = ri[3]
+    qi = vm_adv[i]
+    vi = xyz(qi)
     dim = fp.dim
     sum_grad = wp.vec3(0.0)
     sum_grad2 = float(0.0)
@@ -492,16 +505,19 @@ def iisph_setup(
         j = nbr[k]
         cf = float(0.0)
         if j != i:
-            xij = xi - x[j]
+            rj = gather16(xh, j)
+            xij = xi - xyz(rj)
             r = wp.length(xij)
-            hij = pair_support(hi, h[j])
+            hij = pair_support(hi, rj[3])
             if r < hij:
                 c = kernel_grad_coef(r, hij, dim)
                 g = xij * c  # kernel_grad_w, with the scalar kept for the sweeps
-                cf = m[j] * c
-                sum_grad += m[j] * g
-                sum_grad2 += m[j] * wp.dot(g, g)
-                div += m[j] * wp.dot(vi - v_adv[j], g)
+                qj = gather16(vm_adv, j)
+                mj = qj[3]
+                cf = mj * c
+                sum_grad += mj * g
+                sum_grad2 += mj * wp.dot(g, g)
+                div += mj * wp.dot(vi - xyz(qj), g)
         # kept for the sweeps (pair_mode 2: m_j (dW/dr) / r, pressure_*_coef, which rebuild the
         # gradient from x_j; 0: nothing kept, pressure_accel / pressure_update): zero for i itself
         if pair_mode == 2:
@@ -516,7 +532,7 @@ def iisph_setup(
     rho_adv[i] = rho_i - (1.0 - ki) * wp.clamp(rho_i - rho0, -band, band) + dti * div / om
     c = 1.0 / (rho_i * rho_i * om)
     d_i = -c * (sum_grad + 2.0 * gwi)
-    a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + gwi) - c * m[i] * sum_grad2)
+    a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + gwi) - c * qi[3] * sum_grad2)
     p0 = warm_start[0] * p[i]
     p[i] = p0
     pw[i] = pressure_term(p0, rho_i, om)

@@ -57,6 +57,8 @@ FIELDS: tuple[Field, ...] = (
     Field("p_best", float, "the pressure solve's best iterate so far [Pa] (iisph.keep_best_kernel)", persistent=False),
     Field("pw", float, "pressure term P_i = p_i / (rho_i^2 Omega_i) of SPEC (8), read by the neighbours", persistent=False),
     Field("xp", wp.vec4, "(x, P): position and pressure term in one 16-byte record for the packed pressure sweeps (iisph.pressure_accel_packed)", persistent=False),
+    Field("vm", wp.vec4, "(v, m): velocity and mass as one 16-byte record for advect_kernel's gathers (gather.py)", persistent=False),
+    Field("vm_adv", wp.vec4, "(v_adv, m): advected velocity and mass as one record for iisph_setup's gathers", persistent=False),
     Field("ap4", wp.vec4, "(a_p, 0): the pressure acceleration padded to 16 bytes for the packed sweeps", persistent=False),
     Field("m_opt", float, "optimal mass of SPEC (2)", persistent=False),
     Field("n_split", wp.int32, "children requested by a split", persistent=False),

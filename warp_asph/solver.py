@@ -356,7 +356,7 @@ class Solver:
         wp.launch(
             iisph.density_pairs_kernel,
             dim=n,
-            inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.cls, state.beta, state.rho_o, state.rho_bias, state.phi, state.lam, state.wall_dh, state.p, m.params,
+            inputs=[nl.start, nl.end, nl.index, nl.xh, state.m, state.cls, state.beta, state.rho_o, state.rho_bias, state.phi, state.lam, state.wall_dh, state.p, m.params,
                     1 if self.bias_pending else 0, max_bias],
             outputs=[state.rho, state.omega, state.size_grad, state.pw],
             device=m.device,
@@ -370,6 +370,17 @@ class Solver:
             device=m.device,
         )
 
+    def advect(self, state: ParticleArrays, dt: wp.array | None = None) -> None:
+        """v_adv and its (v_adv, m) record (iisph.advect_kernel), from the pw the density left;
+        ``dt``: a one-element step length [s] (default the solver's).
+        The pair loops gather 16-byte records (gather.py): (x, h) of the lists' build, and (v, m)
+        packed here."""
+        m = self.model
+        nl = self.nl
+        dt = self.dt if dt is None else dt
+        wp.launch(pack_vec3_float_kernel, dim=state.n, inputs=[state.v, state.m], outputs=[state.vm], device=m.device)
+        wp.launch(iisph.advect_kernel, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm, state.rho, state.pw, state.lam, m.params, dt], outputs=[state.v_adv, state.vm_adv], device=m.device)
+
     def _predict(self, state: ParticleArrays) -> None:
         """Density, advection (gravity, walls' share, XSPH) and the pressure system's source
         and diagonal: everything of a step before the pressure solve (host and device loop)."""
@@ -378,11 +389,11 @@ class Solver:
         fp = m.params
         nl = self.nl
         self.density(state)
-        wp.launch(iisph.advect_kernel, dim=state.n, inputs=[nl.start, nl.end, nl.index, state.x, state.v, state.m, state.h, state.rho, state.pw, state.lam, fp, self.dt], outputs=[state.v_adv], device=m.device)
+        self.advect(state)
         wp.launch(
             iisph.iisph_setup,
             dim=state.n,
-            inputs=[nl.start, nl.end, nl.index, state.x, state.v_adv, state.m, state.h, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode],
+            inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm_adv, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode],
             outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef],
             device=m.device,
         )
