@@ -1209,6 +1209,28 @@ def end_step_kernel(
     flag[0] = go
 
 
+@wp.func
+def spread_bits_3(v: int) -> int:
+    """The low 10 bits of v, two zero bits after each (a 3-D Morton code's axis part)."""
+    x = v & 0x3FF
+    x = (x | (x << 16)) & 0x030000FF
+    x = (x | (x << 8)) & 0x0300F00F
+    x = (x | (x << 4)) & 0x030C30C3
+    x = (x | (x << 2)) & 0x09249249
+    return x
+
+
+@wp.func
+def spread_bits_2(v: int) -> int:
+    """The low 15 bits of v, one zero bit after each (a 2-D Morton code's axis part)."""
+    x = v & 0x7FFF
+    x = (x | (x << 8)) & 0x00FF00FF
+    x = (x | (x << 4)) & 0x0F0F0F0F
+    x = (x | (x << 2)) & 0x33333333
+    x = (x | (x << 1)) & 0x55555555
+    return x
+
+
 @wp.kernel
 def cell_key_kernel(
     x: wp.array(dtype=wp.vec3),
@@ -1217,14 +1239,24 @@ def cell_key_kernel(
     nx: int,
     ny: int,
     nz: int,
+    morton: int,
     keys: wp.array(dtype=wp.int32),
     values: wp.array(dtype=wp.int32),
 ):
-    """Linear index of the particle's cell (z-major) for the spatial reordering sort."""
+    """The sort key of the particle's cell for the spatial reordering (Solver.reorder_particles):
+    morton = 1 its Morton code (Z-order: consecutive particles fill compact blocks of cells, so
+    a thread block's neighbours span fewer cache lines; at most 2^10 cells per axis in 3-D,
+    2^15 in 2-D), 0 the linear index (z-major: a block of particles is a row of cells along x)."""
     i = wp.tid()
     c = (x[i] - lo) * inv_cell
     cx = wp.clamp(int(c[0]), 0, nx - 1)
     cy = wp.clamp(int(c[1]), 0, ny - 1)
     cz = wp.clamp(int(c[2]), 0, nz - 1)
-    keys[i] = (cz * ny + cy) * nx + cx
+    if morton == 1:
+        if nz > 1:
+            keys[i] = spread_bits_3(cx) | (spread_bits_3(cy) << 1) | (spread_bits_3(cz) << 2)
+        else:
+            keys[i] = spread_bits_2(cx) | (spread_bits_2(cy) << 1)
+    else:
+        keys[i] = (cz * ny + cy) * nx + cx
     values[i] = i

@@ -45,6 +45,16 @@ REORDER_INTERVAL = int(os.environ.get("WARP_ASPH_REORDER_INTERVAL", "1"))
 if REORDER_INTERVAL < 1:
     raise ValueError(f"WARP_ASPH_REORDER_INTERVAL must be at least 1, got {REORDER_INTERVAL}")
 
+#: the spatial reordering's order (Solver.reorder_particles; WARP_ASPH_SORT_ORDER, an A/B knob):
+#: "morton" (Z-order of the sort cells, the default) or "linear" (row-major cells, before session 17)
+SORT_ORDER = os.environ.get("WARP_ASPH_SORT_ORDER", "morton")
+if SORT_ORDER not in ("morton", "linear"):
+    raise ValueError(f"WARP_ASPH_SORT_ORDER must be morton or linear, got {SORT_ORDER!r}")
+#: the reordering's sort cell as a share of h_max (WARP_ASPH_SORT_CELL, an A/B knob; default 1)
+SORT_CELL = float(os.environ.get("WARP_ASPH_SORT_CELL", "1.0"))
+if not SORT_CELL > 0.0:
+    raise ValueError(f"WARP_ASPH_SORT_CELL must be positive, got {SORT_CELL}")
+
 #: the hash grid's cell as a share of h_max (WARP_ASPH_GRID_CELL; an A/B knob of the list build):
 #: 1 = cells of the largest support, 27 cells per query covering 27 h^3; 0.5 = 125 cells per
 #: query covering 15.6 h^3 (42 % fewer candidates, 4.6 x the cells).  The lists are the same sets.
@@ -643,7 +653,8 @@ class Solver:
         return time, out
 
     def reorder_particles(self, state: ParticleArrays) -> None:
-        """Spatial reordering of every particle array: sort by cell (size h_max) of the domain box."""
+        """Spatial reordering of every particle array: sort by cell (SORT_CELL x h_max) of the
+        domain box, in Morton order (SORT_ORDER; iisph.cell_key_kernel)."""
         dev = self.model.device
         n = state.n
         if self._sort_keys is None or self._sort_keys.shape[0] < 2 * state.capacity:
@@ -652,11 +663,14 @@ class Solver:
         fp = self.model.params
         lo = np.array(fp.domain_lo, dtype=np.float64)
         hi = np.array(fp.domain_hi, dtype=np.float64)
-        cell = max(float(fp.h_max), 1e-9)
+        cell = max(SORT_CELL * float(fp.h_max), 1e-9)
         dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
         if self.model.dim == 2:
             dims[2] = 1
-        while int(np.prod(dims)) >= 2**31 - 1:  # int32 keys: coarser sort cells
+        morton = SORT_ORDER == "morton"
+        # int32 keys: coarser sort cells (Morton: 10 bits per axis in 3-D, 15 in 2-D)
+        axis_cap = (2**10 if self.model.dim == 3 else 2**15) if morton else 2**31
+        while int(np.prod(dims)) >= 2**31 - 1 or int(dims.max()) > axis_cap:
             cell *= 2.0
             dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
             if self.model.dim == 2:
@@ -664,7 +678,7 @@ class Solver:
         wp.launch(
             iisph.cell_key_kernel,
             dim=n,
-            inputs=[state.x, fp.domain_lo, 1.0 / cell, int(dims[0]), int(dims[1]), int(dims[2])],
+            inputs=[state.x, fp.domain_lo, 1.0 / cell, int(dims[0]), int(dims[1]), int(dims[2]), 1 if morton else 0],
             outputs=[self._sort_keys, self._sort_values],
             device=dev,
         )
