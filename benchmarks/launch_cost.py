@@ -50,6 +50,7 @@ def main() -> int:
         "1 argument": lambda: wp.launch(_one, dim=n, inputs=[a[0]], device=dev),
         "10 arguments": lambda: wp.launch(_ten, dim=n, inputs=[a[0], a[1], a[2], a[3], v[0], v[1], g, 1.0, 2], outputs=[a[4]], device=dev),
         "generic _gather4 (10 arguments)": lambda: wp.launch(P._gather4, dim=n, inputs=[perm, 4] + v[:4], outputs=v[4:], device=dev),
+        "its vec3 overload (10 arguments)": lambda: wp.launch(P._GATHER4[wp.vec3], dim=n, inputs=[perm, 4] + v[:4], outputs=v[4:], device=dev),
     }
     out = {"device": str(wp.get_device(dev))}
     for name, fn in cases.items():

@@ -187,9 +187,9 @@ class ParticleArrays:
                 # unused slots repeat the first array: the kernels never write them (``used``)
                 srcs += [srcs[0]] * (GATHER_WIDTH - used)
                 dsts += [dsts[0]] * (GATHER_WIDTH - used)
-                wp.launch(_gather4, dim=n, inputs=[perm, used] + srcs, outputs=dsts, device=self.device)
+                wp.launch(_GATHER4[dtype], dim=n, inputs=[perm, used] + srcs, outputs=dsts, device=self.device)
                 if copy_back:
-                    wp.launch(_copy4, dim=n, inputs=[used] + dsts, outputs=srcs, device=self.device)
+                    wp.launch(_COPY4[dtype], dim=n, inputs=[used] + dsts, outputs=srcs, device=self.device)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         return {f.name: self.numpy(f.name) for f in FIELDS if f.persistent}
@@ -229,10 +229,15 @@ def _copy4(used: int, s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.a
 
 
 # the overloads of the persistent dtypes, declared with the module (not added at the first
-# launch, which would change the module's hash and compile it again per dtype)
+# launch, which would change the module's hash and compile it again per dtype), and launched as
+# the concrete kernels wp.overload returns: a launch of the generic kernel resolves the overload
+# from the arguments' types each time, 137 us against 47 us for a concrete kernel of the same
+# arguments on the H200 machine (benchmarks/launch_cost.py; docs/performance.md, session 17)
+_GATHER4: dict = {}
+_COPY4: dict = {}
 for _T in (wp.vec3, float, wp.int32):
-    wp.overload(_gather4, [wp.array(dtype=wp.int32), int] + [wp.array(dtype=_T)] * 8)
-    wp.overload(_copy4, [int] + [wp.array(dtype=_T)] * 8)
+    _GATHER4[_T] = wp.overload(_gather4, [wp.array(dtype=wp.int32), int] + [wp.array(dtype=_T)] * 8)
+    _COPY4[_T] = wp.overload(_copy4, [int] + [wp.array(dtype=_T)] * 8)
 del _T
 
 

@@ -46,8 +46,9 @@ if REORDER_INTERVAL < 1:
     raise ValueError(f"WARP_ASPH_REORDER_INTERVAL must be at least 1, got {REORDER_INTERVAL}")
 
 #: the spatial reordering's order (Solver.reorder_particles; WARP_ASPH_SORT_ORDER, an A/B knob):
-#: "morton" (Z-order of the sort cells, the default) or "linear" (row-major cells, before session 17)
-SORT_ORDER = os.environ.get("WARP_ASPH_SORT_ORDER", "morton")
+#: "linear" (row-major cells, the default) or "morton" (Z-order of the sort cells): the same time per
+#: sweep at 1 M on the H200 (0.398 against 0.389 ms), so linear stays (docs/performance.md, session 17)
+SORT_ORDER = os.environ.get("WARP_ASPH_SORT_ORDER", "linear")
 if SORT_ORDER not in ("morton", "linear"):
     raise ValueError(f"WARP_ASPH_SORT_ORDER must be morton or linear, got {SORT_ORDER!r}")
 #: the reordering's sort cell as a share of h_max (WARP_ASPH_SORT_CELL, an A/B knob; default 1)
@@ -654,7 +655,7 @@ class Solver:
 
     def reorder_particles(self, state: ParticleArrays) -> None:
         """Spatial reordering of every particle array: sort by cell (SORT_CELL x h_max) of the
-        domain box, in Morton order (SORT_ORDER; iisph.cell_key_kernel)."""
+        domain box, in SORT_ORDER (linear or Morton; iisph.cell_key_kernel)."""
         dev = self.model.device
         n = state.n
         if self._sort_keys is None or self._sort_keys.shape[0] < 2 * state.capacity:
