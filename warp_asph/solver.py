@@ -455,34 +455,38 @@ class Solver:
         return stats
 
     # ------------------------------------------------------------------
-    def _pressure_accel(self, state: ParticleArrays, active=None, packed: bool = False) -> None:
+    def _pressure_accel(self, state: ParticleArrays, active=None, packed: bool = False, record: bool = False):
         """a_p of SPEC (8) from the kept pressure terms pw (each sweep and the final one).
         ``active``: the sweeps pass the loop flag (nothing once the solve has ended); None: always.
-        ``packed``: the sweeps' 16-byte records (packed_gathers): from xp into ap4."""
+        ``packed``: the sweeps' 16-byte records (packed_gathers): from xp into ap4.
+        ``record``: return the launch as a wp.Launch instead (_pressure_sweep)."""
         nl = self.nl
         active = self._one if active is None else active
+        dev = self.model.device
         if self.pair_mode == 2:
             if packed:
-                wp.launch(iisph.pressure_accel_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw, active], outputs=[state.ap4], device=self.model.device)
-                return
-            wp.launch(iisph.pressure_accel_coef, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.x, state.pw, state.gw, active], outputs=[state.a_p], device=self.model.device)
-            return
-        wp.launch(
+                return wp.launch(iisph.pressure_accel_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw, active], outputs=[state.ap4], device=dev, record_cmd=record)
+            return wp.launch(iisph.pressure_accel_coef, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.x, state.pw, state.gw, active], outputs=[state.a_p], device=dev, record_cmd=record)
+        return wp.launch(
             iisph.pressure_accel,
             dim=state.n,
             inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.pw, state.gw, self.model.params, active],
             outputs=[state.a_p],
-            device=self.model.device,
+            device=dev,
+            record_cmd=record,
         )
 
-    def _pressure_sweep(self, state: ParticleArrays) -> None:
+    def _pressure_sweep(self, state: ParticleArrays, record: bool = False):
+        """One Jacobi sweep: a_p, the update, the convergence check, the best iterate kept.
+        ``record``: return the four launches as wp.Launch objects instead of launching them
+        (pressure_solve replays them: a replay skips packing the arguments)."""
         m = self.model
         cfg = m.scene.solver
         dev = m.device
         n = state.n
         fp = m.params
         packed = self.packed_gathers
-        self._pressure_accel(state, self.loop_flag, packed)
+        cmds = [self._pressure_accel(state, self.loop_flag, packed, record)]
         nl = self.nl
         sweep_args = [state.rho, state.omega, state.gw, state.ap4 if packed else state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation,
                       self.relaxation_band, self.loop_flag]
@@ -492,17 +496,21 @@ class Solver:
             kernel, head = iisph.pressure_update_coef, [nl.start, nl.end, nl.index, nl.coef, state.x, state.m]
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
-        wp.launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev)
+        cmds.append(wp.launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev, record_cmd=record))
         # one block: sums the slots, decides, and clears the slots for the next sweep
-        wp.launch_tiled(
-            iisph.pressure_convergence_kernel,
-            dim=[1],
-            inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt],
-            outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag, self.best_err, self.best_flags],
-            block_dim=int(iisph.ERROR_SLOTS),
-            device=dev,
+        cmds.append(
+            wp.launch_tiled(
+                iisph.pressure_convergence_kernel,
+                dim=[1],
+                inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt],
+                outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag, self.best_err, self.best_flags],
+                block_dim=int(iisph.ERROR_SLOTS),
+                device=dev,
+                record_cmd=record,
+            )
         )
-        wp.launch(iisph.keep_best_kernel, dim=n, inputs=[self.best_flags, state.p_prev], outputs=[state.p_best], device=dev)
+        cmds.append(wp.launch(iisph.keep_best_kernel, dim=n, inputs=[self.best_flags, state.p_prev], outputs=[state.p_best], device=dev, record_cmd=record))
+        return cmds if record else None
 
     def pressure_solve(self, state: ParticleArrays) -> None:
         """Relaxed Jacobi until converged (SPEC 5), as a device-controlled loop.
@@ -523,9 +531,14 @@ class Solver:
         self.err_sum.zero_()
         self.err_max.zero_()
         if self.solve_batch > 1 and not wp.get_device(dev).is_capturing:
+            # the sweep's four launches recorded once per solve and replayed: a replay skips
+            # wp.launch's packing of the arguments (14-24 of them), 0.1-0.15 ms of host time
+            # per sweep on the H200 machine (docs/performance.md, session 17)
+            cmds = self._pressure_sweep(state, record=True)
             while True:
                 for _ in range(self.solve_batch):
-                    self._pressure_sweep(state)
+                    for cmd in cmds:
+                        cmd.launch()
                 if not int(self.loop_flag.numpy()[0]):
                     break
         else:
