@@ -32,16 +32,14 @@ mkdir -p /tmp/u; failed=0; extra=100  # the first process compiles every kernel 
 # 0 the sweeps re-evaluate the kernel gradient; mode 1, the vec3 pair gradients, is gone since session 8);
 # KEEP=0: WARP_ASPH_KEEP_LISTS=0, the list build queries the grid twice (session 7's A/B);
 # SLICE: WARP_ASPH_LIST_SLICE, the lists' slice width (default 32; 1 = plain CSR, before session 7);
-# CELL: WARP_ASPH_GRID_CELL, the hash grid's cell over h_max (default 1.0), e.g. 1000:2:1:32:0.5;
-# PACK: WARP_ASPH_PACKED_GATHERS (default 1: the sweeps' 16-byte records; 0 the vec3 / float gathers),
-# e.g. 1000:2:1:32:1.0:0
+# CELL: WARP_ASPH_GRID_CELL, the hash grid's cell over h_max (default 1.0), e.g. 1000:2:1:32:0.5
 sizes() {
 for e in "$@"; do
-  IFS=: read -r k pg kp sl gc pk <<< "$e"; pg=${pg:-2}; kp=${kp:-1}; sl=${sl:-32}; gc=${gc:-1.0}; pk=${pk:-1}
+  IFS=: read -r k pg kp sl gc <<< "$e"; pg=${pg:-2}; kp=${kp:-1}; sl=${sl:-32}; gc=${gc:-1.0}
   tag=${k}k; [ "$pg" = 0 ] && tag=${tag}_nopairs; [ "$kp" = 0 ] && tag=${tag}_nokeep; [ "$sl" != 32 ] && tag=${tag}_w$sl
-  [ "$gc" != 1.0 ] && tag=${tag}_cell$gc; [ "$pk" = 0 ] && tag=${tag}_unpacked
+  [ "$gc" != 1.0 ] && tag=${tag}_cell$gc
   el "uniform $tag"
-  WARP_ASPH_PACKED_GATHERS=$pk WARP_ASPH_GRID_CELL=$gc WARP_ASPH_LIST_SLICE=$sl WARP_ASPH_KEEP_LISTS=$kp WARP_ASPH_PAIR_GRAD=$pg timeout $(( ${RUN_S:-75} + extra )) python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform_${k}k --warmup 3 --steps ${STEPS:-12} \
+  WARP_ASPH_GRID_CELL=$gc WARP_ASPH_LIST_SLICE=$sl WARP_ASPH_KEEP_LISTS=$kp WARP_ASPH_PAIR_GRAD=$pg timeout $(( ${RUN_S:-75} + extra )) python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_uniform_${k}k --warmup 3 --steps ${STEPS:-12} \
     --out /tmp/u/u$tag.json --run-timeout $(( ${RUN_S:-75} - 5 )) 2>&1 | f 3 || failed=1
   grep -q '"status": "ok"' /tmp/u/u$tag.json 2>/dev/null || failed=1
   python3 benchmarks/merge_suite.py $OUT/suite_uniform.json $(ls -tr /tmp/u/*.json) >/dev/null  # at most 8 files come back

@@ -1,5 +1,5 @@
-"""The pressure sweeps from kept pair scalars m_j (dW/dr) / r (iisph.pressure_accel_coef /
-pressure_update_coef, the default) against the sweeps that evaluate the kernel gradient again
+"""The pressure sweeps from kept pair scalars m_j (dW/dr) / r (iisph.pressure_accel_packed /
+pressure_update_packed, the default, with 16-byte gathered records) against the sweeps that evaluate the kernel gradient again
 (iisph.pressure_accel / pressure_update):
 the same linear system, summed in the same order, so the same pressure to float32 rounding.
 Mixed sizes (an adaptive 2-D dam break at 1:100 and a 3-D one at 1:10) and walls."""
@@ -44,31 +44,3 @@ def test_pair_gradient_sweeps_match_reevaluated_ones(monkeypatch, dim, mode):
     xa, xb = a["position"][order_a], b["position"][order_b]
     assert np.abs(xa - xb).max() < 1e-5
 
-
-def _run_packed(monkeypatch, dim: int, flag: str):
-    monkeypatch.setenv("WARP_ASPH_PACKED_GATHERS", flag)
-    sim = Simulation(parse_scene(_scene(dim)), device=DEVICE)
-    assert sim.solver.packed_gathers == (flag == "1")
-    sim.advance(0.02)
-    return sim.particles()
-
-
-@pytest.mark.parametrize("dim", [2, 3])
-def test_packed_sweeps_give_the_same_trajectory(monkeypatch, dim):
-    """The sweeps' 16-byte records (iisph.pressure_accel_packed / pressure_update_packed) do the
-    arithmetic of pressure_*_coef term for term: the same pressures and positions to the bit on
-    the CPU.  On CUDA two runs of one mode already differ in summation order (a split's
-    children take slots in atomic order, the error sums are float64 atomics), so there the
-    bound is test_pair_gradient_sweeps_match_reevaluated_ones'."""
-    a = _run_packed(monkeypatch, dim, "0")
-    b = _run_packed(monkeypatch, dim, "1")
-    assert np.ptp(a["mass"]) > 0 and a["pressure"].max() > 100.0  # mixed sizes, a real pressure field
-    oa, ob = np.argsort(a["id"]), np.argsort(b["id"])
-    if DEVICE == "cpu":
-        for key in ("position", "velocity", "pressure", "density", "mass"):
-            assert np.array_equal(a[key][oa], b[key][ob]), key
-    else:
-        assert len(oa) == len(ob)
-        pa, pb = a["pressure"][oa].astype(np.float64), b["pressure"][ob].astype(np.float64)
-        assert np.abs(pa - pb).max() < 1e-3 * pa.max()
-        assert np.abs(a["position"][oa] - b["position"][ob]).max() < 1e-5

@@ -729,57 +729,14 @@ def pressure_accel_coef(
     a_p[i] = acc
 
 
-@wp.kernel
-def pressure_update_coef(
-    nbr_start: wp.array(dtype=wp.int32),
-    nbr_end: wp.array(dtype=wp.int32),
-    nbr: wp.array(dtype=wp.int32),
-    pair_coef: wp.array(dtype=float),
-    x: wp.array(dtype=wp.vec3),
-    m: wp.array(dtype=float),
-    rho: wp.array(dtype=float),
-    omega: wp.array(dtype=float),
-    gw: wp.array(dtype=wp.vec3),
-    a_p: wp.array(dtype=wp.vec3),
-    rho_adv: wp.array(dtype=float),
-    a_ii: wp.array(dtype=float),
-    fp: FluidParams,
-    dt: wp.array(dtype=float),
-    relaxation: float,
-    kappa: float,
-    kappa_wall: float,
-    band: float,
-    active: wp.array(dtype=wp.int32),
-    p: wp.array(dtype=float),
-    pw: wp.array(dtype=float),
-    err_sum: wp.array(dtype=wp.float64),
-    err_max: wp.array(dtype=float),
-    p_prev: wp.array(dtype=float),
-):
-    """pressure_update from the kept scalars (pressure_accel_coef)."""
-    if active[0] == 0:
-        return
-    i = wp.tid()
-    xi = x[i]
-    ai = a_p[i]
-    acc = float(0.0)
-    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
-        j = nbr[k]
-        acc += pair_coef[k] * wp.dot(ai - a_p[j], xi - x[j])
-    gwi = gw[i]
-    acc += wp.dot(ai, gwi)
-    ki = particle_kappa(gwi, kappa, kappa_wall)
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev)
-
-
 # --- the sweeps with 16-byte records (Solver.packed_gathers) ----------------------------------
 # A Warp vec3 / vec4 is a struct of floats with 4-byte alignment, so a gathered x_j is three
 # 4-byte loads, and the sweeps gather per list entry x_j and pw_j (accel) or x_j and a_j (update):
 # 4 and 6 loads whose addresses scatter over tens of cache lines per warp.  Kept as 16-byte
 # records (xp = (x, P), ap4 = (a_p, 0)) read by one 128-bit load each (gather.gather16), the same
 # bytes come in 1 and 2 load instructions (docs/performance.md, session 17).  The arithmetic is
-# that of pressure_accel_coef / pressure_update_coef, term for term: the results are the same
-# to the bit.
+# that of pressure_accel_coef and of session 16's vec3 / float sweep, term for term: the results
+# were the same to the bit (CPU), and the step 7.6 % faster at 1 M on the H200.
 
 
 @wp.kernel
@@ -793,7 +750,8 @@ def pressure_accel_packed(
     active: wp.array(dtype=wp.int32),
     ap4: wp.array(dtype=wp.vec4),
 ):
-    """pressure_accel_coef with x_j and P_j from one 16-byte record; a_p written padded."""
+    """pressure_accel_coef with x_j and P_j from one 16-byte record; a_p written padded (the
+    sweeps' a_p; the final one after the solve is pressure_accel_coef's)."""
     if active[0] == 0:
         return
     i = wp.tid()
@@ -834,7 +792,10 @@ def pressure_update_packed(
     err_max: wp.array(dtype=float),
     p_prev: wp.array(dtype=float),
 ):
-    """pressure_update_coef with x_j and a_j from 16-byte records.  The new P_i goes into
+    """The Jacobi sweep from the kept scalars c_ij = m_j (dW/dr) / r (grad W_ij = c_ij x_ij / m_j),
+    with x_j and a_j from 16-byte records: pressure_update's system, term for term (session 16's
+    vec3 / float gathers, pressure_update_coef, were 7.6 % slower per 1 M step on the H200 and are
+    gone; docs/performance.md, session 17).  The new P_i goes into
     xp[i][3] by a 4-byte store: the other threads' gathers of xp read only its x, which no
     thread changes."""
     if active[0] == 0:

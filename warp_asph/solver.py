@@ -217,13 +217,10 @@ class Solver:
         self._one = wp.ones(1, dtype=wp.int32, device=dev)
         #: sweeps per flag read of an eager solve (pressure_solve): SOLVE_BATCH on CUDA, 1 (wp.capture_while) on the CPU
         self.solve_batch = SOLVE_BATCH if wp.get_device(dev).is_cuda else 1
-        #: the sweeps gather x_j, P_j and a_j as 16-byte records, one 128-bit load each
-        #: (iisph.pressure_accel_packed; same results to the bit as pressure_*_coef);
-        #: WARP_ASPH_PACKED_GATHERS=0 for the vec3 / float gathers (A/B, docs/performance.md session 17)
-        packed = os.environ.get("WARP_ASPH_PACKED_GATHERS", "1")
-        if packed not in ("0", "1"):
-            raise ValueError(f"WARP_ASPH_PACKED_GATHERS must be 0 or 1, got {packed}")
-        self.packed_gathers = packed == "1" and pair_mode == 2
+        #: the sweeps from the kept pair scalars gather x_j, P_j and a_j as 16-byte records, one
+        #: 128-bit load each (iisph.pressure_accel_packed / pressure_update_packed: 7.6 % faster per
+        #: step than vec3 / float gathers at 1 M on the H200, docs/performance.md session 17)
+        self.packed_gathers = pair_mode == 2
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
@@ -492,8 +489,6 @@ class Solver:
                       self.relaxation_band, self.loop_flag]
         if packed:
             kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, state.xp, state.m]
-        elif self.pair_mode == 2:
-            kernel, head = iisph.pressure_update_coef, [nl.start, nl.end, nl.index, nl.coef, state.x, state.m]
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
         cmds.append(wp.launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev, record_cmd=record))
