@@ -180,3 +180,43 @@ def test_initial_lattice_fits_walls_at_any_spacing(dim):
     below_surface = x[:, 1] < top - 3 * dx
     err = np.abs(rho[below_surface] / 1000.0 - 1.0)
     assert err.max() < 0.01, f"max initial density error {err.max():.4f}"
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_box_gradient_is_the_central_difference_of_the_value(dim):
+    """box_fraction's gradient is (value(x + e) - value(x - e)) / 2e along each axis, e = 1e-3 h,
+    also where it skips an axis whose faces are both beyond the support (the component is then
+    exactly 0): against its own value at the shifted points, to the value's float32 rounding over
+    2e (about 5e-4), and exactly 0 where the axis is skipped."""
+    h = 0.1
+    tab = make_tables(dim, DEVICE, spacing_over_h=0.5)
+    lo, hi = np.array([0.0, 0.0, 0.0]), (np.array([0.6, 0.5, 0.4]) if dim == 3 else np.array([0.6, 0.5, 0.0]))
+    rng = np.random.default_rng(11)
+    pts = rng.uniform(0.01, 0.59, size=(400, 3)).astype(np.float32) * np.array([1.0, 0.5 / 0.6, 0.4 / 0.6], dtype=np.float32)
+    if dim == 2:
+        pts[:, 2] = 0
+    e = np.float32(1.0e-3) * np.float32(h)
+    shifted = [pts]
+    for k in range(dim):
+        for sgn in (1, -1):
+            q = pts.copy()
+            q[:, k] = pts[:, k] + sgn * e
+            shifted.append(q)
+    allp = np.concatenate(shifted).astype(np.float32)
+    out = wp.zeros(len(allp), dtype=wp.vec4, device=DEVICE)
+    wp.launch(_eval_box, dim=len(allp), inputs=[wp.array(allp, dtype=wp.vec3, device=DEVICE), h, wp.vec3(*lo), wp.vec3(*hi), dim, tab], outputs=[out], device=DEVICE)
+    got = out.numpy().reshape(1 + 2 * dim, len(pts), 4)
+    near = 0
+    for k in range(dim):
+        vp, vm = got[1 + 2 * k, :, 0], got[2 + 2 * k, :, 0]
+        want = (vp.astype(np.float64) - vm) / (2.0 * float(e))
+        # box_influence's early exit (value 1, no gradient, for a kernel wholly inside) is a step
+        # of the lattice term's size at distance h from a face: points within 2e of it are left out
+        d = np.minimum(np.abs(pts[:, :dim] - lo[:dim]), np.abs(hi[:dim] - pts[:, :dim]))
+        ok = np.all(np.abs(d - h) > 2 * e, axis=1)
+        assert ok.sum() > 300
+        assert np.allclose(got[0, ok, 1 + k], want[ok], rtol=1e-4, atol=1e-3), k
+        flat = (pts[:, k] - lo[k] >= 1.01 * h + e) & (hi[k] - pts[:, k] >= 1.01 * h + e)
+        assert flat.any() and np.all(got[0, flat, 1 + k] == 0.0) and np.array_equal(vp[flat], vm[flat]), k
+        near += np.count_nonzero(want)
+    assert near > 50  # some points are near faces: the gradient is not trivially zero

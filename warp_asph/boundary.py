@@ -199,9 +199,24 @@ def box_value(x: wp.vec3, h: float, lo: wp.vec3, hi: wp.vec3, dim: int, tab: Bou
         if cy == 1:
             ay = hy
             sy = -1.0
+        # An orthant beyond the support along an axis (a_k >= 1) has F = 0 and every H with a_k
+        # among its orthant bounds = 0 exactly (the tables are 0 on those faces; only H's own face
+        # coordinate, its first argument, may be nonzero there): with two such axes the corner adds
+        # exactly 0, with one only the H whose first argument it is.  Beside one face of the box
+        # that leaves 7 of the 32 table reads (3-D; 2 of 12 in 2-D), the same sum to the bit
+        # (docs/performance.md, session 17).
+        far_x = ax >= 1.0
+        far_y = ay >= 1.0
         if dim == 2:
             n2 = tab.n2
-            val += sx * sy * (_lerp2(tab.f2, ax, ay, n2) + tab.em * (_lerp2(tab.h2, ax, ay, n2) + _lerp2(tab.h2, ay, ax, n2)))
+            if far_x and far_y:
+                continue
+            if far_x:
+                val += sx * sy * (tab.em * _lerp2(tab.h2, ax, ay, n2))
+            elif far_y:
+                val += sx * sy * (tab.em * _lerp2(tab.h2, ay, ax, n2))
+            else:
+                val += sx * sy * (_lerp2(tab.f2, ax, ay, n2) + tab.em * (_lerp2(tab.h2, ax, ay, n2) + _lerp2(tab.h2, ay, ax, n2)))
         else:
             n3 = tab.n3
             az = lz
@@ -209,11 +224,25 @@ def box_value(x: wp.vec3, h: float, lo: wp.vec3, hi: wp.vec3, dim: int, tab: Bou
             if (c & 1) == 1:
                 az = hz
                 sz = -1.0
+            far_z = az >= 1.0
+            n_far = int(far_x) + int(far_y) + int(far_z)
+            if n_far >= 2:
+                continue
             # F(ax, ay, az) + em (G(ax, ay, az) + G(ay, ax, az) + G(az, ax, ay)), the four
-            # table reads in a loop too (one inlined _lerp3)
+            # table reads in a loop too (one inlined _lerp3); with one far axis only q = 1, 2 or
+            # 3, the H whose first argument is that axis
+            q_only = int(-1)
+            if far_x:
+                q_only = 1
+            elif far_y:
+                q_only = 2
+            elif far_z:
+                q_only = 3
             f = float(0.0)
             cc = float(0.0)
             for q in range(dim + 1):
+                if q_only >= 0 and q != q_only:
+                    continue
                 u = ax
                 v = ay
                 w = az
@@ -228,7 +257,7 @@ def box_value(x: wp.vec3, h: float, lo: wp.vec3, hi: wp.vec3, dim: int, tab: Bou
                     f = _lerp3(tab.f3, u, v, w, n3)
                 else:
                     t = _lerp3(tab.h3, u, v, w, n3)
-                    if q == 1:
+                    if q == 1 or q == q_only:
                         cc = t
                     else:
                         cc = cc + t
@@ -262,11 +291,18 @@ def box_fraction(x: wp.vec3, h: float, lo: wp.vec3, hi: wp.vec3, dim: int, tab: 
     val = float(0.0)
     plus = float(0.0)
     g = wp.vec3(0.0)
-    # sample s = 0: x; s = 2k + 1, 2k + 2: x +- e along axis k (one inlined box_value)
+    # sample s = 0: x; s = 2k + 1, 2k + 2: x +- e along axis k (one inlined box_value).  Along an
+    # axis whose two faces are both beyond the support of x +- e (with 1 % to spare for
+    # rounding), every table coordinate of that axis clamps the same way for x, x + e and x - e:
+    # the two samples equal the value and the gradient component is exactly 0, so they are
+    # skipped (beside the floor only the vertical pair is evaluated; docs/performance.md, session 17)
+    reach = 1.01 * h + e
     for s in range(2 * dim + 1):
         xs = x
         k = (s - 1) // 2
         if s > 0:
+            if x[k] - lo[k] >= reach and hi[k] - x[k] >= reach:
+                continue
             if s % 2 == 1:
                 xs[k] = x[k] + e
             else:
