@@ -40,6 +40,7 @@ def main() -> int:
     args = ap.parse_args()
     dev = args.device
     from warp_asph import particles as P  # the generic grouped gather (_gather4)
+    from warp_asph.launch import launch
 
     n = 1024
     a = [wp.zeros(n, dtype=float, device=dev) for _ in range(5)]
@@ -51,6 +52,7 @@ def main() -> int:
         "10 arguments": lambda: wp.launch(_ten, dim=n, inputs=[a[0], a[1], a[2], a[3], v[0], v[1], g, 1.0, 2], outputs=[a[4]], device=dev),
         "generic _gather4 (10 arguments)": lambda: wp.launch(P._gather4, dim=n, inputs=[perm, 4] + v[:4], outputs=v[4:], device=dev),
         "its vec3 overload (10 arguments)": lambda: wp.launch(P._GATHER4[wp.vec3], dim=n, inputs=[perm, 4] + v[:4], outputs=v[4:], device=dev),
+        "10 arguments through warp_asph.launch (replayed)": lambda: launch(_ten, dim=n, inputs=[a[0], a[1], a[2], a[3], v[0], v[1], g, 1.0, 2], outputs=[a[4]], device=dev),
     }
     out = {"device": str(wp.get_device(dev))}
     for name, fn in cases.items():

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .launch import launch
 from .adaptivity import operations as ops
 from .boundary import inside_box
 from .kernels import ETA
@@ -396,7 +397,7 @@ class Sources:
                 self.active.assign(act)
                 self._active_host = act
             if np.any(act):
-                wp.launch(
+                launch(
                     hold_kernel, dim=state.n,
                     inputs=[state.x, self.hold_kind, self.hold_a, self.hold_b, self.hold_radius, self.hold_length, self.velocity, self.active, self.dim],
                     outputs=[state.v], device=self.device,
@@ -404,7 +405,7 @@ class Sources:
         if self.out_lo.shape[0] and state.n:
             self.removed.zero_()
             self.removed_mass.zero_()
-            wp.launch(
+            launch(
                 outflow_kernel, dim=state.n, inputs=[state.x, state.m, self.out_lo, self.out_hi, self.dim],
                 outputs=[state.deleted, self.removed, self.removed_mass], device=self.device,
             )  # fmt: skip
@@ -417,7 +418,7 @@ class Sources:
             # room in front of the new layers: nearest particle over each footprint
             self.front.fill_(1.0e30)
             if state.n:
-                wp.launch(
+                launch(
                     front_kernel, dim=state.n,
                     inputs=[state.x, self.hold_kind, self.hold_a, self.hold_b, self.hold_radius, self.origin, self.normal, 0.5 * self.spacing, self.dim],
                     outputs=[self.front], device=self.device,
@@ -446,14 +447,14 @@ class Sources:
             for name in self.zero_fields:
                 getattr(state, name)[n : n + n_new].zero_()
             age0 = t - lay.start - (j_fit + 0.5) * lay.period
-            wp.launch(
+            launch(
                 emit_kernel, dim=n_new,
                 inputs=[self.points[e], float(age0), float(lay.period), self.velocity, e, self.mass, self.support, self.rest_density, state.count, state.next_id],
                 outputs=[state.x, state.v, state.m, state.h, state.rho, state.p, state.omega, state.id, state.beta, state.cls,
                          state.phi, state.rho_o, state.v_o, state.split_wait],
                 device=self.device,
             )  # fmt: skip
-            wp.launch(finish_emit_kernel, dim=1, inputs=[n_new], outputs=[state.count, state.next_id], device=self.device)
+            launch(finish_emit_kernel, dim=1, inputs=[n_new], outputs=[state.count, state.next_id], device=self.device)
             state.n = n + n_new
             st.emitted += n_new
             st.emitted_mass += n_new * self.mass

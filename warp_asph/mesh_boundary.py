@@ -78,6 +78,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from .launch import launch
 from .boundary import BoundaryTables, clamp_into_domain, orthant_tables, wall_density, wall_density_dh
 
 
@@ -706,7 +707,7 @@ def inside_mesh(obstacles: MeshObstacles, points: np.ndarray) -> np.ndarray:
     dev = obstacles.device
     xs = wp.array(np.asarray(points, dtype=np.float32), dtype=wp.vec3, device=dev)
     flag = wp.zeros(len(points), dtype=wp.int32, device=dev)
-    wp.launch(inside_mesh_kernel, dim=len(points), inputs=[obstacles.params, xs], outputs=[flag], device=dev)
+    launch(inside_mesh_kernel, dim=len(points), inputs=[obstacles.params, xs], outputs=[flag], device=dev)
     return flag.numpy() != 0
 
 

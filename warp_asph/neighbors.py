@@ -37,6 +37,7 @@ import os
 
 import warp as wp
 
+from .launch import launch
 from .gather import gather16, pack_vec3_float_kernel, xyz
 from .kernels import pair_support
 
@@ -279,7 +280,7 @@ class LevelGrids:
         if self.level is None or self.level.shape[0] < x.shape[0]:
             self.level = wp.zeros(x.shape[0], dtype=wp.int32, device=dev)
         self.n_levels = nl
-        wp.launch(level_kernel, dim=n, inputs=[h, 1.0 / h_min, nl], outputs=[self.level], device=dev)
+        launch(level_kernel, dim=n, inputs=[h, 1.0 / h_min, nl], outputs=[self.level], device=dev)
         cells = [min(h_min * 2.0 ** (L + 1), h_max) for L in range(nl)]
         for L in range(nl):
             self.grids[L].build(x[:n], cells[L], groups=self.level[:n])
@@ -353,13 +354,13 @@ class NeighbourLists:
         dev = self.device
         if n > self.capacity:
             self.reserve(max(n, 2 * self.capacity), max(self.pair_capacity, n * self.pairs_per_particle))
-        wp.launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
+        launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
         if levels is not None:
             kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, self.xh]
         else:
             kernel, head = grid_pass_kernel, [grid.id, self.xh, float(h_max)]
         tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch, self.slice]
-        wp.launch(kernel, dim=n, inputs=head + [0, self.start, self.pair_capacity] + tail, device=dev)
+        launch(kernel, dim=n, inputs=head + [0, self.start, self.pair_capacity] + tail, device=dev)
         # blocks by atomic allocation, not a prefix scan: the scan's scratch memory is not
         # graph-safe (an illegal access on replay at 1 M particles, H100); the blocks'
         # order then varies on the GPU, each particle's own list does not
@@ -371,7 +372,7 @@ class NeighbourLists:
                 self.reserve(self.capacity, self.capped_pairs(int(growth * total) + 1, n))
                 tail[2] = self.index
                 self._allocate(n)  # again, clamped to the grown capacity
-        wp.launch(kernel, dim=n, inputs=head + [1, self.start, self.pair_capacity] + tail, device=dev)
+        launch(kernel, dim=n, inputs=head + [1, self.start, self.pair_capacity] + tail, device=dev)
 
     def capped_pairs(self, want: int, n: int) -> int:
         """A pair capacity of ``want`` entries, at most MAX_PAIR_FACTOR x n x pairs_per_particle and
@@ -383,7 +384,7 @@ class NeighbourLists:
     def _allocate(self, n: int) -> None:
         self.total.zero_()
         slices = (n + self.slice - 1) // self.slice
-        wp.launch(allocate_slices_kernel, dim=slices, inputs=[self.counts, n, self.slice, self.pair_capacity], outputs=[self.start, self.end, self.total], device=self.device)
+        launch(allocate_slices_kernel, dim=slices, inputs=[self.counts, n, self.slice, self.pair_capacity], outputs=[self.start, self.end, self.total], device=self.device)
 
     def totals(self, n: int) -> tuple[int, int]:
         """(candidates tested, neighbours found) by the last build (diagnostic; host reads).

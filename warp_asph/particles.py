@@ -14,6 +14,8 @@ from typing import Any
 import numpy as np
 import warp as wp
 
+from .launch import launch
+
 
 @dataclass(frozen=True)
 class Field:
@@ -187,9 +189,9 @@ class ParticleArrays:
                 # unused slots repeat the first array: the kernels never write them (``used``)
                 srcs += [srcs[0]] * (GATHER_WIDTH - used)
                 dsts += [dsts[0]] * (GATHER_WIDTH - used)
-                wp.launch(_GATHER4[dtype], dim=n, inputs=[perm, used] + srcs, outputs=dsts, device=self.device)
+                launch(_GATHER4[dtype], dim=n, inputs=[perm, used] + srcs, outputs=dsts, device=self.device)
                 if copy_back:
-                    wp.launch(_COPY4[dtype], dim=n, inputs=[used] + dsts, outputs=srcs, device=self.device)
+                    launch(_COPY4[dtype], dim=n, inputs=[used] + dsts, outputs=srcs, device=self.device)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         return {f.name: self.numpy(f.name) for f in FIELDS if f.persistent}

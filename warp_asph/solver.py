@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from . import launch as launch_cache
+from .launch import launch
 from . import iisph
 from .boundary import enforce_walls, make_tables
 from .gather import pack_vec3_float_kernel
@@ -138,6 +140,9 @@ class Solver:
     def __init__(self, model: Model):
         self.model = model
         dev = model.device
+        # the replayed launches (launch.py) keep the arrays they were last given alive: a new
+        # solver lets the previous one's go
+        launch_cache.clear()
         self.dt = wp.zeros(1, dtype=float, device=dev)
         #: cfl_kernel's partial minima (iisph.ERROR_SLOTS of them)
         self.dt_slots = wp.zeros(int(iisph.ERROR_SLOTS), dtype=float, device=dev)
@@ -282,8 +287,8 @@ class Solver:
         one-thread kernel after it (clamp_dt_kernel, fit_dt_kernel)."""
         cfg = self.model.scene.solver
         dev = self.model.device
-        wp.launch(iisph.dt_slots_start_kernel, dim=self.dt_slots.shape[0], outputs=[self.dt_slots], device=dev)
-        wp.launch(iisph.cfl_kernel, dim=state.n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt_slots], device=dev)
+        launch(iisph.dt_slots_start_kernel, dim=self.dt_slots.shape[0], outputs=[self.dt_slots], device=dev)
+        launch(iisph.cfl_kernel, dim=state.n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt_slots], device=dev)
 
     def compute_dt(self, state: ParticleArrays, dt_limit: float = float("inf")) -> float:
         """CFL time step (SPEC 5) on the device, then fitted to dt_limit (the frame boundary); returns it
@@ -302,8 +307,8 @@ class Solver:
         cfg = self.model.scene.solver
         dev = self.model.device
         self._cfl_minima(state)
-        wp.launch(iisph.clamp_dt_kernel, dim=1, inputs=[self.dt_slots, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=dev)
-        wp.launch(iisph.fit_dt_limit_kernel, dim=1, inputs=[wp.float64(dt_limit), wp.float64(1.0001), self.dt], outputs=[self.step_stats], device=dev)
+        launch(iisph.clamp_dt_kernel, dim=1, inputs=[self.dt_slots, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=dev)
+        launch(iisph.fit_dt_limit_kernel, dim=1, inputs=[wp.float64(dt_limit), wp.float64(1.0001), self.dt], outputs=[self.step_stats], device=dev)
 
     @property
     def lists_sized(self) -> bool:
@@ -339,7 +344,7 @@ class Solver:
         mesh obstacles where the scene has any."""
         m = self.model
         n = state.n
-        wp.launch(
+        launch(
             iisph.density_walls_kernel,
             dim=n,
             inputs=[state.x, state.h, state.cls, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
@@ -347,7 +352,7 @@ class Solver:
             device=m.device,
         )
         if m.mesh_obstacles.active:
-            wp.launch(
+            launch(
                 density_mesh_walls_kernel, dim=n, inputs=[state.x, state.h, state.want_dh, m.dim, m.mesh_obstacles.params], outputs=[state.lam, state.grad_lam, state.wall_dh], device=m.device
             )
 
@@ -361,7 +366,7 @@ class Solver:
         self.walls(state)
         # the operations' offset is clamped at +-BIAS_MAX rho_0 (controller.Adaptivity.bias_max)
         max_bias = self.adaptivity.bias_max * m.rest_density if self.bias_pending else 0.0
-        wp.launch(
+        launch(
             iisph.density_pairs_kernel,
             dim=n,
             inputs=[nl.start, nl.end, nl.index, nl.xh, state.m, state.cls, state.beta, state.rho_o, state.rho_bias, state.phi, state.lam, state.wall_dh, state.p, m.params,
@@ -370,7 +375,7 @@ class Solver:
             device=m.device,
         )  # fmt: skip
         self.bias_pending = False
-        wp.launch(
+        launch(
             iisph.density_size_term_kernel,
             dim=n,
             inputs=[state.x, state.h, state.grad_lam, state.size_grad] + walls,
@@ -386,8 +391,8 @@ class Solver:
         m = self.model
         nl = self.nl
         dt = self.dt if dt is None else dt
-        wp.launch(pack_vec3_float_kernel, dim=state.n, inputs=[state.v, state.m], outputs=[state.vm], device=m.device)
-        wp.launch(iisph.advect_kernel, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm, state.rho, state.pw, state.lam, m.params, dt], outputs=[state.v_adv, state.vm_adv], device=m.device)
+        launch(pack_vec3_float_kernel, dim=state.n, inputs=[state.v, state.m], outputs=[state.vm], device=m.device)
+        launch(iisph.advect_kernel, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm, state.rho, state.pw, state.lam, m.params, dt], outputs=[state.v_adv, state.vm_adv], device=m.device)
 
     def _predict(self, state: ParticleArrays) -> None:
         """Density, advection (gravity, walls' share, XSPH) and the pressure system's source
@@ -398,7 +403,7 @@ class Solver:
         nl = self.nl
         self.density(state)
         self.advect(state)
-        wp.launch(
+        launch(
             iisph.iisph_setup,
             dim=state.n,
             inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm_adv, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode],
@@ -435,7 +440,7 @@ class Solver:
         else:
             self.pressure_solve(state)
         self._finish_step(state)
-        wp.launch(iisph.step_stats_kernel, dim=1, inputs=[self.it, self.err_avg, self.err_last_max], outputs=[self.step_stats], device=self.model.device)
+        launch(iisph.step_stats_kernel, dim=1, inputs=[self.it, self.err_avg, self.err_last_max], outputs=[self.step_stats], device=self.model.device)
         c = None
         if self.adaptivity is not None:
             # queued behind the solve: the host launches the stage while the GPU still solves;
@@ -462,9 +467,9 @@ class Solver:
         dev = self.model.device
         if self.pair_mode == 2:
             if packed:
-                return wp.launch(iisph.pressure_accel_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw, active], outputs=[state.ap4], device=dev, record_cmd=record)
-            return wp.launch(iisph.pressure_accel_coef, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.x, state.pw, state.gw, active], outputs=[state.a_p], device=dev, record_cmd=record)
-        return wp.launch(
+                return launch(iisph.pressure_accel_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw, active], outputs=[state.ap4], device=dev, record_cmd=record)
+            return launch(iisph.pressure_accel_coef, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.x, state.pw, state.gw, active], outputs=[state.a_p], device=dev, record_cmd=record)
+        return launch(
             iisph.pressure_accel,
             dim=state.n,
             inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.pw, state.gw, self.model.params, active],
@@ -491,7 +496,7 @@ class Solver:
             kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, state.xp, state.m]
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
-        cmds.append(wp.launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev, record_cmd=record))
+        cmds.append(launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev, record_cmd=record))
         # one block: sums the slots, decides, and clears the slots for the next sweep
         cmds.append(
             wp.launch_tiled(
@@ -504,7 +509,7 @@ class Solver:
                 record_cmd=record,
             )
         )
-        cmds.append(wp.launch(iisph.keep_best_kernel, dim=n, inputs=[self.best_flags, state.p_prev], outputs=[state.p_best], device=dev, record_cmd=record))
+        cmds.append(launch(iisph.keep_best_kernel, dim=n, inputs=[self.best_flags, state.p_prev], outputs=[state.p_best], device=dev, record_cmd=record))
         return cmds if record else None
 
     def pressure_solve(self, state: ParticleArrays) -> None:
@@ -519,9 +524,9 @@ class Solver:
         cost nothing and idle sweeps would not be free: capture_while as it is.
         """
         dev = self.model.device
-        wp.launch(iisph.pressure_loop_start_kernel, dim=1, outputs=[self.it, self.loop_flag, self.best_err, self.best_flags], device=dev)
+        launch(iisph.pressure_loop_start_kernel, dim=1, outputs=[self.it, self.loop_flag, self.best_err, self.best_flags], device=dev)
         if self.packed_gathers:
-            wp.launch(pack_vec3_float_kernel, dim=state.n, inputs=[state.x, state.pw], outputs=[state.xp], device=dev)
+            launch(pack_vec3_float_kernel, dim=state.n, inputs=[state.x, state.pw], outputs=[state.xp], device=dev)
         # the error slots start at zero; each sweep's convergence check clears them again
         self.err_sum.zero_()
         self.err_max.zero_()
@@ -539,7 +544,7 @@ class Solver:
         else:
             wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
         # an unconverged solve hands back its best iterate (iisph.pressure_convergence_kernel)
-        wp.launch(iisph.restore_best_kernel, dim=state.n, inputs=[self.best_flags, state.p_best, state.rho, state.omega], outputs=[state.p, state.pw], device=dev)
+        launch(iisph.restore_best_kernel, dim=state.n, inputs=[self.best_flags, state.p_best, state.rho, state.omega], outputs=[state.p, state.pw], device=dev)
 
     def _finish_step(self, state: ParticleArrays) -> None:
         """Final pressure acceleration, integration, walls."""
@@ -548,9 +553,9 @@ class Solver:
         n = state.n
         fp = m.params
         self._pressure_accel(state)
-        wp.launch(iisph.dt_control_kernel, dim=1, inputs=[self.it, m.scene.solver.max_iterations, m.scene.solver.dt_growth, m.scene.solver.warm_start, self.dt], outputs=[self.dt_cap, self.warm], device=dev)
-        wp.launch(iisph.integrate_kernel, dim=n, inputs=[state.v_adv, state.a_p, self.dt, state.v_o], outputs=[state.beta, state.x, state.v, state.x_old], device=dev)
-        wp.launch(
+        launch(iisph.dt_control_kernel, dim=1, inputs=[self.it, m.scene.solver.max_iterations, m.scene.solver.dt_growth, m.scene.solver.warm_start, self.dt], outputs=[self.dt_cap, self.warm], device=dev)
+        launch(iisph.integrate_kernel, dim=n, inputs=[state.v_adv, state.a_p, self.dt, state.v_o], outputs=[state.beta, state.x, state.v, state.x_old], device=dev)
+        launch(
             enforce_walls,
             dim=n,
             inputs=[state.x_old, state.m, fp.rest_density, WALL_MARGIN, m.dim, fp.domain_lo, fp.domain_hi, m.obstacles_lo, m.obstacles_hi],
@@ -558,7 +563,7 @@ class Solver:
             device=dev,
         )
         if m.mesh_obstacles.active:
-            wp.launch(
+            launch(
                 enforce_mesh_walls,
                 dim=n,
                 inputs=[state.x_old, state.m, state.h, fp.rest_density, WALL_MARGIN, m.dim, fp.domain_lo, fp.domain_hi, m.mesh_obstacles.params],
@@ -579,12 +584,12 @@ class Solver:
         cfg = m.scene.solver
         dev = m.device
         self._cfl_minima(state)
-        wp.launch(iisph.fit_dt_kernel, dim=1, inputs=[self.dt_slots, self.t, self.t_end, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_last, self.dt_cap], device=dev)
+        launch(iisph.fit_dt_kernel, dim=1, inputs=[self.dt_slots, self.t, self.t_end, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_last, self.dt_cap], device=dev)
         self.neighbours(state, check=False)
         self._predict(state)
         self.pressure_solve(state)
         self._finish_step(state)
-        wp.launch(
+        launch(
             iisph.end_step_kernel,
             dim=1,
             inputs=[self.dt, self.dt_last, self.t_end, self._eps, self.it, self.err_avg, self.err_last_max, RECORD_CAPACITY],
@@ -684,7 +689,7 @@ class Solver:
             dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
             if self.model.dim == 2:
                 dims[2] = 1
-        wp.launch(
+        launch(
             iisph.cell_key_kernel,
             dim=n,
             inputs=[state.x, fp.domain_lo, 1.0 / cell, int(dims[0]), int(dims[1]), int(dims[2]), 1 if morton else 0],

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from ..launch import launch
 from ..kernels import ETA, support_radius
 from ..particles import ParticleArrays
 from . import operations as ops
@@ -162,10 +163,10 @@ class Adaptivity:
         the counters, state.count, the children asked for, the first list build's cut entries
         and the solve's statistics, into self.summary (ops.stage_summary_kernel); the host reads it."""
         wp.copy(self.extrema, self._extrema_start)
-        wp.launch(ops.mass_extrema_kernel, dim=n, inputs=[state.m, state.h, state.keep, use_keep], outputs=[self.extrema], device=self.device)
+        launch(ops.mass_extrema_kernel, dim=n, inputs=[state.m, state.h, state.keep, use_keep], outputs=[self.extrema], device=self.device)
         overflow = solver.nl.overflow if solver is not None else self._no_overflow
         stats = solver.step_stats if solver is not None else self._no_stats
-        wp.launch(
+        launch(
             ops.stage_summary_kernel,
             dim=1,
             inputs=[self.counters, state.count, self.extrema, self.children_total, overflow, stats],
@@ -196,7 +197,7 @@ class Adaptivity:
         for _ in range(sweeps):
             solver.neighbours(state)
             solver.density(state)
-            wp.launch(ops.initial_mass_correction_kernel, dim=state.n, inputs=[state.rho, state.phi, self.params, 0.05], outputs=[state.m, state.h], device=self.device)
+            launch(ops.initial_mass_correction_kernel, dim=state.n, inputs=[state.rho, state.phi, self.params, 0.05], outputs=[state.m, state.h], device=self.device)
             self.update_h_max(state)
         solver.neighbours(state)
         solver.density(state)
@@ -214,7 +215,7 @@ class Adaptivity:
         Rarefied particles keep their density (the solve's clamp p >= 0 does not act on them)."""
         if self.bias_decay is None or state.n == 0:
             return
-        wp.launch(
+        launch(
             iisph.seed_offset_kernel,
             dim=state.n,
             inputs=[self.model.params.rest_density, self.bias_max * self.model.params.rest_density],
@@ -269,7 +270,7 @@ class Adaptivity:
         n = state.n
         if self.bias_decay is not None:
             self._bias(solver, state)
-        wp.launch(
+        launch(
             ops.classify_kernel,
             dim=n,
             inputs=[state.m, state.phi, state.beta, ap],
@@ -278,8 +279,8 @@ class Adaptivity:
         )
         if n + max(1, int(SPLIT_HEADROOM * n)) > state.capacity:
             _grow_for(state, n, int(self.children_total.numpy()[0]))
-        wp.launch(ops.split_prepare_kernel, dim=1, inputs=[self.children_total, state.count, self.split_steps], outputs=[self.split_end], device=dev)
-        wp.launch(
+        launch(ops.split_prepare_kernel, dim=1, inputs=[self.children_total, state.count, self.split_steps], outputs=[self.split_end], device=dev)
+        launch(
             ops.split_kernel,
             dim=n,
             inputs=[state.n_split, self.pat_offsets, self.pat_start, ap, self.model.obstacles_lo, self.model.obstacles_hi, self.seed * 7919, self.split_steps, state.capacity],
@@ -289,13 +290,13 @@ class Adaptivity:
             ],
             device=dev,
         )  # fmt: skip
-        wp.launch(ops.split_finish_kernel, dim=1, inputs=[self.split_end], outputs=[state.count], device=dev)
+        launch(ops.split_finish_kernel, dim=1, inputs=[self.split_end], outputs=[state.count], device=dev)
         n_listed = n  # the particles the stage's neighbour lists hold (a split appends after them)
         state.deleted.zero_()
         nl = solver.nl
         for mode in (0, 1):
             # donors and partners are listed particles (the children have no lists): dim n_listed
-            wp.launch(
+            launch(
                 ops.merge_redistribute_kernel,
                 dim=n_listed,
                 inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.m_opt, state.cls, state.split_wait, state.beta, state.rho],
@@ -367,4 +368,4 @@ class Adaptivity:
         nl = solver.nl
         solver.walls(state)
         head = [nl.start, nl.end, nl.index, state.x, state.m, state.h, state.lam]
-        wp.launch(iisph.adaptivity_bias_pre_kernel, dim=n, inputs=head + [m.params, self.bias_decay], outputs=[state.rho_bias, state.rho], device=self.device)
+        launch(iisph.adaptivity_bias_pre_kernel, dim=n, inputs=head + [m.params, self.bias_decay], outputs=[state.rho_bias, state.rho], device=self.device)

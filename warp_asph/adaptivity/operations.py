@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from ..launch import launch
 from ..boundary import inside_box
 from ..neighbors import LIST_SLICE
 
@@ -474,6 +475,6 @@ def compaction_index(state, n: int | None = None) -> None:
     device only)."""
     n = state.n if n is None else int(n)
     dev = state.device
-    wp.launch(keep_flags_kernel, dim=n, inputs=[state.deleted, state.count], outputs=[state.keep], device=dev)
+    launch(keep_flags_kernel, dim=n, inputs=[state.deleted, state.count], outputs=[state.keep], device=dev)
     wp.utils.array_scan(state.keep[:n], state.scan[:n], inclusive=False)
-    wp.launch(scatter_index_kernel, dim=n, inputs=[state.keep[:n], state.scan[:n]], outputs=[state.perm, state.count], device=dev)
+    launch(scatter_index_kernel, dim=n, inputs=[state.keep[:n], state.scan[:n]], outputs=[state.perm, state.count], device=dev)

@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from ..launch import launch
 from ..boundary import inside_box
 from ..kernels import kernel_w, pair_support
 from ..neighbors import LIST_SLICE
@@ -430,7 +431,7 @@ class SurfaceDistance:
         rho0 = float(rest_density)
         phi_max = float(phi_max)
         surf = surface_flag if surface_flag is not None else self.surf
-        wp.launch(
+        launch(
             surface_detect_kernel,
             dim=n,
             inputs=[lists.start, lists.end, lists.index, x, m, h, rho0, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi],
@@ -438,9 +439,9 @@ class SurfaceDistance:
             device=dev,
         )
         if initial:
-            wp.launch(distance_init_kernel, dim=n, inputs=[m, rho0, dim, surf, phi_max], outputs=[self.d_a], device=dev)
+            launch(distance_init_kernel, dim=n, inputs=[m, rho0, dim, surf, phi_max], outputs=[self.d_a], device=dev)
         else:
-            wp.launch(
+            launch(
                 distance_warm_kernel,
                 dim=n,
                 inputs=[m, rho0, dim, surf, phi, float(warm_inflation), phi_max],
@@ -452,7 +453,7 @@ class SurfaceDistance:
 
         def sweep(k: int, src):
             dst = bufs[k % 2]
-            wp.launch(
+            launch(
                 distance_sweep_kernel,
                 dim=n,
                 inputs=[lists.start, lists.end, lists.index, x, h, surf, phi_max, src],
@@ -475,7 +476,7 @@ class SurfaceDistance:
                 src = sweep(k, src)
                 k += 1
         self.last_sweeps = k
-        wp.launch(
+        launch(
             distance_smooth_kernel,
             dim=n,
             inputs=[lists.start, lists.end, lists.index, x, m, h, rho0, dim, src, surf, phi_max, 1 if smooth_surface else 0, 0 if initial else 1],

@@ -1,0 +1,53 @@
+"""warp_asph.launch: a replayed launch gives the kernel exactly what wp.launch would have, when
+scalars, arrays (new objects or views), struct fields and the launch size change between calls."""
+
+from conftest import DEVICE
+import numpy as np
+import warp as wp
+
+from warp_asph.launch import launch
+
+
+@wp.struct
+class _Params:
+    scale: float
+    shift: wp.vec3
+
+
+@wp.kernel
+def _affine(a: wp.array(dtype=wp.vec3), s: float, k: int, p: _Params, out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    out[i] = a[i] * (s * p.scale) + p.shift + wp.vec3(float(k), 0.0, 0.0)
+
+
+def _want(a, s, k, scale, shift):
+    return a * (s * scale) + np.asarray(shift) + np.array([k, 0.0, 0.0])
+
+
+def test_replayed_launch_sees_every_change():
+    rng = np.random.default_rng(0)
+    a0 = rng.normal(size=(64, 3)).astype(np.float32)
+    a1 = rng.normal(size=(64, 3)).astype(np.float32)
+    A0, A1 = wp.array(a0, dtype=wp.vec3, device=DEVICE), wp.array(a1, dtype=wp.vec3, device=DEVICE)
+    out = wp.zeros(64, dtype=wp.vec3, device=DEVICE)
+    p = _Params()
+    p.scale, p.shift = 1.0, wp.vec3(0.0, 0.0, 0.0)
+    cases = []
+    # the same arguments; a scalar changed; an int changed; another array; a struct field set in place;
+    # a view (a new array object each call) with a smaller launch
+    for arr, host, s, k, scale, shift, n in (
+        (A0, a0, 1.0, 0, 1.0, (0.0, 0.0, 0.0), 64),
+        (A0, a0, 1.0, 0, 1.0, (0.0, 0.0, 0.0), 64),
+        (A0, a0, 2.5, 0, 1.0, (0.0, 0.0, 0.0), 64),
+        (A0, a0, 2.5, 3, 1.0, (0.0, 0.0, 0.0), 64),
+        (A1, a1, 2.5, 3, 1.0, (0.0, 0.0, 0.0), 64),
+        (A1, a1, 2.5, 3, -2.0, (1.0, 2.0, 3.0), 64),
+        (A0, a0, 0.5, 1, -2.0, (1.0, 2.0, 3.0), 40),
+    ):
+        p.scale, p.shift = scale, wp.vec3(*shift)
+        out.zero_()
+        src = arr if n == 64 else arr[:n]
+        launch(_affine, dim=n, inputs=[src, s, k, p], outputs=[out], device=DEVICE)
+        got = out.numpy()
+        cases.append(np.allclose(got[:n], _want(host[:n], s, k, scale, shift), atol=1e-5) and not np.any(got[n:]))
+    assert all(cases), cases
