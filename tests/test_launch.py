@@ -51,3 +51,18 @@ def test_replayed_launch_sees_every_change():
         got = out.numpy()
         cases.append(np.allclose(got[:n], _want(host[:n], s, k, scale, shift), atol=1e-5) and not np.any(got[n:]))
     assert all(cases), cases
+
+
+def test_empty_launch_does_nothing():
+    """A launch of size 0 (an emitter with nothing to emit) is skipped, as wp.launch skips it,
+    before and after the kernel has a recorded launch."""
+    out = wp.zeros(4, dtype=wp.vec3, device=DEVICE)
+    a = wp.ones(4, dtype=wp.vec3, device=DEVICE)
+    p = _Params()
+    p.scale, p.shift = 1.0, wp.vec3(0.0, 0.0, 0.0)
+    launch(_affine, dim=0, inputs=[a, 1.0, 0, p], outputs=[out], device=DEVICE)
+    assert not np.any(out.numpy())
+    launch(_affine, dim=4, inputs=[a, 1.0, 0, p], outputs=[out], device=DEVICE)
+    out.zero_()
+    launch(_affine, dim=0, inputs=[a, 1.0, 0, p], outputs=[out], device=DEVICE)
+    assert not np.any(out.numpy())

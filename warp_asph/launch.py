@@ -31,6 +31,9 @@ def launch(kernel, dim, inputs=(), outputs=(), device=None, block_dim=None, reco
     """As ``wp.launch(kernel, dim, inputs, outputs, device=device, block_dim=block_dim)``."""
     if record_cmd or getattr(kernel, "is_generic", False) or threading.current_thread() is not _main:
         return wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device, block_dim=block_dim, record_cmd=record_cmd)
+    if _empty(dim):
+        # wp.launch returns without launching (and without a Launch to record)
+        return None
     dev = wp.get_device(device)
     args = (*inputs, *outputs)
     key = (kernel, dev.alias, block_dim)
@@ -54,6 +57,12 @@ def launch(kernel, dim, inputs=(), outputs=(), device=None, block_dim=None, reco
             seen[i] = _mark(a)
     cmd.launch()
     return None
+
+
+def _empty(dim) -> bool:
+    if isinstance(dim, int):
+        return dim <= 0
+    return any(int(d) <= 0 for d in dim)
 
 
 def _mark(a):
