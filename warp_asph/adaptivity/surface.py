@@ -71,6 +71,7 @@ import warp as wp
 
 from ..launch import launch
 from ..boundary import inside_box
+from ..gather import gather16, xyz
 from ..kernels import kernel_w, pair_support
 from ..neighbors import LIST_SLICE
 
@@ -164,9 +165,8 @@ def surface_detect_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    x: wp.array(dtype=wp.vec3),
+    xh: wp.array(dtype=wp.vec4),
     m: wp.array(dtype=float),
-    h: wp.array(dtype=float),
     rest_density: float,
     dim: int,
     domain_lo: wp.vec3,
@@ -175,10 +175,12 @@ def surface_detect_kernel(
     obstacles_hi: wp.array(dtype=wp.vec3),
     surf: wp.array(dtype=wp.int32),
 ):
-    """Cone test with the walls as virtual neighbours: surf_i = 1 (surface) or 0 (interior)."""
+    """Cone test with the walls as virtual neighbours: surf_i = 1 (surface) or 0 (interior).
+    ``xh``: the lists' (x, h) records (neighbors.NeighbourLists.xh, gather.py)."""
     i = wp.tid()
-    xi = x[i]
-    hi = h[i]
+    ri4 = xh[i]
+    xi = xyz(ri4)
+    hi = ri4[3]
     ri = spacing(m[i], rest_density, dim)
     # virtual wall lattice: offsets k rv, |k| <= K; rv = r_i (h_i = eta r_i, so K = 2), at most 4 points per support radius
     rv = wp.max(ri, 0.25 * hi)
@@ -194,9 +196,10 @@ def surface_detect_kernel(
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         if j != i:
-            xij = xi - x[j]
+            rj = gather16(xh, j)
+            xij = xi - xyz(rj)
             r = wp.length(xij)
-            if r < pair_support(hi, h[j]) and r > 1.0e-9 * hi:
+            if r < pair_support(hi, rj[3]) and r > 1.0e-9 * hi:
                 s += xij / r
                 count += 1
     if wall == 1:
@@ -226,9 +229,10 @@ def surface_detect_kernel(
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         if interior == 0 and j != i:
-            xji = x[j] - xi
+            rj = gather16(xh, j)
+            xji = xyz(rj) - xi
             r = wp.length(xji)
-            if r < pair_support(hi, h[j]) and r > 1.0e-9 * hi:
+            if r < pair_support(hi, rj[3]) and r > 1.0e-9 * hi:
                 if wp.dot(xji, n) > cone_cos(ri, spacing(m[j], rest_density, dim), r) * r:
                     interior = 1
     if interior == 0 and wall == 1:
@@ -284,8 +288,7 @@ def distance_sweep_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    x: wp.array(dtype=wp.vec3),
-    h: wp.array(dtype=float),
+    xh: wp.array(dtype=wp.vec4),
     surf: wp.array(dtype=wp.int32),
     phi_max: float,
     d_in: wp.array(dtype=float),
@@ -296,14 +299,16 @@ def distance_sweep_kernel(
     i = wp.tid()
     best = d_in[i]
     if surf[i] == 0:
-        xi = x[i]
-        hi = h[i]
+        ri4 = xh[i]
+        xi = xyz(ri4)
+        hi = ri4[3]
         best = phi_max
         for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
             j = nbr[k]
             if j != i:
-                r = wp.length(xi - x[j])
-                if r < pair_support(hi, h[j]):
+                rj = gather16(xh, j)
+                r = wp.length(xi - xyz(rj))
+                if r < pair_support(hi, rj[3]):
                     best = wp.min(best, d_in[j] + r)
     d_out[i] = best
     if best != d_in[i]:
@@ -315,9 +320,8 @@ def distance_smooth_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    x: wp.array(dtype=wp.vec3),
+    xh: wp.array(dtype=wp.vec4),
     m: wp.array(dtype=float),
-    h: wp.array(dtype=float),
     rest_density: float,
     dim: int,
     d: wp.array(dtype=float),
@@ -332,14 +336,16 @@ def distance_smooth_kernel(
     i = wp.tid()
     val = d[i]
     if surf[i] == 0 or smooth_surface == 1:
-        xi = x[i]
-        hi = h[i]
+        ri4 = xh[i]
+        xi = xyz(ri4)
+        hi = ri4[3]
         num = float(0.0)
         den = float(0.0)
         for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
             j = nbr[k]
-            r = wp.length(xi - x[j])
-            hij = pair_support(hi, h[j])
+            rj = gather16(xh, j)
+            r = wp.length(xi - xyz(rj))
+            hij = pair_support(hi, rj[3])
             if r < hij:
                 w = m[j] / rest_density * kernel_w(r, hij, dim)
                 num += w * d[j]
@@ -405,7 +411,8 @@ class SurfaceDistance:
         """Update phi[:n] in place (warm start from its contents unless ``initial``).
 
         lists: the sliced CSR neighbour lists of x[:n] (``solver.nl``, neighbors.NeighbourLists, built on the
-        current positions and radii): every kernel here visits exactly the pairs within h_ij,
+        current positions and radii; the kernels read x and h from the (x, h) records that build
+        packed, ``lists.xh``, so x and h must be what the lists were built from): every kernel here visits exactly the pairs within h_ij,
         which a hash-grid query of radius (h_i + h_max) / 2 finds among many more candidates when
         sizes vary (the level grids' point).
         tables: ``boundary.BoundaryTables``, accepted for a uniform wall interface;
@@ -434,7 +441,7 @@ class SurfaceDistance:
         launch(
             surface_detect_kernel,
             dim=n,
-            inputs=[lists.start, lists.end, lists.index, x, m, h, rho0, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi],
+            inputs=[lists.start, lists.end, lists.index, lists.xh, m, rho0, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi],
             outputs=[surf],
             device=dev,
         )
@@ -456,7 +463,7 @@ class SurfaceDistance:
             launch(
                 distance_sweep_kernel,
                 dim=n,
-                inputs=[lists.start, lists.end, lists.index, x, h, surf, phi_max, src],
+                inputs=[lists.start, lists.end, lists.index, lists.xh, surf, phi_max, src],
                 outputs=[dst, self.changed],
                 device=dev,
             )
@@ -479,7 +486,7 @@ class SurfaceDistance:
         launch(
             distance_smooth_kernel,
             dim=n,
-            inputs=[lists.start, lists.end, lists.index, x, m, h, rho0, dim, src, surf, phi_max, 1 if smooth_surface else 0, 0 if initial else 1],
+            inputs=[lists.start, lists.end, lists.index, lists.xh, m, rho0, dim, src, surf, phi_max, 1 if smooth_surface else 0, 0 if initial else 1],
             outputs=[phi],
             device=dev,
         )
