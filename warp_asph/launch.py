@@ -14,10 +14,15 @@ would have given it.  Launches from other threads, of generic kernels, or with
 
 from __future__ import annotations
 
+import os
 import threading
 import weakref
 
 import warp as wp
+
+#: WARP_ASPH_REPLAY_LAUNCHES=0: every launch through wp.launch itself (the A/B of the next device
+#: call, docs/performance.md session 17; results are the same either way)
+REPLAY = os.environ.get("WARP_ASPH_REPLAY_LAUNCHES", "1") != "0"
 
 #: scalar argument types compared by value (anything else, structs and vectors included, is
 #: repacked at every launch)
@@ -29,7 +34,7 @@ _main = threading.main_thread()
 
 def launch(kernel, dim, inputs=(), outputs=(), device=None, block_dim=None, record_cmd: bool = False):
     """As ``wp.launch(kernel, dim, inputs, outputs, device=device, block_dim=block_dim)``."""
-    if record_cmd or getattr(kernel, "is_generic", False) or threading.current_thread() is not _main:
+    if record_cmd or not REPLAY or getattr(kernel, "is_generic", False) or threading.current_thread() is not _main:
         return wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device, block_dim=block_dim, record_cmd=record_cmd)
     if _empty(dim):
         # wp.launch returns without launching (and without a Launch to record)
