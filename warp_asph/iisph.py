@@ -480,6 +480,7 @@ def iisph_setup(
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
     pair_coef: wp.array(dtype=float),
+    xp: wp.array(dtype=wp.vec4),
 ):
     """Source term rho_adv (relaxed by kappa, module docstring), diagonal a_ii, warm start p = warm_start[0] * p_prev (SPEC 5: 1/2;
     1 in the first step, which starts from the hydrostatic pressure of hydrostatic.py),
@@ -535,7 +536,12 @@ def iisph_setup(
     a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + gwi) - c * qi[3] * sum_grad2)
     p0 = warm_start[0] * p[i]
     p[i] = p0
-    pw[i] = pressure_term(p0, rho_i, om)
+    P0 = pressure_term(p0, rho_i, om)
+    pw[i] = P0
+    if pair_mode == 2:
+        # the packed sweeps' (x, P) record (pressure_accel_packed), written here instead of by a
+        # pack pass of its own before the solve
+        xp[i] = wp.vec4(xi[0], xi[1], xi[2], P0)
 
 
 @wp.kernel

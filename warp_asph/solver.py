@@ -407,7 +407,7 @@ class Solver:
             iisph.iisph_setup,
             dim=state.n,
             inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm_adv, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode],
-            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef],
+            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef, state.xp],
             device=m.device,
         )
 
@@ -525,8 +525,6 @@ class Solver:
         """
         dev = self.model.device
         launch(iisph.pressure_loop_start_kernel, dim=1, outputs=[self.it, self.loop_flag, self.best_err, self.best_flags], device=dev)
-        if self.packed_gathers:
-            launch(pack_vec3_float_kernel, dim=state.n, inputs=[state.x, state.pw], outputs=[state.xp], device=dev)
         # the error slots start at zero; each sweep's convergence check clears them again
         self.err_sum.zero_()
         self.err_max.zero_()
