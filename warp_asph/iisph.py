@@ -703,46 +703,37 @@ def pressure_update(
     jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev)
 
 
-@wp.kernel
-def pressure_accel_coef(
-    nbr_start: wp.array(dtype=wp.int32),
-    nbr_end: wp.array(dtype=wp.int32),
-    nbr: wp.array(dtype=wp.int32),
-    pair_coef: wp.array(dtype=float),
-    x: wp.array(dtype=wp.vec3),
-    pw: wp.array(dtype=float),
-    gw: wp.array(dtype=wp.vec3),
-    active: wp.array(dtype=wp.int32),
-    a_p: wp.array(dtype=wp.vec3),
-):
-    """pressure_accel from the kept scalars m_j (dW/dr) / r: m_j grad W_ij = (x_i - x_j) c_ij.
-
-    4 B streamed per pair, and x_j gathered (from L2 once the particles are sorted) instead of
-    pressure_accel's x, h and m and its spline.  The sweeps' default (solver.Solver.pair_mode):
-    on an H200 at 1 M particles 28 % faster per step than keeping the vec3 m_j grad W_ij (12 B
-    per pair; removed in session 8) and 0.8 GB smaller (docs/performance.md, session 7).
-    ``active``: as pressure_accel.
-    """
-    if active[0] == 0:
-        return
-    i = wp.tid()
-    xi = x[i]
-    Pi = pw[i]
-    acc = -2.0 * Pi * gw[i]
-    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
-        j = nbr[k]
-        acc -= ((Pi + pw[j]) * pair_coef[k]) * (xi - x[j])
-    a_p[i] = acc
-
-
 # --- the sweeps with 16-byte records (Solver.packed_gathers) ----------------------------------
 # A Warp vec3 / vec4 is a struct of floats with 4-byte alignment, so a gathered x_j is three
 # 4-byte loads, and the sweeps gather per list entry x_j and pw_j (accel) or x_j and a_j (update):
 # 4 and 6 loads whose addresses scatter over tens of cache lines per warp.  Kept as 16-byte
 # records (xp = (x, P), ap4 = (a_p, 0)) read by one 128-bit load each (gather.gather16), the same
 # bytes come in 1 and 2 load instructions (docs/performance.md, session 17).  The arithmetic is
-# that of pressure_accel_coef and of session 16's vec3 / float sweep, term for term: the results
-# were the same to the bit (CPU), and the step 7.6 % faster at 1 M on the H200.
+# that of session 16's vec3 / float kernels (pressure_accel_coef, pressure_update_coef), term for
+# term: the results were the same to the bit (CPU), and the step 7.6 % faster at 1 M on the H200.
+
+
+@wp.func
+def accel_from_records(
+    i: int,
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    pair_coef: wp.array(dtype=float),
+    xp: wp.array(dtype=wp.vec4),
+    gw: wp.array(dtype=wp.vec3),
+) -> wp.vec3:
+    """a_p of SPEC (8) from the kept scalars c_ij = m_j (dW/dr) / r (m_j grad W_ij = c_ij x_ij)
+    and the (x, P) records: x_j and P_j in one 16-byte gather per pair, 4 B of c_ij streamed
+    (pressure_accel's x, h, m and its spline not needed)."""
+    ri = xp[i]
+    xi = xyz(ri)
+    Pi = ri[3]
+    acc = -2.0 * Pi * gw[i]
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
+        rj = gather16(xp, nbr[k])
+        acc -= ((Pi + rj[3]) * pair_coef[k]) * (xi - xyz(rj))
+    return acc
 
 
 @wp.kernel
@@ -756,19 +747,29 @@ def pressure_accel_packed(
     active: wp.array(dtype=wp.int32),
     ap4: wp.array(dtype=wp.vec4),
 ):
-    """pressure_accel_coef with x_j and P_j from one 16-byte record; a_p written padded (the
-    sweeps' a_p; the final one after the solve is pressure_accel_coef's)."""
+    """A sweep's a_p (accel_from_records), written padded for pressure_update_packed's gathers.
+    ``active``: as pressure_accel."""
     if active[0] == 0:
         return
     i = wp.tid()
-    ri = xp[i]
-    xi = xyz(ri)
-    Pi = ri[3]
-    acc = -2.0 * Pi * gw[i]
-    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
-        rj = gather16(xp, nbr[k])
-        acc -= ((Pi + rj[3]) * pair_coef[k]) * (xi - xyz(rj))
+    acc = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, gw)
     ap4[i] = wp.vec4(acc[0], acc[1], acc[2], 0.0)
+
+
+@wp.kernel
+def pressure_accel_final_packed(
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    pair_coef: wp.array(dtype=float),
+    xp: wp.array(dtype=wp.vec4),
+    gw: wp.array(dtype=wp.vec3),
+    a_p: wp.array(dtype=wp.vec3),
+):
+    """The solve's final a_p (accel_from_records) for integrate_kernel: xp holds the final P
+    (pressure_update_packed and restore_best_kernel keep it current)."""
+    i = wp.tid()
+    a_p[i] = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, gw)
 
 
 @wp.kernel
@@ -1072,13 +1073,17 @@ def restore_best_kernel(
     omega: wp.array(dtype=float),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
+    xp: wp.array(dtype=wp.vec4),
 ):
-    """After an unconverged solve: its best iterate instead of the last (pressure_convergence_kernel)."""
+    """After an unconverged solve: its best iterate instead of the last (pressure_convergence_kernel);
+    its P also into the (x, P) records the final acceleration reads (pressure_accel_final_packed)."""
     i = wp.tid()
     if improved[1] == 1:
         pb = p_best[i]
         p[i] = pb
-        pw[i] = pressure_term(pb, rho[i], omega[i])
+        P = pressure_term(pb, rho[i], omega[i])
+        pw[i] = P
+        xp[i][3] = P
 
 
 @wp.kernel

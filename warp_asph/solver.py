@@ -196,7 +196,7 @@ class Solver:
         eta = ETA[model.dim]
         per = (np.pi * eta**2 if model.dim == 2 else 4.0 / 3.0 * np.pi * eta**3) + 1.0
         #: what the pressure sweeps keep per pair from iisph_setup: 2 = the scalar m_j (dW/dr) / r
-        #: (iisph.pressure_accel_coef, the default), 0 = nothing, the kernel gradient evaluated
+        #: (iisph.pressure_accel_packed and its family, the default), 0 = nothing, the kernel gradient evaluated
         #: again in every sweep (pressure_accel: the reference of tests/test_pair_gradients.py);
         #: WARP_ASPH_PAIR_GRAD=0/2.  Mode 1 (the vec3 m_j grad W_ij) was removed in session 8:
         #: 28 % slower per step than 2 at 1 M on the H200 (docs/performance.md, session 7)
@@ -468,7 +468,8 @@ class Solver:
         if self.pair_mode == 2:
             if packed:
                 return launch(iisph.pressure_accel_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw, active], outputs=[state.ap4], device=dev, record_cmd=record)
-            return launch(iisph.pressure_accel_coef, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.x, state.pw, state.gw, active], outputs=[state.a_p], device=dev, record_cmd=record)
+            # the final a_p after the solve (xp's P is the final one)
+            return launch(iisph.pressure_accel_final_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw], outputs=[state.a_p], device=dev, record_cmd=record)
         return launch(
             iisph.pressure_accel,
             dim=state.n,
@@ -542,7 +543,7 @@ class Solver:
         else:
             wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
         # an unconverged solve hands back its best iterate (iisph.pressure_convergence_kernel)
-        launch(iisph.restore_best_kernel, dim=state.n, inputs=[self.best_flags, state.p_best, state.rho, state.omega], outputs=[state.p, state.pw], device=dev)
+        launch(iisph.restore_best_kernel, dim=state.n, inputs=[self.best_flags, state.p_best, state.rho, state.omega], outputs=[state.p, state.pw, state.xp], device=dev)
 
     def _finish_step(self, state: ParticleArrays) -> None:
         """Final pressure acceleration, integration, walls."""
