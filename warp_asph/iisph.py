@@ -943,13 +943,28 @@ def dt_control_kernel(
 
 
 @wp.kernel
-def pressure_loop_start_kernel(it: wp.array(dtype=wp.int32), flag: wp.array(dtype=wp.int32), best: wp.array(dtype=float), improved: wp.array(dtype=wp.int32)):
-    it[0] = 0
-    flag[0] = 1
-    best[0] = 1.0e30
-    best[1] = 0.0
-    improved[0] = 0
-    improved[1] = 0
+def pressure_loop_start_kernel(
+    it: wp.array(dtype=wp.int32),
+    flag: wp.array(dtype=wp.int32),
+    best: wp.array(dtype=float),
+    improved: wp.array(dtype=wp.int32),
+    err_sum: wp.array(dtype=wp.float64),
+    err_max: wp.array(dtype=float),
+):
+    """The solve's loop state, and the error slots cleared (one thread per slot, ERROR_SLOTS
+    threads: what two memsets did before; each sweep's convergence check clears them again)."""
+    k = wp.tid()
+    err_sum[k] = wp.float64(0.0)
+    err_sum[ERROR_SLOTS + k] = wp.float64(0.0)
+    err_sum[2 * ERROR_SLOTS + k] = wp.float64(0.0)
+    err_max[k] = 0.0
+    if k == 0:
+        it[0] = 0
+        flag[0] = 1
+        best[0] = 1.0e30
+        best[1] = 0.0
+        improved[0] = 0
+        improved[1] = 0
 
 
 @wp.kernel

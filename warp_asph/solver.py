@@ -525,10 +525,9 @@ class Solver:
         cost nothing and idle sweeps would not be free: capture_while as it is.
         """
         dev = self.model.device
-        launch(iisph.pressure_loop_start_kernel, dim=1, outputs=[self.it, self.loop_flag, self.best_err, self.best_flags], device=dev)
-        # the error slots start at zero; each sweep's convergence check clears them again
-        self.err_sum.zero_()
-        self.err_max.zero_()
+        # the loop state and the error slots (the slots start at zero; each sweep's convergence
+        # check clears them again)
+        launch(iisph.pressure_loop_start_kernel, dim=int(iisph.ERROR_SLOTS), outputs=[self.it, self.loop_flag, self.best_err, self.best_flags, self.err_sum, self.err_max], device=dev)
         if self.solve_batch > 1 and not wp.get_device(dev).is_capturing:
             # the sweep's four launches recorded once per solve and replayed: a replay skips
             # wp.launch's packing of the arguments (14-24 of them), 0.1-0.15 ms of host time
