@@ -10,13 +10,17 @@ object), a scalar of another value, and every struct (a struct's fields may have
 place since).  Then it replays the launch.  The kernel sees exactly the arguments ``wp.launch``
 would have given it.  Launches from other threads, of generic kernels, or with
 ``record_cmd=True`` go through ``wp.launch`` itself.
+
+The recorded launch holds the arguments it was last given (``wp.Launch`` keeps them), so an
+array replaced since stays allocated until that kernel is launched again or ``clear`` is called
+(``solver.Solver`` does when it is made).
 """
 
 from __future__ import annotations
 
+import operator
 import os
 import threading
-import weakref
 
 import warp as wp
 
@@ -24,42 +28,50 @@ import warp as wp
 #: call, docs/performance.md session 17; results are the same either way)
 REPLAY = os.environ.get("WARP_ASPH_REPLAY_LAUNCHES", "1") != "0"
 
-#: scalar argument types compared by value (anything else, structs and vectors included, is
-#: repacked at every launch)
+#: scalar argument types compared by value (anything else that is not the same object, structs
+#: and vectors included, is repacked)
 _SCALARS = (int, float, bool)
 
 _cache: dict = {}
+_devices: dict = {}
 _main = threading.main_thread()
 
 
 def launch(kernel, dim, inputs=(), outputs=(), device=None, block_dim=None, record_cmd: bool = False):
     """As ``wp.launch(kernel, dim, inputs, outputs, device=device, block_dim=block_dim)``."""
-    if record_cmd or not REPLAY or getattr(kernel, "is_generic", False) or threading.current_thread() is not _main:
+    if record_cmd or not REPLAY or kernel.is_generic or threading.current_thread() is not _main:
         return wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device, block_dim=block_dim, record_cmd=record_cmd)
     if _empty(dim):
         # wp.launch returns without launching (and without a Launch to record)
         return None
-    dev = wp.get_device(device)
+    dev = _devices.get(device) if isinstance(device, str) or device is None else None
+    if dev is None:
+        dev = wp.get_device(device)
+        if isinstance(device, str) or device is None:
+            _devices[device] = dev
     args = (*inputs, *outputs)
     key = (kernel, dev.alias, block_dim)
     entry = _cache.get(key)
     if entry is None or len(entry[1]) != len(args):
         cmd = wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=dev, block_dim=block_dim, record_cmd=True)
-        entry = (cmd, [_mark(a) for a in args])
-        _cache[key] = entry
+        # the arguments that are neither arrays nor plain scalars (structs, vectors): repacked always
+        always = tuple(i for i, a in enumerate(args) if not (isinstance(a, wp.array) or type(a) in _SCALARS))
+        _cache[key] = (cmd, list(args), always)
     else:
-        cmd, seen = entry
+        cmd, prev, always = entry
         cmd.set_dim(dim)
-        for i, a in enumerate(args):
-            s = seen[i]
-            if isinstance(a, wp.array):
-                if s is not None and type(s) is weakref.ReferenceType and s() is a:
+        # fast path: every argument the very object of last time
+        if not all(map(operator.is_, args, prev)):
+            for i, a in enumerate(args):
+                p = prev[i]
+                if a is p or (type(a) in _SCALARS and type(p) is type(a) and p == a):
                     continue
-            elif type(a) in _SCALARS:
-                if type(s) is tuple and s[0] is type(a) and s[1] == a:
-                    continue
-            cmd.set_param_at_index(i, a)
-            seen[i] = _mark(a)
+                cmd.set_param_at_index(i, a)
+                prev[i] = a
+        # a struct may have been changed in place since (or be another one of the same type)
+        for i in always:
+            cmd.set_param_at_index(i, args[i])
+            prev[i] = args[i]
     cmd.launch()
     return None
 
@@ -70,17 +82,7 @@ def _empty(dim) -> bool:
     return any(int(d) <= 0 for d in dim)
 
 
-def _mark(a):
-    """What the next launch compares an argument with: a weak reference to an array (it may be
-    freed meanwhile), (type, value) of a scalar, None (always repacked) for anything else."""
-    if isinstance(a, wp.array):
-        return weakref.ref(a)
-    if type(a) in _SCALARS:
-        return (type(a), a)
-    return None
-
-
 def clear() -> None:
-    """Forget the recorded launches (each holds its module's executable and the arrays it was
+    """Forget the recorded launches (each holds its module's executable and the arguments it was
     last given; solver.Solver clears them when a new solver is made)."""
     _cache.clear()
