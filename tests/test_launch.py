@@ -66,3 +66,21 @@ def test_empty_launch_does_nothing():
     out.zero_()
     launch(_affine, dim=0, inputs=[a, 1.0, 0, p], outputs=[out], device=DEVICE)
     assert not np.any(out.numpy())
+
+
+def test_alternating_call_sites_and_struct_objects():
+    """Two call sites of one kernel alternating with their own arrays and struct objects (the
+    recorded launch is shared): each launch gets its own arguments."""
+    rng = np.random.default_rng(1)
+    hosts = [rng.normal(size=(32, 3)).astype(np.float32) for _ in range(2)]
+    ins = [wp.array(h, dtype=wp.vec3, device=DEVICE) for h in hosts]
+    outs = [wp.zeros(32, dtype=wp.vec3, device=DEVICE) for _ in range(2)]
+    ps = [_Params(), _Params()]
+    ps[0].scale, ps[0].shift = 2.0, wp.vec3(1.0, 0.0, 0.0)
+    ps[1].scale, ps[1].shift = -1.0, wp.vec3(0.0, 0.0, 5.0)
+    for rep in range(3):
+        for c in (0, 1):
+            launch(_affine, dim=32, inputs=[ins[c], 1.5, c, ps[c]], outputs=[outs[c]], device=DEVICE)
+        for c in (0, 1):
+            shift = (1.0, 0.0, 0.0) if c == 0 else (0.0, 0.0, 5.0)
+            assert np.allclose(outs[c].numpy(), _want(hosts[c], 1.5, c, ps[c].scale, shift), atol=1e-5), (rep, c)
