@@ -967,6 +967,61 @@ def pressure_loop_start_kernel(
         improved[1] = 0
 
 
+@wp.func
+def convergence_decide(
+    num: wp.float64,
+    den: wp.float64,
+    res: wp.float64,
+    emax: float,
+    min_iterations: int,
+    max_iterations: int,
+    tolerance: float,
+    accel_tolerance: float,
+    dt: wp.array(dtype=float),
+    it: wp.array(dtype=wp.int32),
+    avg_out: wp.array(dtype=float),
+    max_out: wp.array(dtype=float),
+    flag: wp.array(dtype=wp.int32),
+    best: wp.array(dtype=float),
+    improved: wp.array(dtype=wp.int32),
+):
+    """pressure_convergence_kernel's decision from the slot sums (num, den, res) and the largest
+    error: count the sweep, record the average, keep the best, go on or stop."""
+    tol = tolerance
+    if accel_tolerance > 0.0:
+        dti = dt[0]
+        tol = wp.min(tol, accel_tolerance * dti * dti)
+    n = it[0] + 1
+    it[0] = n
+    avg = float(0.0)
+    avg_res = float(0.0)
+    if den > wp.float64(0.0):
+        avg = float(num / den)
+        # res: sum m (r / kappa_i - e) over the relaxed particles (0 when none is)
+        avg_res = float((num + res) / den)
+    avg_out[0] = avg
+    max_out[0] = emax
+    imp = 0
+    if avg < best[0]:
+        best[0] = avg
+        best[1] = emax
+        imp = 1
+    improved[0] = imp
+    go = 1
+    converged = n >= min_iterations and (avg <= tol or avg_res <= tol)
+    if converged:
+        go = 0
+    elif n >= max_iterations or (n >= DIVERGENCE_MIN_ITERATIONS and avg > DIVERGENCE_FACTOR * best[0]):
+        go = 0
+        it[0] = max_iterations
+        if imp == 0:
+            # hand back the best iterate (restore_best_kernel) and report its errors
+            improved[1] = 1
+            avg_out[0] = best[0]
+            max_out[0] = best[1]
+    flag[0] = go
+
+
 @wp.kernel
 def pressure_convergence_kernel(
     err_sum: wp.array(dtype=wp.float64),
@@ -1036,39 +1091,46 @@ def pressure_convergence_kernel(
         err_sum[2 * ERROR_SLOTS + q] = wp.float64(0.0)
         err_max[q] = 0.0
     if lane == 0:
-        tol = tolerance
-        if accel_tolerance > 0.0:
-            dti = dt[0]
-            tol = wp.min(tol, accel_tolerance * dti * dti)
-        n = it[0] + 1
-        it[0] = n
-        avg = float(0.0)
-        avg_res = float(0.0)
-        if den > wp.float64(0.0):
-            avg = float(num / den)
-            # res: sum m (r / kappa_i - e) over the relaxed particles (0 when none is)
-            avg_res = float((num + res) / den)
-        avg_out[0] = avg
-        max_out[0] = emax
-        imp = 0
-        if avg < best[0]:
-            best[0] = avg
-            best[1] = emax
-            imp = 1
-        improved[0] = imp
-        go = 1
-        converged = n >= min_iterations and (avg <= tol or avg_res <= tol)
-        if converged:
-            go = 0
-        elif n >= max_iterations or (n >= DIVERGENCE_MIN_ITERATIONS and avg > DIVERGENCE_FACTOR * best[0]):
-            go = 0
-            it[0] = max_iterations
-            if imp == 0:
-                # hand back the best iterate (restore_best_kernel) and report its errors
-                improved[1] = 1
-                avg_out[0] = best[0]
-                max_out[0] = best[1]
-        flag[0] = go
+        convergence_decide(num, den, res, emax, min_iterations, max_iterations, tolerance, accel_tolerance, dt, it, avg_out, max_out, flag, best, improved)
+
+
+@wp.kernel
+def pressure_convergence_serial_kernel(
+    err_sum: wp.array(dtype=wp.float64),
+    err_max: wp.array(dtype=float),
+    min_iterations: int,
+    max_iterations: int,
+    tolerance: float,
+    accel_tolerance: float,
+    dt: wp.array(dtype=float),
+    it: wp.array(dtype=wp.int32),
+    avg_out: wp.array(dtype=float),
+    max_out: wp.array(dtype=float),
+    flag: wp.array(dtype=wp.int32),
+    best: wp.array(dtype=float),
+    improved: wp.array(dtype=wp.int32),
+):
+    """pressure_convergence_kernel as one thread, for the CPU: Warp's CPU backend runs a tiled
+    kernel's tile reductions at about 58 us per call (a block of one thread), this loop in
+    a few (docs/performance.md, session 17).  The slots are summed in index order, as the tile
+    reduction does there: the same sums to the bit."""
+    if flag[0] == 0:
+        improved[0] = 0
+        return
+    num = wp.float64(0.0)
+    den = wp.float64(0.0)
+    res = wp.float64(0.0)
+    emax = float(0.0)
+    for q in range(ERROR_SLOTS):
+        num += err_sum[q]
+        den += err_sum[ERROR_SLOTS + q]
+        res += err_sum[2 * ERROR_SLOTS + q]
+        emax = wp.max(emax, err_max[q])
+        err_sum[q] = wp.float64(0.0)
+        err_sum[ERROR_SLOTS + q] = wp.float64(0.0)
+        err_sum[2 * ERROR_SLOTS + q] = wp.float64(0.0)
+        err_max[q] = 0.0
+    convergence_decide(num, den, res, emax, min_iterations, max_iterations, tolerance, accel_tolerance, dt, it, avg_out, max_out, flag, best, improved)
 
 
 @wp.kernel

@@ -498,18 +498,18 @@ class Solver:
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
         cmds.append(launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev, record_cmd=record))
-        # one block: sums the slots, decides, and clears the slots for the next sweep
-        cmds.append(
-            wp.launch_tiled(
-                iisph.pressure_convergence_kernel,
-                dim=[1],
-                inputs=[self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt],
-                outputs=[self.it, self.err_avg, self.err_last_max, self.loop_flag, self.best_err, self.best_flags],
-                block_dim=int(iisph.ERROR_SLOTS),
-                device=dev,
-                record_cmd=record,
+        # one block: sums the slots, decides, and clears the slots for the next sweep (on the CPU
+        # one thread: the tile reductions are slow there)
+        conv_args = [self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt]
+        conv_out = [self.it, self.err_avg, self.err_last_max, self.loop_flag, self.best_err, self.best_flags]
+        if wp.get_device(dev).is_cpu:
+            cmds.append(launch(iisph.pressure_convergence_serial_kernel, dim=1, inputs=conv_args, outputs=conv_out, device=dev, record_cmd=record))
+        else:
+            cmds.append(
+                wp.launch_tiled(
+                    iisph.pressure_convergence_kernel, dim=[1], inputs=conv_args, outputs=conv_out, block_dim=int(iisph.ERROR_SLOTS), device=dev, record_cmd=record
+                )
             )
-        )
         cmds.append(launch(iisph.keep_best_kernel, dim=n, inputs=[self.best_flags, state.p_prev], outputs=[state.p_best], device=dev, record_cmd=record))
         return cmds if record else None
 
