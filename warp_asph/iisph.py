@@ -475,6 +475,7 @@ def iisph_setup(
     kappa_wall: float,
     band: float,
     pair_mode: int,
+    rs: int,
     rho_adv: wp.array(dtype=float),
     a_ii: wp.array(dtype=float),
     p: wp.array(dtype=float),
@@ -541,7 +542,7 @@ def iisph_setup(
     if pair_mode == 2:
         # the packed sweeps' (x, P) record (pressure_accel_packed), written here instead of by a
         # pack pass of its own before the solve
-        xp[i] = wp.vec4(xi[0], xi[1], xi[2], P0)
+        xp[rs * i] = wp.vec4(xi[0], xi[1], xi[2], P0)
 
 
 @wp.kernel
@@ -721,17 +722,18 @@ def accel_from_records(
     nbr: wp.array(dtype=wp.int32),
     pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
+    rs: int,
     gw: wp.array(dtype=wp.vec3),
 ) -> wp.vec3:
     """a_p of SPEC (8) from the kept scalars c_ij = m_j (dW/dr) / r (m_j grad W_ij = c_ij x_ij)
     and the (x, P) records: x_j and P_j in one 16-byte gather per pair, 4 B of c_ij streamed
     (pressure_accel's x, h, m and its spline not needed)."""
-    ri = xp[i]
+    ri = xp[rs * i]
     xi = xyz(ri)
     Pi = ri[3]
     acc = -2.0 * Pi * gw[i]
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
-        rj = gather16(xp, nbr[k])
+        rj = gather16(xp, rs * nbr[k])
         acc -= ((Pi + rj[3]) * pair_coef[k]) * (xi - xyz(rj))
     return acc
 
@@ -743,6 +745,8 @@ def pressure_accel_packed(
     nbr: wp.array(dtype=wp.int32),
     pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
+    rs: int,
+    ra: int,
     gw: wp.array(dtype=wp.vec3),
     active: wp.array(dtype=wp.int32),
     ap4: wp.array(dtype=wp.vec4),
@@ -752,8 +756,8 @@ def pressure_accel_packed(
     if active[0] == 0:
         return
     i = wp.tid()
-    acc = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, gw)
-    ap4[i] = wp.vec4(acc[0], acc[1], acc[2], 0.0)
+    acc = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, rs, gw)
+    ap4[rs * i + ra] = wp.vec4(acc[0], acc[1], acc[2], 0.0)
 
 
 @wp.kernel
@@ -763,13 +767,14 @@ def pressure_accel_final_packed(
     nbr: wp.array(dtype=wp.int32),
     pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
+    rs: int,
     gw: wp.array(dtype=wp.vec3),
     a_p: wp.array(dtype=wp.vec3),
 ):
     """The solve's final a_p (accel_from_records) for integrate_kernel: xp holds the final P
     (pressure_update_packed and restore_best_kernel keep it current)."""
     i = wp.tid()
-    a_p[i] = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, gw)
+    a_p[i] = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, rs, gw)
 
 
 @wp.kernel
@@ -779,6 +784,8 @@ def pressure_update_packed(
     nbr: wp.array(dtype=wp.int32),
     pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
+    rs: int,
+    ra: int,
     m: wp.array(dtype=float),
     rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
@@ -808,17 +815,17 @@ def pressure_update_packed(
     if active[0] == 0:
         return
     i = wp.tid()
-    xi = xyz(xp[i])
-    ai = xyz(ap4[i])
+    xi = xyz(xp[rs * i])
+    ai = xyz(ap4[rs * i + ra])
     acc = float(0.0)
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
-        j = nbr[k]
-        acc += pair_coef[k] * wp.dot(ai - xyz(gather16(ap4, j)), xi - xyz(gather16(xp, j)))
+        j = rs * nbr[k]
+        acc += pair_coef[k] * wp.dot(ai - xyz(gather16(ap4, j + ra)), xi - xyz(gather16(xp, j)))
     gwi = gw[i]
     acc += wp.dot(ai, gwi)
     ki = particle_kappa(gwi, kappa, kappa_wall)
     jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev)
-    xp[i][3] = pw[i]
+    xp[rs * i][3] = pw[i]
 
 
 @wp.kernel
@@ -1148,6 +1155,7 @@ def restore_best_kernel(
     p_best: wp.array(dtype=float),
     rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
+    rs: int,
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
@@ -1160,7 +1168,7 @@ def restore_best_kernel(
         p[i] = pb
         P = pressure_term(pb, rho[i], omega[i])
         pw[i] = P
-        xp[i][3] = P
+        xp[rs * i][3] = P
 
 
 @wp.kernel

@@ -226,12 +226,31 @@ class Solver:
         #: 128-bit load each (iisph.pressure_accel_packed / pressure_update_packed: 7.6 % faster per
         #: step than vec3 / float gathers at 1 M on the H200, docs/performance.md session 17)
         self.packed_gathers = pair_mode == 2
+        #: WARP_ASPH_INTERLEAVED_RECORDS=1: the sweeps' (x, P) and (a_p, 0) records of a particle
+        #: side by side in one 32-byte sector (Solver.records, rec[2 i], rec[2 i + 1]) instead of
+        #: in the two fields xp and ap4, so that the update sweep's two gathers per neighbour
+        #: hit one sector (an A/B for the next device call, docs/performance.md session 17; the
+        #: same results either way)
+        inter = os.environ.get("WARP_ASPH_INTERLEAVED_RECORDS", "0")
+        if inter not in ("0", "1"):
+            raise ValueError(f"WARP_ASPH_INTERLEAVED_RECORDS must be 0 or 1, got {inter}")
+        self.interleaved_records = inter == "1"
+        self._rec = None
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
         self.grid_valid = False
 
     # ------------------------------------------------------------------
+    def records(self, state: ParticleArrays) -> tuple:
+        """(xp, ap4, rs, ra): the arrays holding the sweeps' (x, P) and (a_p, 0) records and their
+        index map, x-record of i at xp[rs i], a-record at ap4[rs i + ra] (interleaved_records)."""
+        if not self.interleaved_records:
+            return state.xp, state.ap4, 1, 0
+        if self._rec is None or self._rec.shape[0] < 2 * state.capacity:
+            self._rec = wp.zeros(2 * state.capacity, dtype=wp.vec4, device=self.model.device)
+        return self._rec, self._rec, 2, 1
+
     @property
     def pair_mode(self) -> int:
         """What the pressure sweeps keep per pair (the neighbour lists allocate for it; see __init__)."""
@@ -403,11 +422,13 @@ class Solver:
         nl = self.nl
         self.density(state)
         self.advect(state)
+        xp, _, rs, _ = self.records(state)
         launch(
             iisph.iisph_setup,
             dim=state.n,
-            inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm_adv, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode],
-            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef, state.xp],
+            inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm_adv, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode,
+                    rs],
+            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef, xp],
             device=m.device,
         )
 
@@ -424,6 +445,7 @@ class Solver:
         build (controller.Adaptivity.distribute).  Session 16: 5.4 reads per adaptive step before
         (the step length, two list sizes, the children asked for, the summary, the statistics)."""
         self._fit_dt_on_device(state, dt_limit)
+        self.records(state)  # allocated outside any capture (interleaved_records)
         if not self.grid_valid:
             # with adaptivity: room for the stage's unchecked first build (Adaptivity.apply)
             self.neighbours(state, headroom=self.adaptivity is not None)
@@ -466,10 +488,11 @@ class Solver:
         active = self._one if active is None else active
         dev = self.model.device
         if self.pair_mode == 2:
+            xp, ap4, rs, ra = self.records(state)
             if packed:
-                return launch(iisph.pressure_accel_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw, active], outputs=[state.ap4], device=dev, record_cmd=record)
+                return launch(iisph.pressure_accel_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, xp, rs, ra, state.gw, active], outputs=[ap4], device=dev, record_cmd=record)
             # the final a_p after the solve (xp's P is the final one)
-            return launch(iisph.pressure_accel_final_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw], outputs=[state.a_p], device=dev, record_cmd=record)
+            return launch(iisph.pressure_accel_final_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, xp, rs, state.gw], outputs=[state.a_p], device=dev, record_cmd=record)
         return launch(
             iisph.pressure_accel,
             dim=state.n,
@@ -491,10 +514,11 @@ class Solver:
         packed = self.packed_gathers
         cmds = [self._pressure_accel(state, self.loop_flag, packed, record)]
         nl = self.nl
-        sweep_args = [state.rho, state.omega, state.gw, state.ap4 if packed else state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation,
+        xp, ap4, rs, ra = self.records(state)
+        sweep_args = [state.rho, state.omega, state.gw, ap4 if packed else state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation,
                       self.relaxation_band, self.loop_flag]
         if packed:
-            kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, state.xp, state.m]
+            kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, xp, rs, ra, state.m]
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
         cmds.append(launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev, record_cmd=record))
@@ -542,7 +566,7 @@ class Solver:
         else:
             wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
         # an unconverged solve hands back its best iterate (iisph.pressure_convergence_kernel)
-        launch(iisph.restore_best_kernel, dim=state.n, inputs=[self.best_flags, state.p_best, state.rho, state.omega], outputs=[state.p, state.pw, state.xp], device=dev)
+        launch(iisph.restore_best_kernel, dim=state.n, inputs=[self.best_flags, state.p_best, state.rho, state.omega, self.records(state)[2]], outputs=[state.p, state.pw, self.records(state)[0]], device=dev)
 
     def _finish_step(self, state: ParticleArrays) -> None:
         """Final pressure acceleration, integration, walls."""
@@ -610,6 +634,7 @@ class Solver:
         self._eps = wp.float64(1e-9 * max(1.0, abs(t_end)))
         if self.reorder and state.n > 1:
             self.reorder_particles(state)
+        self.records(state)  # allocated before the step's capture (interleaved_records)
         # size the neighbour lists on the current state (host-checked build), with
         # headroom for the frame: the loop below cannot grow them
         self.neighbours(state, check=True)
