@@ -173,29 +173,3 @@ def test_allocation_beyond_int32_stays_in_bounds(width):
     assert np.all((end == start) | (end - width < cap))
     assert nl.capped_pairs(int(1.25 * expect), n) < 2**31
 
-
-def _spread(v: int, bits: int, gap: int) -> int:
-    return sum(((v >> b) & 1) << (gap * b) for b in range(bits))
-
-
-@pytest.mark.parametrize("dim", [2, 3])
-def test_reordering_keys_are_morton_codes_of_the_cells(dim):
-    """Solver.reorder_particles sorts by iisph.cell_key_kernel: the Morton code of the particle's
-    cell (bits of x, y[, z] interleaved), or with morton = 0 the linear cell index."""
-    from warp_asph import iisph
-
-    rng = np.random.default_rng(dim)
-    dims = (1000, 1000, 1000) if dim == 3 else (30000, 30000, 1)
-    c = rng.integers(0, dims, size=(500, 3))
-    x = (c + 0.5).astype(np.float32)
-    keys = wp.zeros(500, dtype=wp.int32, device=DEVICE)
-    vals = wp.zeros(500, dtype=wp.int32, device=DEVICE)
-    for morton in (1, 0):
-        wp.launch(iisph.cell_key_kernel, 500, [wp.array(x, dtype=wp.vec3, device=DEVICE), wp.vec3(0.0, 0.0, 0.0), 1.0, *dims, morton], outputs=[keys, vals], device=DEVICE)
-        if morton:
-            bits, gap = (10, 3) if dim == 3 else (15, 2)
-            want = [sum(_spread(int(c[i, a]), bits, gap) << a for a in range(dim)) for i in range(500)]
-        else:
-            want = [(int(c[i, 2]) * dims[1] + int(c[i, 1])) * dims[0] + int(c[i, 0]) for i in range(500)]
-        assert np.array_equal(keys.numpy(), np.array(want)), morton
-        assert np.array_equal(vals.numpy(), np.arange(500))

@@ -949,6 +949,16 @@ def dt_control_kernel(
 # the loops run as wp.capture_while, CUDA graph conditional nodes when captured)
 
 
+@wp.func
+def clear_error_slots(lane: int, stride: int, err_sum: wp.array(dtype=wp.float64), err_max: wp.array(dtype=float)):
+    """Zero the error slots q = lane, lane + stride, ... (err_sum's three rows and err_max)."""
+    for q in range(lane, ERROR_SLOTS, stride):
+        err_sum[q] = wp.float64(0.0)
+        err_sum[ERROR_SLOTS + q] = wp.float64(0.0)
+        err_sum[2 * ERROR_SLOTS + q] = wp.float64(0.0)
+        err_max[q] = 0.0
+
+
 @wp.kernel
 def pressure_loop_start_kernel(
     it: wp.array(dtype=wp.int32),
@@ -961,10 +971,7 @@ def pressure_loop_start_kernel(
     """The solve's loop state, and the error slots cleared (one thread per slot, ERROR_SLOTS
     threads: what two memsets did before; each sweep's convergence check clears them again)."""
     k = wp.tid()
-    err_sum[k] = wp.float64(0.0)
-    err_sum[ERROR_SLOTS + k] = wp.float64(0.0)
-    err_sum[2 * ERROR_SLOTS + k] = wp.float64(0.0)
-    err_max[k] = 0.0
+    clear_error_slots(k, ERROR_SLOTS, err_sum, err_max)
     if k == 0:
         it[0] = 0
         flag[0] = 1
@@ -1049,7 +1056,8 @@ def pressure_convergence_kernel(
 
     One block of ERROR_SLOTS threads (``wp.launch_tiled``): the slot sums are tile reductions,
     and the block zeroes the slots for the next sweep, so the sweep needs no memset before it
-    (``Solver.pressure_solve`` zeroes them once before the loop).  Session 7's H200 profile had
+    (``Solver.pressure_solve``'s loop start zeroes them once).  On the CPU the solver launches
+    pressure_convergence_serial_kernel instead.  Session 7's H200 profile had
     the one-thread version, whose loads waited on one another, at 42-47 us per sweep: 15 % of
     a 100 k step.
 
@@ -1091,12 +1099,7 @@ def pressure_convergence_kernel(
     res = wp.tile_sum(wp.tile_load(err_sum, shape=ERROR_SLOTS, offset=2 * ERROR_SLOTS))[0]
     emax = wp.tile_max(wp.tile_load(err_max, shape=ERROR_SLOTS))[0]
     # every lane has loaded its slots (the reductions are cooperative): clear them for the next sweep
-    stride = wp.block_dim()
-    for q in range(lane, ERROR_SLOTS, stride):
-        err_sum[q] = wp.float64(0.0)
-        err_sum[ERROR_SLOTS + q] = wp.float64(0.0)
-        err_sum[2 * ERROR_SLOTS + q] = wp.float64(0.0)
-        err_max[q] = 0.0
+    clear_error_slots(lane, wp.block_dim(), err_sum, err_max)
     if lane == 0:
         convergence_decide(num, den, res, emax, min_iterations, max_iterations, tolerance, accel_tolerance, dt, it, avg_out, max_out, flag, best, improved)
 
@@ -1117,10 +1120,11 @@ def pressure_convergence_serial_kernel(
     best: wp.array(dtype=float),
     improved: wp.array(dtype=wp.int32),
 ):
-    """pressure_convergence_kernel as one thread, for the CPU: Warp's CPU backend runs a tiled
-    kernel's tile reductions at about 58 us per call (a block of one thread), this loop in
-    a few (docs/performance.md, session 17).  The slots are summed in index order, as the tile
-    reduction does there: the same sums to the bit."""
+    """pressure_convergence_kernel as one thread, for the CPU (the same arguments; the clearing
+    and the decision are the shared functions).  Warp's CPU backend costs a tiled kernel about
+    58 us per sweep even where its tile reductions are not taken (a kernel with both paths and a
+    switch measured 55 us on the CPU), this one 16 us (docs/performance.md, session 17).  The
+    slots are summed in index order, as the tile reduction does there: the same sums to the bit."""
     if flag[0] == 0:
         improved[0] = 0
         return
@@ -1133,10 +1137,7 @@ def pressure_convergence_serial_kernel(
         den += err_sum[ERROR_SLOTS + q]
         res += err_sum[2 * ERROR_SLOTS + q]
         emax = wp.max(emax, err_max[q])
-        err_sum[q] = wp.float64(0.0)
-        err_sum[ERROR_SLOTS + q] = wp.float64(0.0)
-        err_sum[2 * ERROR_SLOTS + q] = wp.float64(0.0)
-        err_max[q] = 0.0
+    clear_error_slots(0, 1, err_sum, err_max)
     convergence_decide(num, den, res, emax, min_iterations, max_iterations, tolerance, accel_tolerance, dt, it, avg_out, max_out, flag, best, improved)
 
 
@@ -1266,28 +1267,6 @@ def end_step_kernel(
     flag[0] = go
 
 
-@wp.func
-def spread_bits_3(v: int) -> int:
-    """The low 10 bits of v, two zero bits after each (a 3-D Morton code's axis part)."""
-    x = v & 0x3FF
-    x = (x | (x << 16)) & 0x030000FF
-    x = (x | (x << 8)) & 0x0300F00F
-    x = (x | (x << 4)) & 0x030C30C3
-    x = (x | (x << 2)) & 0x09249249
-    return x
-
-
-@wp.func
-def spread_bits_2(v: int) -> int:
-    """The low 15 bits of v, one zero bit after each (a 2-D Morton code's axis part)."""
-    x = v & 0x7FFF
-    x = (x | (x << 8)) & 0x00FF00FF
-    x = (x | (x << 4)) & 0x0F0F0F0F
-    x = (x | (x << 2)) & 0x33333333
-    x = (x | (x << 1)) & 0x55555555
-    return x
-
-
 @wp.kernel
 def cell_key_kernel(
     x: wp.array(dtype=wp.vec3),
@@ -1296,24 +1275,16 @@ def cell_key_kernel(
     nx: int,
     ny: int,
     nz: int,
-    morton: int,
     keys: wp.array(dtype=wp.int32),
     values: wp.array(dtype=wp.int32),
 ):
-    """The sort key of the particle's cell for the spatial reordering (Solver.reorder_particles):
-    morton = 1 its Morton code (Z-order: consecutive particles fill compact blocks of cells, so
-    a thread block's neighbours span fewer cache lines; at most 2^10 cells per axis in 3-D,
-    2^15 in 2-D), 0 the linear index (z-major: a block of particles is a row of cells along x)."""
+    """Linear index of the particle's cell (z-major) for the spatial reordering sort.  (Session 17
+    measured Morton order of the same cells on the H200: the same time per sweep at 1 M, so it was
+    taken out again; docs/performance.md.)"""
     i = wp.tid()
     c = (x[i] - lo) * inv_cell
     cx = wp.clamp(int(c[0]), 0, nx - 1)
     cy = wp.clamp(int(c[1]), 0, ny - 1)
     cz = wp.clamp(int(c[2]), 0, nz - 1)
-    if morton == 1:
-        if nz > 1:
-            keys[i] = spread_bits_3(cx) | (spread_bits_3(cy) << 1) | (spread_bits_3(cz) << 2)
-        else:
-            keys[i] = spread_bits_2(cx) | (spread_bits_2(cy) << 1)
-    else:
-        keys[i] = (cz * ny + cy) * nx + cx
+    keys[i] = (cz * ny + cy) * nx + cx
     values[i] = i

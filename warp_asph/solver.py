@@ -47,17 +47,6 @@ REORDER_INTERVAL = int(os.environ.get("WARP_ASPH_REORDER_INTERVAL", "1"))
 if REORDER_INTERVAL < 1:
     raise ValueError(f"WARP_ASPH_REORDER_INTERVAL must be at least 1, got {REORDER_INTERVAL}")
 
-#: the spatial reordering's order (Solver.reorder_particles; WARP_ASPH_SORT_ORDER, an A/B knob):
-#: "linear" (row-major cells, the default) or "morton" (Z-order of the sort cells): the same time per
-#: sweep at 1 M on the H200 (0.398 against 0.389 ms), so linear stays (docs/performance.md, session 17)
-SORT_ORDER = os.environ.get("WARP_ASPH_SORT_ORDER", "linear")
-if SORT_ORDER not in ("morton", "linear"):
-    raise ValueError(f"WARP_ASPH_SORT_ORDER must be morton or linear, got {SORT_ORDER!r}")
-#: the reordering's sort cell as a share of h_max (WARP_ASPH_SORT_CELL, an A/B knob; default 1)
-SORT_CELL = float(os.environ.get("WARP_ASPH_SORT_CELL", "1.0"))
-if not SORT_CELL > 0.0:
-    raise ValueError(f"WARP_ASPH_SORT_CELL must be positive, got {SORT_CELL}")
-
 #: the hash grid's cell as a share of h_max (WARP_ASPH_GRID_CELL; an A/B knob of the list build):
 #: 1 = cells of the largest support, 27 cells per query covering 27 h^3; 0.5 = 125 cells per
 #: query covering 15.6 h^3 (42 % fewer candidates, 4.6 x the cells).  The lists are the same sets.
@@ -222,10 +211,6 @@ class Solver:
         self._one = wp.ones(1, dtype=wp.int32, device=dev)
         #: sweeps per flag read of an eager solve (pressure_solve): SOLVE_BATCH on CUDA, 1 (wp.capture_while) on the CPU
         self.solve_batch = SOLVE_BATCH if wp.get_device(dev).is_cuda else 1
-        #: the sweeps from the kept pair scalars gather x_j, P_j and a_j as 16-byte records, one
-        #: 128-bit load each (iisph.pressure_accel_packed / pressure_update_packed: 7.6 % faster per
-        #: step than vec3 / float gathers at 1 M on the H200, docs/performance.md session 17)
-        self.packed_gathers = pair_mode == 2
         #: WARP_ASPH_INTERLEAVED_RECORDS=1: the sweeps' (x, P) and (a_p, 0) records of a particle
         #: side by side in one 32-byte sector (Solver.records, rec[2 i], rec[2 i + 1]) instead of
         #: in the two fields xp and ap4, so that the update sweep's two gathers per neighbour
@@ -250,6 +235,13 @@ class Solver:
         if self._rec is None or self._rec.shape[0] < 2 * state.capacity:
             self._rec = wp.zeros(2 * state.capacity, dtype=wp.vec4, device=self.model.device)
         return self._rec, self._rec, 2, 1
+
+    @property
+    def packed_gathers(self) -> bool:
+        """The sweeps gather x_j, P_j and a_j as 16-byte records, one 128-bit load each
+        (pair mode 2: iisph.pressure_accel_packed / pressure_update_packed, 7.6 % faster per step
+        than vec3 / float gathers at 1 M on the H200, docs/performance.md session 17)."""
+        return self.pair_mode == 2
 
     @property
     def pair_mode(self) -> int:
@@ -524,16 +516,12 @@ class Solver:
         cmds.append(launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev, record_cmd=record))
         # one block: sums the slots, decides, and clears the slots for the next sweep (on the CPU
         # one thread: the tile reductions are slow there)
-        conv_args = [self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt]
+        conv_in = [self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt]
         conv_out = [self.it, self.err_avg, self.err_last_max, self.loop_flag, self.best_err, self.best_flags]
         if wp.get_device(dev).is_cpu:
-            cmds.append(launch(iisph.pressure_convergence_serial_kernel, dim=1, inputs=conv_args, outputs=conv_out, device=dev, record_cmd=record))
+            cmds.append(launch(iisph.pressure_convergence_serial_kernel, dim=1, inputs=conv_in, outputs=conv_out, device=dev, record_cmd=record))
         else:
-            cmds.append(
-                wp.launch_tiled(
-                    iisph.pressure_convergence_kernel, dim=[1], inputs=conv_args, outputs=conv_out, block_dim=int(iisph.ERROR_SLOTS), device=dev, record_cmd=record
-                )
-            )
+            cmds.append(wp.launch_tiled(iisph.pressure_convergence_kernel, dim=[1], inputs=conv_in, outputs=conv_out, block_dim=int(iisph.ERROR_SLOTS), device=dev, record_cmd=record))
         cmds.append(launch(iisph.keep_best_kernel, dim=n, inputs=[self.best_flags, state.p_prev], outputs=[state.p_best], device=dev, record_cmd=record))
         return cmds if record else None
 
@@ -566,7 +554,8 @@ class Solver:
         else:
             wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
         # an unconverged solve hands back its best iterate (iisph.pressure_convergence_kernel)
-        launch(iisph.restore_best_kernel, dim=state.n, inputs=[self.best_flags, state.p_best, state.rho, state.omega, self.records(state)[2]], outputs=[state.p, state.pw, self.records(state)[0]], device=dev)
+        xp, _, rs, _ = self.records(state)
+        launch(iisph.restore_best_kernel, dim=state.n, inputs=[self.best_flags, state.p_best, state.rho, state.omega, rs], outputs=[state.p, state.pw, xp], device=dev)
 
     def _finish_step(self, state: ParticleArrays) -> None:
         """Final pressure acceleration, integration, walls."""
@@ -690,8 +679,7 @@ class Solver:
         return time, out
 
     def reorder_particles(self, state: ParticleArrays) -> None:
-        """Spatial reordering of every particle array: sort by cell (SORT_CELL x h_max) of the
-        domain box, in SORT_ORDER (linear or Morton; iisph.cell_key_kernel)."""
+        """Spatial reordering of every particle array: sort by cell (size h_max) of the domain box."""
         dev = self.model.device
         n = state.n
         if self._sort_keys is None or self._sort_keys.shape[0] < 2 * state.capacity:
@@ -700,14 +688,11 @@ class Solver:
         fp = self.model.params
         lo = np.array(fp.domain_lo, dtype=np.float64)
         hi = np.array(fp.domain_hi, dtype=np.float64)
-        cell = max(SORT_CELL * float(fp.h_max), 1e-9)
+        cell = max(float(fp.h_max), 1e-9)
         dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
         if self.model.dim == 2:
             dims[2] = 1
-        morton = SORT_ORDER == "morton"
-        # int32 keys: coarser sort cells (Morton: 10 bits per axis in 3-D, 15 in 2-D)
-        axis_cap = (2**10 if self.model.dim == 3 else 2**15) if morton else 2**31
-        while int(np.prod(dims)) >= 2**31 - 1 or int(dims.max()) > axis_cap:
+        while int(np.prod(dims)) >= 2**31 - 1:  # int32 keys: coarser sort cells
             cell *= 2.0
             dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
             if self.model.dim == 2:
@@ -715,7 +700,7 @@ class Solver:
         launch(
             iisph.cell_key_kernel,
             dim=n,
-            inputs=[state.x, fp.domain_lo, 1.0 / cell, int(dims[0]), int(dims[1]), int(dims[2]), 1 if morton else 0],
+            inputs=[state.x, fp.domain_lo, 1.0 / cell, int(dims[0]), int(dims[1]), int(dims[2])],
             outputs=[self._sort_keys, self._sort_values],
             device=dev,
         )
