@@ -99,6 +99,40 @@ def test_batched_eager_solve_gives_the_same_trajectory():
     assert runs[0] == runs[1]
 
 
+def test_solve_over_the_capacity_gives_the_same_trajectory():
+    """The replayed solve graph's launches (Solver.solve_graph: every sweep kernel over the capacity,
+    stopping at the device-side count; the loop as wp.capture_while) against the eager solve, on
+    the adaptive geyser, whose particle count changes between steps while the capacity holds free
+    slots.  CPU: the launches without the capture, the same to the bit.  CUDA: the graph itself,
+    captured once per change of its arrays and replayed, within the GPU's summation-order tolerance."""
+    cuda = wp.get_device(DEVICE).is_cuda
+    runs = []
+    for over in (False, True):
+        sim = Simulation(parse_scene(_geyser()), device=DEVICE)
+        if cuda:
+            sim.solver.host_solve_graph = over
+        else:
+            sim.solver.solve_over_capacity = over
+        counts, its = [], []
+        for _ in range(8 if cuda else 40):
+            its.append(sim.step().iterations)
+            counts.append((sim.state.n, sim.state.capacity))
+        runs.append((sim.particles()["position"] if cuda else _fingerprint(sim), its, counts, sim.solver.solve_graph_captures))
+    (a, its_a, counts_a, _), (b, its_b, counts_b, captures) = runs
+    # the count changed between steps, with free slots past it the whole time
+    assert len({n for n, _ in counts_b}) > 1 and all(c > n for n, c in counts_b), counts_b
+    if cuda:
+        assert 1 <= captures < len(its_b) // 2, captures
+        assert counts_a[-1][0] == counts_b[-1][0]
+        assert max(abs(x - y) for x, y in zip(its_a, its_b)) <= 1, (its_a, its_b)
+        a, b = a.astype(np.float64), b.astype(np.float64)
+        d = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))
+        assert d.min(axis=1).max() < 1e-4 and d.min(axis=0).max() < 1e-4
+        return
+    assert captures == 0
+    assert (a, its_a, counts_a) == (b, its_b, counts_b)
+
+
 def test_refused_splits_are_retried_after_the_capacity_grows():
     """SPEC 8: running out of capacity must never drop a split.  With no free slot at all the stage
     reads the children asked for and grows first (nothing is refused); with fewer free slots than a

@@ -749,13 +749,17 @@ def pressure_accel_packed(
     ra: int,
     gw: wp.array(dtype=wp.vec3),
     active: wp.array(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
     ap4: wp.array(dtype=wp.vec4),
 ):
     """A sweep's a_p (accel_from_records), written padded for pressure_update_packed's gathers.
-    ``active``: as pressure_accel."""
+    ``active``: as pressure_accel.  ``count``: the particles in use (the device-side count): the
+    sweeps may be launched over the capacity (Solver.pressure_solve's replayed graph)."""
     if active[0] == 0:
         return
     i = wp.tid()
+    if i >= count[0]:
+        return
     acc = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, rs, gw)
     ap4[rs * i + ra] = wp.vec4(acc[0], acc[1], acc[2], 0.0)
 
@@ -800,6 +804,7 @@ def pressure_update_packed(
     kappa_wall: float,
     band: float,
     active: wp.array(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
     err_sum: wp.array(dtype=wp.float64),
@@ -811,10 +816,12 @@ def pressure_update_packed(
     vec3 / float gathers, pressure_update_coef, were 7.6 % slower per 1 M step on the H200 and are
     gone; docs/performance.md, session 17).  The new P_i goes into
     xp[i][3] by a 4-byte store: the other threads' gathers of xp read only its x, which no
-    thread changes."""
+    thread changes.  ``count``: as pressure_accel_packed."""
     if active[0] == 0:
         return
     i = wp.tid()
+    if i >= count[0]:
+        return
     xi = xyz(xp[rs * i])
     ai = xyz(ap4[rs * i + ra])
     acc = float(0.0)
@@ -1142,11 +1149,11 @@ def pressure_convergence_serial_kernel(
 
 
 @wp.kernel
-def keep_best_kernel(improved: wp.array(dtype=wp.int32), p_prev: wp.array(dtype=float), p_best: wp.array(dtype=float)):
+def keep_best_kernel(improved: wp.array(dtype=wp.int32), p_prev: wp.array(dtype=float), count: wp.array(dtype=wp.int32), p_best: wp.array(dtype=float)):
     """After the convergence check: copy the iterate the last sweep measured if it was the best
-    so far (pressure_convergence_kernel)."""
+    so far (pressure_convergence_kernel).  ``count``: as pressure_accel_packed."""
     i = wp.tid()
-    if improved[0] == 1:
+    if improved[0] == 1 and i < count[0]:
         p_best[i] = p_prev[i]
 
 
@@ -1157,14 +1164,16 @@ def restore_best_kernel(
     rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
     rs: int,
+    count: wp.array(dtype=wp.int32),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
 ):
     """After an unconverged solve: its best iterate instead of the last (pressure_convergence_kernel);
-    its P also into the (x, P) records the final acceleration reads (pressure_accel_final_packed)."""
+    its P also into the (x, P) records the final acceleration reads (pressure_accel_final_packed).
+    ``count``: as pressure_accel_packed."""
     i = wp.tid()
-    if improved[1] == 1:
+    if improved[1] == 1 and i < count[0]:
         pb = p_best[i]
         p[i] = pb
         P = pressure_term(pb, rho[i], omega[i])

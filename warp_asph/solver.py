@@ -168,9 +168,10 @@ class Solver:
         #: capture the device loop in a CUDA graph (False: run it eagerly, e.g. for debugging;
         #: WARP_ASPH_GRAPH=0 in the environment sets False)
         self.use_graph = os.environ.get("WARP_ASPH_GRAPH", "1") != "0"
-        #: host step on CUDA (adaptive, emitters): capture each step's pressure solve as a graph
-        #: instead of running its loop eagerly, which reads the continue flag once per iteration
-        #: (WARP_ASPH_HOST_SOLVE_GRAPH=1; off by default: an A/B of docs/performance.md, session 13)
+        #: host step on CUDA (adaptive, emitters): the pressure solve as one graph, captured once
+        #: and replayed (solve_graph), instead of the eager loop's batches of recorded sweeps with
+        #: a read of the loop flag after each (WARP_ASPH_HOST_SOLVE_GRAPH=1; off by default until
+        #: measured: docs/performance.md, session 18.  Session 13's version captured a graph per step)
         self.host_solve_graph = os.environ.get("WARP_ASPH_HOST_SOLVE_GRAPH", "0") == "1"
         #: sort the particles by grid cell at the start of every advance_to (memory locality
         #: of neighbour reads; the fluid mixes, the seed order decays)
@@ -202,8 +203,14 @@ class Solver:
         #: the adaptivity operations ran since the last density: the next density sets their
         #: offset rho_bias (iisph.density_pairs_kernel bias_set; controller.Adaptivity._bias)
         self.bias_pending = False
-        #: the last host step's captured pressure solve (host_solve_graph), kept while it may run
+        #: the host step's captured pressure solve (solve_graph) and what it was captured for
         self._host_solve_graph = None
+        self._host_solve_graph_key = None
+        #: captures of that graph so far (one per change of its arrays or constants)
+        self.solve_graph_captures = 0
+        #: run the solve's launches as the graph does (over the capacity, the loop as
+        #: wp.capture_while) without capturing them: the CPU test of the graph's launches
+        self.solve_over_capacity = False
         #: the host step's statistics, read once at its end: iterations, average and largest error
         #: (iisph.step_stats_kernel) and the step in float64 (iisph.fit_dt_limit_kernel)
         self.step_stats = wp.zeros(4, dtype=wp.float64, device=dev)
@@ -443,16 +450,8 @@ class Solver:
             self.neighbours(state, headroom=self.adaptivity is not None)
         self.grid_valid = False
         self._predict(state)
-        if self.host_solve_graph and self.model.device.is_cuda:
-            # the solve's loop as a conditional node of a graph captured for this step (its
-            # particle count changes between adaptive steps): no flag read per iteration
-            with wp.ScopedCapture(device=self.model.device) as cap:
-                self.pressure_solve(state)
-            wp.capture_launch(cap.graph)
-            # kept until the next step's capture (the step's reads have waited for it by then)
-            self._host_solve_graph = cap.graph
-        else:
-            self.pressure_solve(state)
+        # with solve_graph on CUDA: one replayed graph (pressure_solve)
+        self.pressure_solve(state)
         self._finish_step(state)
         launch(iisph.step_stats_kernel, dim=1, inputs=[self.it, self.err_avg, self.err_last_max], outputs=[self.step_stats], device=self.model.device)
         c = None
@@ -471,18 +470,21 @@ class Solver:
         return stats
 
     # ------------------------------------------------------------------
-    def _pressure_accel(self, state: ParticleArrays, active=None, packed: bool = False, record: bool = False):
+    def _pressure_accel(self, state: ParticleArrays, active=None, packed: bool = False, record: bool = False, dim: int | None = None):
         """a_p of SPEC (8) from the kept pressure terms pw (each sweep and the final one).
         ``active``: the sweeps pass the loop flag (nothing once the solve has ended); None: always.
         ``packed``: the sweeps' 16-byte records (packed_gathers): from xp into ap4.
-        ``record``: return the launch as a wp.Launch instead (_pressure_sweep)."""
+        ``record``: return the launch as a wp.Launch instead (_pressure_sweep).
+        ``dim``: the packed sweep's launch size (default n; the capacity in the replayed solve
+        graph, where the kernel stops at the device-side count)."""
         nl = self.nl
         active = self._one if active is None else active
         dev = self.model.device
         if self.pair_mode == 2:
             xp, ap4, rs, ra = self.records(state)
             if packed:
-                return launch(iisph.pressure_accel_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, xp, rs, ra, state.gw, active], outputs=[ap4], device=dev, record_cmd=record)
+                return launch(iisph.pressure_accel_packed, dim=state.n if dim is None else dim, inputs=[nl.start, nl.end, nl.index, nl.coef, xp, rs, ra, state.gw, active, state.count],
+                              outputs=[ap4], device=dev, record_cmd=record)
             # the final a_p after the solve (xp's P is the final one)
             return launch(iisph.pressure_accel_final_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, xp, rs, state.gw], outputs=[state.a_p], device=dev, record_cmd=record)
         return launch(
@@ -494,23 +496,26 @@ class Solver:
             record_cmd=record,
         )
 
-    def _pressure_sweep(self, state: ParticleArrays, record: bool = False):
+    def _pressure_sweep(self, state: ParticleArrays, record: bool = False, over_capacity: bool = False):
         """One Jacobi sweep: a_p, the update, the convergence check, the best iterate kept.
         ``record``: return the four launches as wp.Launch objects instead of launching them
-        (pressure_solve replays them: a replay skips packing the arguments)."""
+        (pressure_solve replays them: a replay skips packing the arguments).
+        ``over_capacity``: launched over the capacity, each kernel stopping at the device-side
+        count (the replayed solve graph; packed sweeps only)."""
         m = self.model
         cfg = m.scene.solver
         dev = m.device
-        n = state.n
-        fp = m.params
         packed = self.packed_gathers
-        cmds = [self._pressure_accel(state, self.loop_flag, packed, record)]
+        n = state.capacity if over_capacity and packed else state.n
+        fp = self._sweep_params()
+        cmds = [self._pressure_accel(state, self.loop_flag, packed, record, dim=n)]
         nl = self.nl
         xp, ap4, rs, ra = self.records(state)
         sweep_args = [state.rho, state.omega, state.gw, ap4 if packed else state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation,
                       self.relaxation_band, self.loop_flag]
         if packed:
             kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, xp, rs, ra, state.m]
+            sweep_args.append(state.count)
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
         cmds.append(launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev, record_cmd=record))
@@ -522,7 +527,7 @@ class Solver:
             cmds.append(launch(iisph.pressure_convergence_serial_kernel, dim=1, inputs=conv_in, outputs=conv_out, device=dev, record_cmd=record))
         else:
             cmds.append(wp.launch_tiled(iisph.pressure_convergence_kernel, dim=[1], inputs=conv_in, outputs=conv_out, block_dim=int(iisph.ERROR_SLOTS), device=dev, record_cmd=record))
-        cmds.append(launch(iisph.keep_best_kernel, dim=n, inputs=[self.best_flags, state.p_prev], outputs=[state.p_best], device=dev, record_cmd=record))
+        cmds.append(launch(iisph.keep_best_kernel, dim=n, inputs=[self.best_flags, state.p_prev, state.count], outputs=[state.p_best], device=dev, record_cmd=record))
         return cmds if record else None
 
     def pressure_solve(self, state: ParticleArrays) -> None:
@@ -537,10 +542,21 @@ class Solver:
         cost nothing and idle sweeps would not be free: capture_while as it is.
         """
         dev = self.model.device
+        if self.solve_graph and not wp.get_device(dev).is_capturing:
+            self._replay_solve_graph(state)
+            return
+        self._pressure_solve_body(state, over_capacity=self.solve_over_capacity)
+
+    def _pressure_solve_body(self, state: ParticleArrays, over_capacity: bool = False) -> None:
+        """pressure_solve's launches (``over_capacity``: every per-particle kernel over the
+        capacity, stopping at the device-side count; the loop as wp.capture_while)."""
+        dev = self.model.device
         # the loop state and the error slots (the slots start at zero; each sweep's convergence
         # check clears them again)
         launch(iisph.pressure_loop_start_kernel, dim=int(iisph.ERROR_SLOTS), outputs=[self.it, self.loop_flag, self.best_err, self.best_flags, self.err_sum, self.err_max], device=dev)
-        if self.solve_batch > 1 and not wp.get_device(dev).is_capturing:
+        if over_capacity:
+            wp.capture_while(self.loop_flag, self._pressure_sweep, state=state, over_capacity=True)
+        elif self.solve_batch > 1 and not wp.get_device(dev).is_capturing:
             # the sweep's four launches recorded once per solve and replayed: a replay skips
             # wp.launch's packing of the arguments (14-24 of them), 0.1-0.15 ms of host time
             # per sweep on the H200 machine (docs/performance.md, session 17)
@@ -555,7 +571,60 @@ class Solver:
             wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
         # an unconverged solve hands back its best iterate (iisph.pressure_convergence_kernel)
         xp, _, rs, _ = self.records(state)
-        launch(iisph.restore_best_kernel, dim=state.n, inputs=[self.best_flags, state.p_best, state.rho, state.omega, rs], outputs=[state.p, state.pw, xp], device=dev)
+        n = state.capacity if over_capacity else state.n
+        launch(iisph.restore_best_kernel, dim=n, inputs=[self.best_flags, state.p_best, state.rho, state.omega, rs, state.count], outputs=[state.p, state.pw, xp], device=dev)
+
+    @property
+    def solve_graph(self) -> bool:
+        """The host step's pressure solve as one CUDA graph, captured once and replayed every step
+        (WARP_ASPH_HOST_SOLVE_GRAPH=1; CUDA, packed sweeps): its kernels run over the capacity and
+        stop at the device-side count, so the particle count may change between replays, and the
+        loop is a conditional node (no host read of the loop flag, no sweeps launched past
+        convergence).  Recaptured when an array it points at or a constant it holds changes
+        (_solve_graph_key)."""
+        return self.host_solve_graph and self.packed_gathers and wp.get_device(self.model.device).is_cuda
+
+    def _solve_graph_key(self, state: ParticleArrays) -> tuple:
+        """What the captured solve holds: the arrays' addresses, the launch size, and the values of
+        its scalar and struct arguments (FluidParams by value: the graph keeps the captured copy)."""
+        xp, ap4, rs, ra = self.records(state)
+        nl = self.nl
+        arrays = (nl.start, nl.end, nl.index, nl.coef, xp, ap4, state.m, state.rho, state.omega, state.gw, state.rho_adv, state.a_ii, state.p, state.pw, state.p_prev, state.p_best,
+                  state.count, self.dt)
+        cfg = self.model.scene.solver
+        return (state.capacity, rs, ra, tuple(a.ptr for a in arrays), self._sweep_params_key(), self.accel_tolerance, self.relaxation_band,
+                cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation, cfg.min_iterations, cfg.max_iterations, cfg.tolerance)
+
+    def _sweep_params_key(self) -> tuple:
+        """The FluidParams values the sweeps get (_sweep_params): every field but h_max."""
+        fp = self.model.params
+        return tuple(tuple(v) if hasattr(v, "__len__") else v for v in (getattr(fp, k) for k in fp._cls.vars if k != "h_max"))
+
+    def _sweep_params(self):
+        """FluidParams for the sweeps: the model's, with h_max = 0.  h_max is the list build's
+        cell, which no kernel of the solve reads, and it changes with nearly every adaptivity
+        stage; a graph holds its structs by value, so the replayed solve graph would be
+        captured again at each change.  Zeroed here (in the eager solve too), a sweep that ever
+        read it would read 0 in every test, not a stale value in the graph alone."""
+        key = self._sweep_params_key()
+        if getattr(self, "_sweep_fp_key", None) != key:
+            fp = self.model.params
+            q = iisph.FluidParams()
+            for k in fp._cls.vars:
+                setattr(q, k, getattr(fp, k))
+            q.h_max = 0.0
+            self._sweep_fp, self._sweep_fp_key = q, key
+        return self._sweep_fp
+
+    def _replay_solve_graph(self, state: ParticleArrays) -> None:
+        """pressure_solve as the replayed graph (solve_graph)."""
+        key = self._solve_graph_key(state)
+        if self._host_solve_graph is None or self._host_solve_graph_key != key:
+            with wp.ScopedCapture(device=self.model.device) as cap:
+                self._pressure_solve_body(state, over_capacity=True)
+            self._host_solve_graph, self._host_solve_graph_key = cap.graph, key
+            self.solve_graph_captures += 1
+        wp.capture_launch(self._host_solve_graph)
 
     def _finish_step(self, state: ParticleArrays) -> None:
         """Final pressure acceleration, integration, walls."""
