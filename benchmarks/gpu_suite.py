@@ -313,6 +313,8 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
     rec.update(mass_summary(sim))
     rec.update(neighbour_statistics(sim.solver, sim.state, rec["iterations_mean"]))
     rec["graph_captures"] = int(getattr(sim.solver, "graph_captures", -1))
+    # the host step's replayed solve graph (WARP_ASPH_HOST_SOLVE_GRAPH=1): captures over the whole run
+    rec["solve_graph_captures"] = int(getattr(sim.solver, "solve_graph_captures", -1))
     rec["memory"] = memory_record(sim, device, pool0)
     rec.update(kernel_profile(sim, profile_steps))
     return rec
@@ -361,6 +363,7 @@ def run_2d(cfg: dict, device, t_end_T: float) -> dict:
         "merges": int(sum(s.merges for s in h)),
         "redistributions": int(sum(s.redistributions for s in h)),
         "mass_drift": (sim.total_mass() - m0) / m0,
+        "solve_graph_captures": int(getattr(sim.solver, "solve_graph_captures", -1)),
     }
     rec.update(mass_summary(sim))
     rec.update(neighbour_statistics(sim.solver, sim.state, rec["iterations_mean"]))
