@@ -133,6 +133,46 @@ def test_solve_over_the_capacity_gives_the_same_trajectory():
     assert (a, its_a, counts_a) == (b, its_b, counts_b)
 
 
+def test_solve_graph_solves_as_the_eager_solve_from_one_state():
+    """One pressure solve from the same state, twice: the eager solve, and the solve as the
+    replayed graph launches it (CUDA: the graph, captured here; CPU: its launches over the
+    capacity without the capture).  A state after splits and merges, with free slots past the
+    count.  CPU: the same to the bit; CUDA: within the float atomics' summation order."""
+    cuda = wp.get_device(DEVICE).is_cuda
+    sim = Simulation(parse_scene(_geyser()), device=DEVICE)
+    for _ in range(12):
+        sim.step()
+    solver, st = sim.solver, sim.state
+    assert st.capacity > st.n
+    solver._fit_dt_on_device(st, float("inf"))
+    solver.records(st)
+    if not solver.grid_valid:
+        solver.neighbours(st)
+    solver._predict(st)
+    names = ("p", "pw", "xp", "ap4", "p_prev", "p_best")
+    start = {k: getattr(st, k).numpy().copy() for k in names}
+    out = []
+    for graph in (False, True):
+        for k in names:
+            getattr(st, k).assign(start[k])
+        if cuda:
+            solver.host_solve_graph = graph
+        else:
+            solver.solve_over_capacity = graph
+        solver.pressure_solve(st)
+        out.append((st.p.numpy()[: st.n].astype(np.float64), int(solver.it.numpy()[0]), float(solver.err_avg.numpy()[0])))
+    solver.host_solve_graph = solver.solve_over_capacity = False
+    (pa, ita, ea), (pb, itb, eb) = out
+    print(f"eager: {ita} sweeps, error {ea:.3e}; graph: {itb} sweeps, error {eb:.3e}; p max {pa.max():.1f} Pa")
+    assert pa.max() > 100.0
+    if cuda:
+        assert solver.solve_graph_captures == 1
+        assert abs(ita - itb) <= 1 and abs(ea - eb) <= 0.05 * max(ea, eb)
+        assert np.abs(pa - pb).max() <= 2e-3 * pa.max()
+        return
+    assert ita == itb and ea == eb and np.array_equal(pa, pb)
+
+
 def test_refused_splits_are_retried_after_the_capacity_grows():
     """SPEC 8: running out of capacity must never drop a split.  With no free slot at all the stage
     reads the children asked for and grows first (nothing is refused); with fewer free slots than a

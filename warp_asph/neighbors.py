@@ -75,8 +75,7 @@ def visit_candidate(
     width: int,
 ) -> int:
     """One hash-grid candidate: if inside the pair support, count it; the count pass keeps the
-    first ``stride`` neighbours in ``scratch`` (row ``row``, entries ``width`` apart: scratch_row;
-    k counts them), the fill pass stores
+    first ``stride`` neighbours in ``scratch`` (row ``row``; k counts them), the fill pass stores
     it at k (``index`` position; the next entry of the same particle is ``width`` further).
     ``xh``: the (x, h) records (NeighbourLists.xh), one 128-bit load per candidate."""
     rj = gather16(xh, j)
@@ -88,19 +87,9 @@ def visit_candidate(
                 wp.atomic_add(overflow, 0, 1)
             return k + width
         if k < stride:
-            scratch[row + k * width] = j
+            scratch[row + k] = j
         return k + 1
     return k
-
-
-@wp.func
-def scratch_row(i: int, stride: int, width: int) -> int:
-    """First entry of particle i's kept list in the count pass's scratch; entry q is at
-    row + width q.  The rows are interleaved by slice lane like the lists themselves (slice
-    s = i // width owns width x stride entries): a warp's 32 lanes keeping their k-th
-    neighbour write one run of consecutive words, where rows of ``stride`` consecutive entries
-    put every lane's write in a sector of its own (and the fill's copy read them so)."""
-    return (i // width) * width * stride + i % width
 
 
 @wp.func
@@ -125,11 +114,11 @@ def fill_kept(
     if c > stride:
         return 0
     k0 = start[i]
-    row = scratch_row(i, stride, width)
+    row = i * stride
     for q in range(c):
         k = k0 + width * q
         if k < capacity:
-            index[k] = scratch[row + width * q]
+            index[k] = scratch[row + q]
         else:
             wp.atomic_add(overflow, 0, 1)
     return 1
@@ -159,7 +148,7 @@ def grid_pass_kernel(
     hi = ri[3]
     if fill_kept(i, fill, start, counts, capacity, stride, scratch, index, overflow, width) == 1:
         return
-    row = scratch_row(i, stride, width)
+    row = i * stride
     k = int(0)
     if fill == 1:
         k = start[i]
@@ -250,7 +239,7 @@ def levels_pass_kernel(
     hi = ri[3]
     if fill_kept(i, fill, start, counts, capacity, stride, scratch, index, overflow, width) == 1:
         return
-    row = scratch_row(i, stride, width)
+    row = i * stride
     k = int(0)
     if fill == 1:
         k = start[i]
@@ -342,10 +331,8 @@ class NeighbourLists:
             #: offsets: beyond 2^31 entries nothing is kept.  WARP_ASPH_KEEP_LISTS=0 keeps nothing
             #: (every list queried twice: the benchmark A/B, docs/performance.md session 7).
             keep = os.environ.get("WARP_ASPH_KEEP_LISTS", "1") != "0"
-            # the rows are slice-interleaved (scratch_row): whole slices of slice x stride entries
-            rows = -(-self.capacity // self.slice) * self.slice
-            self.stride = self.pairs_per_particle if keep and rows * self.pairs_per_particle < 2**31 else 0
-            self.scratch = wp.zeros(max(rows * self.stride, 1), dtype=wp.int32, device=self.device)
+            self.stride = self.pairs_per_particle if keep and self.capacity * self.pairs_per_particle < 2**31 else 0
+            self.scratch = wp.zeros(max(self.capacity * self.stride, 1), dtype=wp.int32, device=self.device)
             #: (x, h) of every particle as one 16-byte record (gather.py), packed by each build
             self.xh = wp.zeros(self.capacity, dtype=wp.vec4, device=self.device)
         if pair_capacity > self.pair_capacity:

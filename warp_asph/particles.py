@@ -136,46 +136,50 @@ class ParticleArrays:
         self.capacity = new_capacity
 
     def permute(self, perm: wp.array, n_new: int | None = None) -> None:
-        """x_new[k] = x_old[perm[k]] for every persistent field, k < n_new (default n), into new
-        arrays (zero beyond n_new: a split's children start from zero in the fields it does not set).
+        """x_new[k] = x_old[perm[k]] for every persistent field, k < n_new (default n), in place;
+        the slots from n_new to the old n are zeroed (a split's children start from zero in the
+        fields it does not set, as every slot past n is).
 
         Reordering (n_new = n) and compaction (n_new < n, perm listing the survivors)
-        are the same gather over the one registry of fields (_gather_fields).
+        are the same gather over the one registry of fields (_gather_fields).  In place, so
+        that a graph captured on these arrays stays valid across a compaction (the host step's
+        replayed pressure solve, Solver.solve_graph: with new arrays per compaction it was
+        captured again after every step with a merge, 454 times in 1,603 steps of a 2-D
+        adaptive run on the H200, docs/performance.md session 18).
         """
-        n = self.n if n_new is None else int(n_new)
-        names = [f.name for f in FIELDS if f.persistent]
-        dsts = {name: wp.zeros_like(getattr(self, name)) for name in names}
-        self._gather_fields(perm, n, lambda name, dtype, q: dsts[name], copy_back=False)
-        for name in names:
-            setattr(self, name, dsts[name])
+        n_old = self.n
+        n = n_old if n_new is None else int(n_new)
+        self._gather_fields(perm, n, self._scratch_of, copy_back=True, n_tail=max(n_old, n))
         self.n = n
         self.count.fill_(n)
 
     def permute_in_place(self, perm: wp.array) -> None:
-        """Reorder every persistent field by ``perm`` (n entries) keeping each array's memory.
+        """Reorder every persistent field by ``perm`` (n entries) keeping each array's memory
+        (permute with n_new = n).
 
         Gather into scratch arrays, then copy back: captured CUDA graphs keep pointing at the
         same buffers (Solver.advance_to reorders between replays).
         """
+        self._gather_fields(perm, self.n, self._scratch_of, copy_back=True)
+
+    def _scratch_of(self, name, dtype, q):
+        """The gathers' scratch array of one dtype and slot of a launch group, reused by every group."""
         if not hasattr(self, "_scratch"):
             self._scratch = {}
+        tmp = self._scratch.get((dtype, q))
+        if tmp is None or tmp.shape[0] < self.capacity:
+            tmp = wp.empty(self.capacity, dtype=dtype, device=self.device)
+            self._scratch[(dtype, q)] = tmp
+        return tmp
 
-        def scratch(name, dtype, q):
-            # one scratch array per dtype and slot of a launch group, reused by every group
-            tmp = self._scratch.get((dtype, q))
-            if tmp is None or tmp.shape[0] < self.capacity:
-                tmp = wp.empty(self.capacity, dtype=dtype, device=self.device)
-                self._scratch[(dtype, q)] = tmp
-            return tmp
-
-        self._gather_fields(perm, self.n, scratch, copy_back=True)
-
-    def _gather_fields(self, perm: wp.array, n: int, dst_of, copy_back: bool) -> None:
+    def _gather_fields(self, perm: wp.array, n: int, dst_of, copy_back: bool, n_tail: int | None = None) -> None:
         """dst_of(name, dtype, slot)[k] = field[perm[k]] for k < n and every persistent field,
         GATHER_WIDTH fields of one dtype per launch (_gather4); ``copy_back``: then dst -> field
-        (_copy4).  5 launches (10 with the copy) for the 15 persistent fields, where one per field
+        (_copy4), and field[k] = 0 for n <= k < ``n_tail`` (a compaction's vacated slots).
+        5 launches (10 with the copy) for the 15 persistent fields, where one per field
         were 15 (30): the adaptivity stage reorders every step and compacts after merges, and at
         small sizes a launch's host cost exceeds its kernel (docs/performance.md, session 16)."""
+        n_tail = n if n_tail is None else int(n_tail)
         groups: dict = {}
         for f in FIELDS:
             if f.persistent:
@@ -191,7 +195,7 @@ class ParticleArrays:
                 dsts += [dsts[0]] * (GATHER_WIDTH - used)
                 launch(_GATHER4[dtype], dim=n, inputs=[perm, used] + srcs, outputs=dsts, device=self.device)
                 if copy_back:
-                    launch(_COPY4[dtype], dim=n, inputs=[used] + dsts, outputs=srcs, device=self.device)
+                    launch(_COPY4[dtype], dim=n_tail, inputs=[used, n] + dsts, outputs=srcs, device=self.device)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         return {f.name: self.numpy(f.name) for f in FIELDS if f.persistent}
@@ -223,11 +227,20 @@ def _gather4(perm: wp.array(dtype=wp.int32), used: int, s0: wp.array(dtype=Any),
 
 
 @wp.kernel
-def _copy4(used: int, s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any), s3: wp.array(dtype=Any),
+def _copy4(used: int, n_keep: int, s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any), s3: wp.array(dtype=Any),
            d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):  # fmt: skip
-    """d_q[i] = s_q[i]."""
+    """d_q[i] = s_q[i] for i < n_keep, zero beyond (a compaction's vacated slots)."""
     i = wp.tid()
-    _move4(i, i, used, s0, s1, s2, s3, d0, d1, d2, d3)
+    if i < n_keep:
+        _move4(i, i, used, s0, s1, s2, s3, d0, d1, d2, d3)
+        return
+    d0[i] = type(d0[i])(0)
+    if used > 1:
+        d1[i] = type(d1[i])(0)
+    if used > 2:
+        d2[i] = type(d2[i])(0)
+    if used > 3:
+        d3[i] = type(d3[i])(0)
 
 
 # the overloads of the persistent dtypes, declared with the module (not added at the first
@@ -239,7 +252,7 @@ _GATHER4: dict = {}
 _COPY4: dict = {}
 for _T in (wp.vec3, float, wp.int32):
     _GATHER4[_T] = wp.overload(_gather4, [wp.array(dtype=wp.int32), int] + [wp.array(dtype=_T)] * 8)
-    _COPY4[_T] = wp.overload(_copy4, [int] + [wp.array(dtype=_T)] * 8)
+    _COPY4[_T] = wp.overload(_copy4, [int, int] + [wp.array(dtype=_T)] * 8)
 del _T
 
 
