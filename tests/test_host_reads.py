@@ -61,7 +61,8 @@ def test_adaptive_step_reads_the_device_at_most_twice(monkeypatch):
     for _ in range(steps):
         st = sim.step()
         changed += bool(st.splits or st.merges or st.redistributions)
-        if batch > 1:
+        if batch > 1 and not sim.solver.solve_graph:
+            # the eager loop on CUDA; the replayed graph (the default there) reads nothing
             solve_reads += -(-st.iterations // batch)
     monkeypatch.setattr(wp.array, "numpy", numpy)
     print(f"{reads[0] / steps:.2f} reads per step, {changed} of {steps} steps with operations, {solve_reads} solve flag reads")
@@ -77,6 +78,7 @@ def test_batched_eager_solve_gives_the_same_trajectory():
     for batch in (1, 4):
         sim = Simulation(parse_scene(_geyser()), device=DEVICE)
         sim.solver.solve_batch = batch
+        sim.solver.host_solve_graph = False  # the eager loop (CUDA's default is the replayed graph)
         if wp.get_device(DEVICE).is_cuda:
             # on the GPU the error sums are float atomics in no fixed order, so runs differ in
             # the last bits from the first step: a few steps, compared within a tolerance

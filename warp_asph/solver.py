@@ -170,9 +170,10 @@ class Solver:
         self.use_graph = os.environ.get("WARP_ASPH_GRAPH", "1") != "0"
         #: host step on CUDA (adaptive, emitters): the pressure solve as one graph, captured once
         #: and replayed (solve_graph), instead of the eager loop's batches of recorded sweeps with
-        #: a read of the loop flag after each (WARP_ASPH_HOST_SOLVE_GRAPH=1; off by default until
-        #: measured: docs/performance.md, session 18.  Session 13's version captured a graph per step)
-        self.host_solve_graph = os.environ.get("WARP_ASPH_HOST_SOLVE_GRAPH", "0") == "1"
+        #: a read of the loop flag after each (WARP_ASPH_HOST_SOLVE_GRAPH=0 for the eager loop;
+        #: H100: 2-D adaptive 1:10 3.59 / 3.56 -> 2.97 / 2.98 ms per step, 3-D 1:10 7.68 -> 6.66 /
+        #: 6.71 ms, docs/performance.md session 18.  Session 13's version captured a graph per step)
+        self.host_solve_graph = os.environ.get("WARP_ASPH_HOST_SOLVE_GRAPH", "1") == "1"
         #: sort the particles by grid cell at the start of every advance_to (memory locality
         #: of neighbour reads; the fluid mixes, the seed order decays)
         self.reorder = True
@@ -560,7 +561,8 @@ class Solver:
             # the sweep's four launches recorded once per solve and replayed: a replay skips
             # wp.launch's packing of the arguments (14-24 of them), 0.1-0.15 ms of host time
             # per sweep on the H200 machine (docs/performance.md, session 17)
-            cmds = self._pressure_sweep(state, record=True)
+            # (a launch of no threads records nothing: none with n = 0, e.g. before an emitter's first layer)
+            cmds = [c for c in self._pressure_sweep(state, record=True) if c is not None]
             while True:
                 for _ in range(self.solve_batch):
                     for cmd in cmds:
