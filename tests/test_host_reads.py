@@ -147,7 +147,6 @@ def test_solve_graph_solves_as_the_eager_solve_from_one_state():
     solver, st = sim.solver, sim.state
     assert st.capacity > st.n
     solver._fit_dt_on_device(st, float("inf"))
-    solver.records(st)
     if not solver.grid_valid:
         solver.neighbours(st)
     solver._predict(st)

@@ -43,29 +43,3 @@ def test_pair_gradient_sweeps_match_reevaluated_ones(monkeypatch, dim, mode):
     assert np.abs(pa - pb).max() < 1e-3 * scale
     xa, xb = a["position"][order_a], b["position"][order_b]
     assert np.abs(xa - xb).max() < 1e-5
-
-
-
-@pytest.mark.parametrize("dim", [2, 3])
-def test_interleaved_records_give_the_same_trajectory(monkeypatch, dim):
-    """The sweeps' (x, P) and (a_p, 0) records side by side in one array (WARP_ASPH_INTERLEAVED_RECORDS=1,
-    Solver.records) against the two fields: only where the records lie changes, so the adaptive
-    runs come out the same (to the bit on the CPU)."""
-    runs = []
-    for flag in ("0", "1"):
-        monkeypatch.setenv("WARP_ASPH_INTERLEAVED_RECORDS", flag)
-        sim = Simulation(parse_scene(_scene(dim)), device=DEVICE)
-        assert sim.solver.interleaved_records == (flag == "1")
-        sim.advance(0.02)
-        runs.append(sim.particles())
-    a, b = runs
-    assert np.ptp(a["mass"]) > 0 and a["pressure"].max() > 100.0
-    oa, ob = np.argsort(a["id"]), np.argsort(b["id"])
-    if DEVICE == "cpu":
-        for key in ("position", "velocity", "pressure", "density", "mass"):
-            assert np.array_equal(a[key][oa], b[key][ob]), key
-    else:
-        # on CUDA two runs of one layout differ in summation order already (test_pair_gradient_sweeps_match_reevaluated_ones)
-        assert len(oa) == len(ob)
-        assert np.abs(a["pressure"][oa].astype(np.float64) - b["pressure"][ob]).max() < 1e-3 * a["pressure"].max()
-        assert np.abs(a["position"][oa] - b["position"][ob]).max() < 1e-5

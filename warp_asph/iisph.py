@@ -475,7 +475,6 @@ def iisph_setup(
     kappa_wall: float,
     band: float,
     pair_mode: int,
-    rs: int,
     rho_adv: wp.array(dtype=float),
     a_ii: wp.array(dtype=float),
     p: wp.array(dtype=float),
@@ -542,7 +541,7 @@ def iisph_setup(
     if pair_mode == 2:
         # the packed sweeps' (x, P) record (pressure_accel_packed), written here instead of by a
         # pack pass of its own before the solve
-        xp[rs * i] = wp.vec4(xi[0], xi[1], xi[2], P0)
+        xp[i] = wp.vec4(xi[0], xi[1], xi[2], P0)
 
 
 @wp.kernel
@@ -722,18 +721,17 @@ def accel_from_records(
     nbr: wp.array(dtype=wp.int32),
     pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
-    rs: int,
     gw: wp.array(dtype=wp.vec3),
 ) -> wp.vec3:
     """a_p of SPEC (8) from the kept scalars c_ij = m_j (dW/dr) / r (m_j grad W_ij = c_ij x_ij)
     and the (x, P) records: x_j and P_j in one 16-byte gather per pair, 4 B of c_ij streamed
     (pressure_accel's x, h, m and its spline not needed)."""
-    ri = xp[rs * i]
+    ri = xp[i]
     xi = xyz(ri)
     Pi = ri[3]
     acc = -2.0 * Pi * gw[i]
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
-        rj = gather16(xp, rs * nbr[k])
+        rj = gather16(xp, nbr[k])
         acc -= ((Pi + rj[3]) * pair_coef[k]) * (xi - xyz(rj))
     return acc
 
@@ -745,8 +743,6 @@ def pressure_accel_packed(
     nbr: wp.array(dtype=wp.int32),
     pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
-    rs: int,
-    ra: int,
     gw: wp.array(dtype=wp.vec3),
     active: wp.array(dtype=wp.int32),
     count: wp.array(dtype=wp.int32),
@@ -760,8 +756,8 @@ def pressure_accel_packed(
     i = wp.tid()
     if i >= count[0]:
         return
-    acc = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, rs, gw)
-    ap4[rs * i + ra] = wp.vec4(acc[0], acc[1], acc[2], 0.0)
+    acc = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, gw)
+    ap4[i] = wp.vec4(acc[0], acc[1], acc[2], 0.0)
 
 
 @wp.kernel
@@ -771,14 +767,13 @@ def pressure_accel_final_packed(
     nbr: wp.array(dtype=wp.int32),
     pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
-    rs: int,
     gw: wp.array(dtype=wp.vec3),
     a_p: wp.array(dtype=wp.vec3),
 ):
     """The solve's final a_p (accel_from_records) for integrate_kernel: xp holds the final P
     (pressure_update_packed and restore_best_kernel keep it current)."""
     i = wp.tid()
-    a_p[i] = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, rs, gw)
+    a_p[i] = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, gw)
 
 
 @wp.kernel
@@ -788,8 +783,6 @@ def pressure_update_packed(
     nbr: wp.array(dtype=wp.int32),
     pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
-    rs: int,
-    ra: int,
     m: wp.array(dtype=float),
     rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
@@ -822,17 +815,17 @@ def pressure_update_packed(
     i = wp.tid()
     if i >= count[0]:
         return
-    xi = xyz(xp[rs * i])
-    ai = xyz(ap4[rs * i + ra])
+    xi = xyz(xp[i])
+    ai = xyz(ap4[i])
     acc = float(0.0)
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
-        j = rs * nbr[k]
-        acc += pair_coef[k] * wp.dot(ai - xyz(gather16(ap4, j + ra)), xi - xyz(gather16(xp, j)))
+        j = nbr[k]
+        acc += pair_coef[k] * wp.dot(ai - xyz(gather16(ap4, j)), xi - xyz(gather16(xp, j)))
     gwi = gw[i]
     acc += wp.dot(ai, gwi)
     ki = particle_kappa(gwi, kappa, kappa_wall)
     jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev)
-    xp[rs * i][3] = pw[i]
+    xp[i][3] = pw[i]
 
 
 @wp.kernel
@@ -1163,7 +1156,6 @@ def restore_best_kernel(
     p_best: wp.array(dtype=float),
     rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
-    rs: int,
     count: wp.array(dtype=wp.int32),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
@@ -1178,7 +1170,7 @@ def restore_best_kernel(
         p[i] = pb
         P = pressure_term(pb, rho[i], omega[i])
         pw[i] = P
-        xp[rs * i][3] = P
+        xp[i][3] = P
 
 
 @wp.kernel

@@ -219,16 +219,6 @@ class Solver:
         self._one = wp.ones(1, dtype=wp.int32, device=dev)
         #: sweeps per flag read of an eager solve (pressure_solve): SOLVE_BATCH on CUDA, 1 (wp.capture_while) on the CPU
         self.solve_batch = SOLVE_BATCH if wp.get_device(dev).is_cuda else 1
-        #: WARP_ASPH_INTERLEAVED_RECORDS=1: the sweeps' (x, P) and (a_p, 0) records of a particle
-        #: side by side in one 32-byte sector (Solver.records, rec[2 i], rec[2 i + 1]) instead of
-        #: in the two fields xp and ap4, so that the update sweep's two gathers per neighbour
-        #: hit one sector (an A/B for the next device call, docs/performance.md session 17; the
-        #: same results either way)
-        inter = os.environ.get("WARP_ASPH_INTERLEAVED_RECORDS", "0")
-        if inter not in ("0", "1"):
-            raise ValueError(f"WARP_ASPH_INTERLEAVED_RECORDS must be 0 or 1, got {inter}")
-        self.interleaved_records = inter == "1"
-        self._rec = None
         #: the adaptivity stage (adaptivity/controller.py), or None for uniform particles
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
@@ -236,13 +226,10 @@ class Solver:
 
     # ------------------------------------------------------------------
     def records(self, state: ParticleArrays) -> tuple:
-        """(xp, ap4, rs, ra): the arrays holding the sweeps' (x, P) and (a_p, 0) records and their
-        index map, x-record of i at xp[rs i], a-record at ap4[rs i + ra] (interleaved_records)."""
-        if not self.interleaved_records:
-            return state.xp, state.ap4, 1, 0
-        if self._rec is None or self._rec.shape[0] < 2 * state.capacity:
-            self._rec = wp.zeros(2 * state.capacity, dtype=wp.vec4, device=self.model.device)
-        return self._rec, self._rec, 2, 1
+        """(xp, ap4): the sweeps' (x, P) and (a_p, 0) records.  (Session 17's knob that kept both
+        records of a particle side by side in one 32-byte sector measured slower on the H200 and is
+        gone: docs/performance.md, session 18.)"""
+        return state.xp, state.ap4
 
     @property
     def packed_gathers(self) -> bool:
@@ -422,12 +409,11 @@ class Solver:
         nl = self.nl
         self.density(state)
         self.advect(state)
-        xp, _, rs, _ = self.records(state)
+        xp, _ = self.records(state)
         launch(
             iisph.iisph_setup,
             dim=state.n,
-            inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm_adv, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode,
-                    rs],
+            inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm_adv, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode],
             outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef, xp],
             device=m.device,
         )
@@ -445,7 +431,6 @@ class Solver:
         build (controller.Adaptivity.distribute).  Session 16: 5.4 reads per adaptive step before
         (the step length, two list sizes, the children asked for, the summary, the statistics)."""
         self._fit_dt_on_device(state, dt_limit)
-        self.records(state)  # allocated outside any capture (interleaved_records)
         if not self.grid_valid:
             # with adaptivity: room for the stage's unchecked first build (Adaptivity.apply)
             self.neighbours(state, headroom=self.adaptivity is not None)
@@ -482,12 +467,12 @@ class Solver:
         active = self._one if active is None else active
         dev = self.model.device
         if self.pair_mode == 2:
-            xp, ap4, rs, ra = self.records(state)
+            xp, ap4 = self.records(state)
             if packed:
-                return launch(iisph.pressure_accel_packed, dim=state.n if dim is None else dim, inputs=[nl.start, nl.end, nl.index, nl.coef, xp, rs, ra, state.gw, active, state.count],
+                return launch(iisph.pressure_accel_packed, dim=state.n if dim is None else dim, inputs=[nl.start, nl.end, nl.index, nl.coef, xp, state.gw, active, state.count],
                               outputs=[ap4], device=dev, record_cmd=record)
             # the final a_p after the solve (xp's P is the final one)
-            return launch(iisph.pressure_accel_final_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, xp, rs, state.gw], outputs=[state.a_p], device=dev, record_cmd=record)
+            return launch(iisph.pressure_accel_final_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, xp, state.gw], outputs=[state.a_p], device=dev, record_cmd=record)
         return launch(
             iisph.pressure_accel,
             dim=state.n,
@@ -511,11 +496,11 @@ class Solver:
         fp = self._sweep_params()
         cmds = [self._pressure_accel(state, self.loop_flag, packed, record, dim=n)]
         nl = self.nl
-        xp, ap4, rs, ra = self.records(state)
+        xp, ap4 = self.records(state)
         sweep_args = [state.rho, state.omega, state.gw, ap4 if packed else state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation,
                       self.relaxation_band, self.loop_flag]
         if packed:
-            kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, xp, rs, ra, state.m]
+            kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, xp, state.m]
             sweep_args.append(state.count)
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
@@ -572,9 +557,9 @@ class Solver:
         else:
             wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
         # an unconverged solve hands back its best iterate (iisph.pressure_convergence_kernel)
-        xp, _, rs, _ = self.records(state)
+        xp, _ = self.records(state)
         n = state.capacity if over_capacity else state.n
-        launch(iisph.restore_best_kernel, dim=n, inputs=[self.best_flags, state.p_best, state.rho, state.omega, rs, state.count], outputs=[state.p, state.pw, xp], device=dev)
+        launch(iisph.restore_best_kernel, dim=n, inputs=[self.best_flags, state.p_best, state.rho, state.omega, state.count], outputs=[state.p, state.pw, xp], device=dev)
 
     @property
     def solve_graph(self) -> bool:
@@ -589,12 +574,12 @@ class Solver:
     def _solve_graph_key(self, state: ParticleArrays) -> tuple:
         """What the captured solve holds: the arrays' addresses, the launch size, and the values of
         its scalar and struct arguments (FluidParams by value: the graph keeps the captured copy)."""
-        xp, ap4, rs, ra = self.records(state)
+        xp, ap4 = self.records(state)
         nl = self.nl
         arrays = (nl.start, nl.end, nl.index, nl.coef, xp, ap4, state.m, state.rho, state.omega, state.gw, state.rho_adv, state.a_ii, state.p, state.pw, state.p_prev, state.p_best,
                   state.count, self.dt)
         cfg = self.model.scene.solver
-        return (state.capacity, rs, ra, tuple(a.ptr for a in arrays), self._sweep_params_key(), self.accel_tolerance, self.relaxation_band,
+        return (state.capacity, tuple(a.ptr for a in arrays), self._sweep_params_key(), self.accel_tolerance, self.relaxation_band,
                 cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation, cfg.min_iterations, cfg.max_iterations, cfg.tolerance)
 
     def _sweep_params_key(self) -> tuple:
@@ -694,7 +679,6 @@ class Solver:
         self._eps = wp.float64(1e-9 * max(1.0, abs(t_end)))
         if self.reorder and state.n > 1:
             self.reorder_particles(state)
-        self.records(state)  # allocated before the step's capture (interleaved_records)
         # size the neighbour lists on the current state (host-checked build), with
         # headroom for the frame: the loop below cannot grow them
         self.neighbours(state, check=True)
