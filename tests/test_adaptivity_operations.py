@@ -170,7 +170,10 @@ def test_blending_particles_are_excluded():
 
 
 def test_compaction_moves_every_persistent_field():
-    st = ParticleArrays(10, DEVICE)
+    """Compaction (permute with fewer survivors) moves every persistent field, in place (captured
+    graphs point at the arrays: Solver.solve_graph), and zeroes the vacated slots (a split's
+    children start from zero in the fields it does not set)."""
+    st = ParticleArrays(12, DEVICE)
     n = 10
     rng = np.random.default_rng(0)
     data = {"x": rng.normal(size=(n, 3)), "v": rng.normal(size=(n, 3)), "m": rng.uniform(1, 2, n), "id": np.arange(n) + 100}
@@ -179,7 +182,8 @@ def test_compaction_moves_every_persistent_field():
             shape = (n, 3) if f.dtype is wp.vec3 else (n,)
             data[f.name] = rng.integers(0, 1000, size=shape) if f.dtype is wp.int32 else rng.normal(size=shape)
     st.set_from_numpy(data)
-    before = st.state_dict()
+    before = {k: v.copy() for k, v in st.state_dict().items()}  # (on the CPU .numpy() is a view)
+    ptrs = {f.name: getattr(st, f.name).ptr for f in FIELDS if f.persistent}
     keep = np.array([0, 2, 3, 7, 9], dtype=np.int32)
     st.permute(wp.array(keep, dtype=wp.int32, device=DEVICE), len(keep))
     after = st.state_dict()
@@ -187,6 +191,8 @@ def test_compaction_moves_every_persistent_field():
     for f in FIELDS:
         if f.persistent:
             assert np.array_equal(after[f.name], before[f.name][keep]), f.name
+            assert getattr(st, f.name).ptr == ptrs[f.name], f.name
+            assert not np.any(getattr(st, f.name).numpy()[5:]), f.name
 
 
 def test_reordering_moves_every_persistent_field_and_keeps_the_buffers():
