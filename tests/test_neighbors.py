@@ -20,7 +20,7 @@ def _lists(model, solver, st, width, levels=None):
     h_min, h_max = model.h_min, model.params.h_max
     lv = solver.levels if levels is None and 0.0 < h_min < 0.5 * h_max else None
     if nl is not solver.nl or levels is not None:
-        nl.build(solver.grid, st.x, st.h, st.n, h_max, True, levels=lv)
+        nl.build(solver.one_grid, st.x, st.h, st.n, h_max, True, levels=lv)
     return nl
 
 
@@ -128,7 +128,7 @@ def test_overflowing_lists_are_cut_in_bounds_and_counted(width):
     cap = full // 2
     nl.pair_capacity = cap  # pretend the array holds half the pairs (its real size is larger)
     nl.overflow.zero_()
-    nl.build(solver.grid, st.x, st.h, n, model.params.h_max, check=False)
+    nl.build(solver.one_grid, st.x, st.h, n, model.params.h_max, check=False)
     start, end, positions, kept = _layout(nl, n, cap)
     assert np.all((0 <= start) & (start <= cap) & (kept <= lengths))
     assert all(p.size == 0 or p[-1] < cap for p in positions)
@@ -173,3 +173,55 @@ def test_allocation_beyond_int32_stays_in_bounds(width):
     assert np.all((end == start) | (end - width < cap))
     assert nl.capped_pairs(int(1.25 * expect), n) < 2**31
 
+
+
+@pytest.mark.parametrize("cell", [1.0, 0.5, 0.34])
+@pytest.mark.parametrize("box", ["wide", "tight"])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_dense_cells_find_every_neighbour(dim, box, cell):
+    """The dense grid's rows (neighbors.DenseCells, cells_pass_kernel) find the brute-force lists, for
+    mixed sizes and cells of 1, 1/2 and 1/3 h_max: in a box 20 m wide around a 1 m block (too many
+    cells: DenseCells coarsens them) and in a box that fits the block, with particles on and a
+    little outside its walls (clamped into the edge cells).  And in fewer candidates than the
+    hash grid's 27 cells once the cells are finer than h_max."""
+    from warp_asph.neighbors import DenseCells
+
+    model, solver, st, rng = _random_state(dim, 700, seed=40 + dim)
+    n = st.n
+    x = st.numpy("x").astype(np.float64)
+    if box == "tight":
+        lo, hi = np.zeros(3), np.where(np.arange(3) < dim, 1.0, 0.0)
+        # a few particles on the walls and up to 1 mm outside (the walls' clamp allows a margin)
+        k = rng.choice(n, 40, replace=False)
+        axis = rng.integers(0, dim, size=40)
+        x[k, axis] = np.where(rng.random(40) < 0.5, -1e-3 * rng.random(40), 1.0 + 1e-3 * rng.random(40))
+        xa = st.x.numpy()
+        xa[:n] = x
+        st.x.assign(xa)
+    else:
+        lo, hi = np.full(3, -10.0), np.where(np.arange(3) < dim, 10.0, 0.0)
+    h_max = float(model.params.h_max)
+    solver.grid.build(st.x[:n], h_max)  # Warp's hash grid, cells of h_max: the reference
+    solver.nl.build(solver.grid, st.x, st.h, n, h_max, True)
+    hash_cpn = solver.nl.candidates_per_neighbour(n)
+    dense = DenseCells(DEVICE, lo, hi, dim)
+    dense.build(st.x, n, st.capacity, cell * h_max)
+    if box == "wide" and dim == 3:
+        assert dense.cell > cell * h_max  # coarsened (the 2-D box's cells fit)
+    nl = solver.nl
+    nl.build(dense, st.x, st.h, n, h_max, True)
+    cpn = nl.candidates_per_neighbour(n)
+    print(f"{dim}-D {box} box, cell {dense.cell / h_max:.2f} h_max: {cpn:.2f} candidates per neighbour (hash grid {hash_cpn:.2f})")
+    start, end, positions, counts = _layout(nl, n)
+    index = nl.index.numpy()
+    lists = [set(index[p].tolist()) for p in positions]
+    h = st.numpy("h").astype(np.float64)
+    r = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)
+    hij = 0.5 * (h[:, None] + h[None, :])
+    sure = np.abs(r - hij) > 1e-5 * hij
+    for i in range(n):
+        expect = set(np.nonzero((r[i] < hij[i]) & sure[i])[0].tolist())
+        assert expect <= lists[i] <= expect | set(np.nonzero(~sure[i])[0].tolist()), f"particle {i}"
+        assert len(lists[i]) == counts[i]
+    if box == "tight" and cell < 1.0:
+        assert cpn < 0.8 * hash_cpn

@@ -33,6 +33,7 @@ answers by growing the capacity (warning printed: a frame with cut lists).
 
 from __future__ import annotations
 
+import math
 import os
 
 import warp as wp
@@ -158,6 +159,121 @@ def grid_pass_kernel(
     while wp.hash_grid_query_next(query, j):
         cand += 1
         k = visit_candidate(j, xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
+    if fill == 0:
+        counts[i] = k
+        candidates[i] = cand
+
+
+@wp.func
+def cell_of(v: float, lo: float, inv_cell: float, cells: int) -> int:
+    """Cell coordinate of v along one axis of the dense grid (clamped to the box)."""
+    return wp.clamp(int(wp.floor((v - lo) * inv_cell)), 0, cells - 1)
+
+
+@wp.func
+def distance_to_cell(v: float, lo: float, cell: float, c: int, cells: int) -> float:
+    """Distance from v to cell c's interval along one axis.  The edge cells reach to infinity:
+    they hold the particles clamped into them from beyond the box (cell_of), so a query must not
+    skip them on their nominal interval (and an axis of one cell, 2-D's z, is never skipped)."""
+    a = lo + float(c) * cell
+    b = a + cell
+    d = float(0.0)
+    if c > 0 and v < a:
+        d = a - v
+    if c < cells - 1 and v > b:
+        d = v - b
+    return d
+
+
+@wp.kernel
+def dense_key_kernel(x: wp.array(dtype=wp.vec3), lo: wp.vec3, inv_cell: float, nx: int, ny: int, nz: int,
+                     keys: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.int32)):  # fmt: skip
+    """Linear cell index (x fastest) of each particle, for the dense grid's sort (DenseCells)."""
+    i = wp.tid()
+    xi = x[i]
+    cx = cell_of(xi[0], lo[0], inv_cell, nx)
+    cy = cell_of(xi[1], lo[1], inv_cell, ny)
+    cz = cell_of(xi[2], lo[2], inv_cell, nz)
+    keys[i] = (cz * ny + cy) * nx + cx
+    values[i] = i
+
+
+@wp.kernel
+def cell_first_kernel(keys: wp.array(dtype=wp.int32), n: int, first: wp.array(dtype=wp.int32)):
+    """first[c]: the first sorted position whose cell is >= c, for c = 0 .. cells (a binary search
+    of the sorted keys; every cell's particles are then first[c] .. first[c + 1] - 1, and a row
+    of consecutive cells c0 .. c1 is first[c0] .. first[c1 + 1] - 1, empty cells included)."""
+    c = wp.tid()
+    a = int(0)
+    b = n
+    while a < b:
+        mid = (a + b) // 2
+        if keys[mid] < c:
+            a = mid + 1
+        else:
+            b = mid
+    first[c] = a
+
+
+@wp.kernel
+def cells_pass_kernel(
+    first: wp.array(dtype=wp.int32),
+    ids: wp.array(dtype=wp.int32),
+    lo: wp.vec3,
+    cell: float,
+    nx: int,
+    ny: int,
+    nz: int,
+    xh: wp.array(dtype=wp.vec4),
+    h_max: float,
+    fill: int,
+    start: wp.array(dtype=wp.int32),
+    capacity: int,
+    counts: wp.array(dtype=wp.int32),
+    candidates: wp.array(dtype=wp.int32),
+    index: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    stride: int,
+    scratch: wp.array(dtype=wp.int32),
+    width: int,
+):
+    """As grid_pass_kernel, from the dense grid (DenseCells): the query sphere of radius
+    r = (h_i + h_max) / 2 visits the rows of cells along x whose (y, z) square comes within r,
+    each trimmed to the chord it needs, x +- sqrt(r^2 - d_yz^2), and read as one run of the
+    sorted particles (first[c0] .. first[c1 + 1]).  The same neighbours as the hash grid's
+    27 cells (exactly: only candidates farther than r are left out), in fewer candidates."""
+    i = wp.tid()
+    ri = xh[i]
+    xi = xyz(ri)
+    hi = ri[3]
+    if fill_kept(i, fill, start, counts, capacity, stride, scratch, index, overflow, width) == 1:
+        return
+    row = i * stride
+    k = int(0)
+    if fill == 1:
+        k = start[i]
+    cand = int(0)
+    inv = 1.0 / cell
+    # padded by 1e-5 r: a float32 rounding of the chord must not drop a pair at the support's edge
+    r = 0.5 * (hi + h_max) * 1.00001
+    r2 = r * r
+    y0 = cell_of(xi[1] - r, lo[1], inv, ny)
+    y1 = cell_of(xi[1] + r, lo[1], inv, ny)
+    z0 = cell_of(xi[2] - r, lo[2], inv, nz)
+    z1 = cell_of(xi[2] + r, lo[2], inv, nz)
+    for iz in range(z0, z1 + 1):
+        dz = distance_to_cell(xi[2], lo[2], cell, iz, nz)
+        for iy in range(y0, y1 + 1):
+            dy = distance_to_cell(xi[1], lo[1], cell, iy, ny)
+            d2 = dy * dy + dz * dz
+            if d2 <= r2:
+                w = wp.sqrt(r2 - d2)
+                base = (iz * ny + iy) * nx
+                q0 = first[base + cell_of(xi[0] - w, lo[0], inv, nx)]
+                q1 = first[base + cell_of(xi[0] + w, lo[0], inv, nx) + 1]
+                for q in range(q0, q1):
+                    cand += 1
+                    k = visit_candidate(ids[q], xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
     if fill == 0:
         counts[i] = k
         candidates[i] = cand
@@ -291,6 +407,62 @@ class LevelGrids:
             self._key = key
 
 
+class DenseCells:
+    """A dense grid of cells over the domain box for the list build (cells_pass_kernel): the
+    particles sorted by linear cell index (x fastest) and, per cell, the first sorted position at
+    or after it.  Where Warp's hash grid visits 27 cells of h_max, each cell a lookup, this visits
+    the rows of cells along x that the query sphere needs, each trimmed to its chord, so that with
+    cells of h_max / 2 a query tests about 2.5 candidates per neighbour in at most 25 row lookups
+    (27 cells of h_max: 6.5 candidates per neighbour; a model from session 18's A/B of half-size
+    hash cells: docs/performance.md).  Needs the domain box (every scene has one) and
+    cells + 1 int32; a box of too many cells gets coarser cells (correct for any cell size)."""
+
+    #: most cells: this many per slot of the particle capacity, plus a fixed allowance
+    CELLS_PER_PARTICLE = 8
+    CELLS_FIXED = 1 << 20
+
+    def __init__(self, device, lo, hi, dim: int):
+        self.device = device
+        self.lo = wp.vec3(*[float(v) for v in lo])
+        self.extent = [float(b) - float(a) for a, b in zip(lo, hi)]
+        self.dim = int(dim)
+        self.keys = None
+        self.values = None
+        self.first = None
+        self.shape = (1, 1, 1)
+        self.cell = 0.0
+
+    def layout(self, cell: float, capacity: int) -> tuple[float, tuple[int, int, int]]:
+        """The cell size (``cell``, doubled while the box would hold too many) and the grid's shape."""
+        limit = self.CELLS_PER_PARTICLE * max(int(capacity), 1) + self.CELLS_FIXED
+        cell = max(float(cell), 1e-12)
+        while True:
+            shape = [max(1, int(math.ceil(e / cell))) if (a < self.dim) else 1 for a, e in enumerate(self.extent)]
+            if shape[0] * shape[1] * shape[2] <= limit:
+                return cell, (shape[0], shape[1], shape[2])
+            cell *= 2.0
+
+    def reserve(self, capacity: int, cell: float) -> None:
+        """Arrays for ``capacity`` particles and the grid of ``cell`` (outside any graph capture)."""
+        cell, shape = self.layout(cell, capacity)
+        cells = shape[0] * shape[1] * shape[2]
+        if self.keys is None or self.keys.shape[0] < 2 * capacity:
+            self.keys = wp.empty(2 * max(int(capacity), 1), dtype=wp.int32, device=self.device)
+            self.values = wp.empty(2 * max(int(capacity), 1), dtype=wp.int32, device=self.device)
+        if self.first is None or self.first.shape[0] < cells + 1:
+            self.first = wp.empty(cells + 1, dtype=wp.int32, device=self.device)
+
+    def build(self, x, n: int, capacity: int, cell: float) -> None:
+        self.reserve(capacity, cell)
+        self.cell, self.shape = self.layout(cell, capacity)
+        nx, ny, nz = self.shape
+        dev = self.device
+        launch(dense_key_kernel, dim=n, inputs=[x, self.lo, 1.0 / self.cell, nx, ny, nz], outputs=[self.keys, self.values], device=dev)
+        if n > 1:
+            wp.utils.radix_sort_pairs(self.keys, self.values, n)
+        launch(cell_first_kernel, dim=nx * ny * nz + 1, inputs=[self.keys, n], outputs=[self.first], device=dev)
+
+
 class NeighbourLists:
     """Sliced CSR neighbour lists of one particle set (see the module docstring).
 
@@ -342,7 +514,7 @@ class NeighbourLists:
             #: read by every pressure sweep (positions, masses and radii do not change within the solve)
             self.coef = wp.zeros(self.pair_capacity if self.pair_mode == 2 else 1, dtype=float, device=self.device)
 
-    def build(self, grid: wp.HashGrid, x, h, n: int, h_max: float, check: bool, levels: LevelGrids | None = None,
+    def build(self, grid, x, h, n: int, h_max: float, check: bool, levels: LevelGrids | None = None,
               headroom: float = 1.0, growth: float = 1.25) -> None:
         """Count, allocate slice blocks, fill.  ``check``: read the total on the host and grow first (host step).
 
@@ -357,6 +529,9 @@ class NeighbourLists:
         launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
         if levels is not None:
             kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, self.xh]
+        elif isinstance(grid, DenseCells):
+            nx, ny, nz = grid.shape
+            kernel, head = cells_pass_kernel, [grid.first, grid.values, grid.lo, grid.cell, nx, ny, nz, self.xh, float(h_max)]
         else:
             kernel, head = grid_pass_kernel, [grid.id, self.xh, float(h_max)]
         tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch, self.slice]

@@ -20,7 +20,7 @@ from .launch import launch
 from . import iisph
 from .boundary import enforce_walls, make_tables
 from .gather import pack_vec3_float_kernel
-from .neighbors import LevelGrids, NeighbourLists
+from .neighbors import DenseCells, LevelGrids, NeighbourLists
 from .mesh_boundary import MeshObstacles, density_mesh_walls_kernel, enforce_mesh_walls
 from .particles import ParticleArrays
 from .scene import Scene
@@ -53,6 +53,15 @@ if REORDER_INTERVAL < 1:
 GRID_CELL = float(os.environ.get("WARP_ASPH_GRID_CELL", "1.0"))
 if not 0.2 <= GRID_CELL <= 1.0:
     raise ValueError(f"WARP_ASPH_GRID_CELL must be in [0.2, 1], got {GRID_CELL}")
+
+
+#: the list build's dense grid of cells (neighbors.DenseCells, WARP_ASPH_DENSE_CELLS=1) instead of
+#: Warp's hash grid where one grid serves every size (an A/B knob until measured on a GPU,
+#: docs/performance.md session 18), and its cell as a share of h_max (WARP_ASPH_DENSE_CELL)
+DENSE_CELLS = os.environ.get("WARP_ASPH_DENSE_CELLS", "0") == "1"
+DENSE_CELL = float(os.environ.get("WARP_ASPH_DENSE_CELL", "0.5"))
+if not 0.2 <= DENSE_CELL <= 1.0:
+    raise ValueError(f"WARP_ASPH_DENSE_CELL must be in [0.2, 1], got {DENSE_CELL}")
 
 
 def vec3(v, dim: int) -> wp.vec3:
@@ -181,6 +190,9 @@ class Solver:
         self._sort_values = None
         dims = (256, 256, 1) if model.dim == 2 else (128, 128, 128)
         self.grid = wp.HashGrid(*dims, device=dev)
+        #: the dense grid of cells over the domain box for the one-grid list build (DENSE_CELLS), or None
+        fp = model.params
+        self.dense = DenseCells(dev, [fp.domain_lo[k] for k in range(3)], [fp.domain_hi[k] for k in range(3)], model.dim) if DENSE_CELLS else None
         #: sliced CSR neighbour lists of the current positions (neighbors.py), rebuilt with the grid;
         #: pair capacity from the rest-state neighbour count (SPEC 1: (pi eta^2) 2-D,
         #: (4/3 pi eta^3) 3-D, plus the particle itself) with 2x headroom
@@ -337,13 +349,22 @@ class Solver:
             self.nl.reserve(state.capacity, state.capacity * self.nl.pairs_per_particle)
         h_min, h_max = self.model.h_min, self.model.params.h_max
         lv = None
+        grid = self.grid
         if 0.0 < h_min < 0.5 * h_max:
             self.levels.build(state.x, state.h, state.n, h_min, h_max)
             lv = self.levels
+        elif self.dense is not None:
+            self.dense.build(state.x, state.n, state.capacity, DENSE_CELL * h_max)
+            grid = self.dense
         else:
             self.grid.build(state.x[: state.n], GRID_CELL * h_max)
         sizing = {"headroom": LIST_HEADROOM, "growth": LIST_GROWTH} if headroom else {}
-        self.nl.build(self.grid, state.x, state.h, state.n, h_max, check, levels=lv, **sizing)
+        self.nl.build(grid, state.x, state.h, state.n, h_max, check, levels=lv, **sizing)
+
+    @property
+    def one_grid(self):
+        """The grid the one-grid list build uses (neighbours): the dense cells (DENSE_CELLS) or the hash grid."""
+        return self.dense if self.dense is not None else self.grid
 
     def walls(self, state: ParticleArrays) -> None:
         """lambda_i, grad lambda_i and d lambda_i / dh of every wall (SPEC 6): the boxes, then the
@@ -701,6 +722,8 @@ class Solver:
                        self.nl.index.ptr, self.nl.coef.ptr, self.nl.pair_capacity, self.nl.start.ptr, self.nl.end.ptr)
                 if self._graph is None or self._graph_key != key:
                     self.grid.reserve(state.capacity)
+                    if self.dense is not None:
+                        self.dense.reserve(state.capacity, DENSE_CELL * float(self.model.params.h_max))
                     # one step per graph: the hash-grid sort and the list scan allocate scratch
                     # memory, which a conditional body (capture_while) may not contain, so the
                     # step loop stays on the host (one flag read per step); the pressure
