@@ -80,9 +80,9 @@ el "adaptive 1:10, grid cell $ADAPT_CELL h_max"
 WARP_ASPH_GRID_CELL=$ADAPT_CELL timeout ${ADAPT_CELL_S:-40} python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_adaptive_1to10 --warmup 3 --steps 10 --out $OUT/adaptive_cell.json \
   --budget-s 5 --run-timeout 35 2>&1 | f 3
 fi
-if [ -n "$ADAPT_GRAPH" ]; then  # ADAPT_GRAPH=1: 3d_adaptive_1to10 again with each step's pressure solve captured as a graph
-el "adaptive 1:10, solve graph"
-WARP_ASPH_HOST_SOLVE_GRAPH=1 timeout ${ADAPT_GRAPH_S:-40} python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_adaptive_1to10 --warmup 3 --steps 10 --out /tmp/u/adaptive_graph.json \
+if [ -n "$ADAPT_GRAPH" ]; then  # ADAPT_GRAPH=1: 3d_adaptive_1to10 again with the eager pressure solve (the replayed solve graph is the default since session 18)
+el "adaptive 1:10, eager solve"
+WARP_ASPH_HOST_SOLVE_GRAPH=0 timeout ${ADAPT_GRAPH_S:-40} python3 benchmarks/gpu_suite.py --device cuda:0 --only 3d_adaptive_1to10 --warmup 3 --steps 10 --out /tmp/u/adaptive_graph.json \
   --budget-s 5 --run-timeout 35 2>&1 | f 3
 [ -f $OUT/adaptive_cell.json ] && python3 benchmarks/merge_suite.py $OUT/adaptive_ab.json $OUT/adaptive_cell.json /tmp/u/adaptive_graph.json >/dev/null && rm -f $OUT/adaptive_cell.json
 [ -f $OUT/adaptive_ab.json ] || cp /tmp/u/adaptive_graph.json $OUT/adaptive_ab.json
