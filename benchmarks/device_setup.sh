@@ -18,6 +18,11 @@ if [ -f .whl/warp-clang.so.xz ] && [ -d "$site/warp/bin" ] && [ ! -f "$site/warp
         .whl/warp-clang.so.xz "$site/warp/bin/warp-clang.so"
     echo "device_setup: warp-clang.so installed (Warp CPU device)"
 fi
+# .whl/sphlibs.tar.xz: the GL stub and X libraries for SPlisHSPlasH (splishsplash_compare.py --gl-libs .whl/sphlibs),
+# carried packed so that the wheel, the payload and the tree fit the 64 MiB carry limit together
+if [ -f .whl/sphlibs.tar.xz ] && [ ! -d .whl/sphlibs ]; then
+    tar xJf .whl/sphlibs.tar.xz -C .whl && echo "device_setup: .whl/sphlibs unpacked"
+fi
 if ls .whl/pysplishsplash-*.whl >/dev/null 2>&1 && [ ! -d "$site/pySPlisHSPlasH" ]; then
     if grep -q avx512bw /proc/cpuinfo; then pat='2.19.0'; else pat='2.18.1'; fi
     whl=$(ls .whl/pysplishsplash-"$pat"-*.whl 2>/dev/null | head -n 1)
