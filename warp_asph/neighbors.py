@@ -21,6 +21,12 @@ neighbouring indices are neighbouring particles (Solver.reorder_particles);
 by the device loop; 1.25 adaptive, stepped from the host without reordering).  W = 1 (``WARP_ASPH_LIST_SLICE=1``) is the plain
 CSR layout of contiguous segments.
 
+Where one grid serves every size, the candidates come from Warp's hash grid (27 cells of h_max,
+``grid_pass_kernel``) or, with ``WARP_ASPH_DENSE_CELLS=1`` (an A/B knob, off until measured on a
+GPU), from ``DenseCells``: a dense grid over the domain box whose rows of cells along x are
+trimmed to the query sphere (``cells_pass_kernel``; 3.6 candidates per neighbour in 3-D at
+cells of h_max / 2 against the hash grid's 8.9).  Where sizes vary by more than 2, ``LevelGrids``.
+
 Particle i's own index is in its list (the density's self term), the other kernels skip
 it.  Built by count -> block allocation (atomic, one per slice) -> fill on the device;
 the count pass keeps each list of up to
