@@ -196,7 +196,7 @@ def test_compaction_moves_every_persistent_field():
 
 
 def test_reordering_moves_every_persistent_field_and_keeps_the_buffers():
-    """permute_in_place (the spatial reordering) gathers the persistent fields in groups of one
+    """permute with all n particles (the spatial reordering, Solver.reorder_particles) gathers the persistent fields in groups of one
     dtype per launch (particles.GATHER_WIDTH): every field must move, none twice, and each array
     must keep its memory (captured graphs point at it)."""
     n = 13
@@ -211,7 +211,7 @@ def test_reordering_moves_every_persistent_field_and_keeps_the_buffers():
     before = {k: v.copy() for k, v in st.state_dict().items()}  # (on the CPU .numpy() is a view)
     ptrs = {f.name: getattr(st, f.name).ptr for f in FIELDS if f.persistent}
     perm = rng.permutation(n).astype(np.int32)
-    st.permute_in_place(wp.array(perm, dtype=wp.int32, device=DEVICE))
+    st.permute(wp.array(perm, dtype=wp.int32, device=DEVICE))
     after = st.state_dict()
     for f in FIELDS:
         if f.persistent:

@@ -1266,26 +1266,3 @@ def end_step_kernel(
     if not wp.isfinite(a):
         go = 0
     flag[0] = go
-
-
-@wp.kernel
-def cell_key_kernel(
-    x: wp.array(dtype=wp.vec3),
-    lo: wp.vec3,
-    inv_cell: float,
-    nx: int,
-    ny: int,
-    nz: int,
-    keys: wp.array(dtype=wp.int32),
-    values: wp.array(dtype=wp.int32),
-):
-    """Linear index of the particle's cell (z-major) for the spatial reordering sort.  (Session 17
-    measured Morton order of the same cells on the H200: the same time per sweep at 1 M, so it was
-    taken out again; docs/performance.md.)"""
-    i = wp.tid()
-    c = (x[i] - lo) * inv_cell
-    cx = wp.clamp(int(c[0]), 0, nx - 1)
-    cy = wp.clamp(int(c[1]), 0, ny - 1)
-    cz = wp.clamp(int(c[2]), 0, nz - 1)
-    keys[i] = (cz * ny + cy) * nx + cx
-    values[i] = i

@@ -8,8 +8,8 @@ ctypes (docs/performance.md, session 17).  ``launch`` keeps one recorded ``wp.La
 that changed: an array that is not the same object as last time (a view made per call is a new
 object), a scalar of another value, and every struct (a struct's fields may have been set in
 place since).  Then it replays the launch.  The kernel sees exactly the arguments ``wp.launch``
-would have given it.  Launches from other threads, of generic kernels, or with
-``record_cmd=True`` go through ``wp.launch`` itself.
+would have given it.  Launches from other threads, or of generic kernels, go through
+``wp.launch`` itself.
 
 The recorded launch holds the arguments it was last given (``wp.Launch`` keeps them), so an
 array replaced since stays allocated until that kernel is launched again or ``clear`` is called
@@ -24,8 +24,9 @@ import threading
 
 import warp as wp
 
-#: WARP_ASPH_REPLAY_LAUNCHES=0: every launch through wp.launch itself (the A/B of the next device
-#: call, docs/performance.md session 17; results are the same either way)
+#: WARP_ASPH_REPLAY_LAUNCHES=0: every launch through wp.launch itself (the A/B knob; results are the
+#: same either way.  H200: 2-D adaptive 1:10 3.30 / 4.01 -> 2.66 / 2.35 ms per step with the
+#: replay, docs/performance.md session 18)
 REPLAY = os.environ.get("WARP_ASPH_REPLAY_LAUNCHES", "1") != "0"
 
 #: scalar argument types compared by value (anything else that is not the same object, structs
@@ -37,13 +38,15 @@ _devices: dict = {}
 _main = threading.main_thread()
 
 
-def launch(kernel, dim, inputs=(), outputs=(), device=None, block_dim=None, record_cmd: bool = False):
-    """As ``wp.launch(kernel, dim, inputs, outputs, device=device, block_dim=block_dim)``."""
-    if record_cmd or not REPLAY or kernel.is_generic or threading.current_thread() is not _main:
-        return wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device, block_dim=block_dim, record_cmd=record_cmd)
+def launch(kernel, dim, inputs=(), outputs=(), device=None, block_dim=None) -> None:
+    """As ``wp.launch(kernel, dim, inputs, outputs, device=device, block_dim=block_dim)``; a tiled
+    kernel as ``wp.launch_tiled`` launches it: ``dim`` with the block size as its last entry."""
+    if not REPLAY or kernel.is_generic or threading.current_thread() is not _main:
+        wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device, block_dim=block_dim)
+        return
     if _empty(dim):
         # wp.launch returns without launching (and without a Launch to record)
-        return None
+        return
     dev = _devices.get(device) if isinstance(device, str) or device is None else None
     if dev is None:
         dev = wp.get_device(device)
@@ -73,7 +76,6 @@ def launch(kernel, dim, inputs=(), outputs=(), device=None, block_dim=None, reco
             cmd.set_param_at_index(i, args[i])
             prev[i] = args[i]
     cmd.launch()
-    return None
 
 
 def _empty(dim) -> bool:

@@ -194,7 +194,10 @@ def distance_to_cell(v: float, lo: float, cell: float, c: int, cells: int) -> fl
 @wp.kernel
 def dense_key_kernel(x: wp.array(dtype=wp.vec3), lo: wp.vec3, inv_cell: float, nx: int, ny: int, nz: int,
                      keys: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.int32)):  # fmt: skip
-    """Linear cell index (x fastest) of each particle, for the dense grid's sort (DenseCells)."""
+    """Linear cell index (x fastest) of each particle: the dense grid's sort (DenseCells) and the
+    spatial reordering's (Solver.reorder_particles).  (Session 17 measured Morton order of the same
+    cells for the reordering on the H200: the same time per sweep at 1 M, so it was taken out
+    again; docs/performance.md.)"""
     i = wp.tid()
     xi = x[i]
     cx = cell_of(xi[0], lo[0], inv_cell, nx)
@@ -448,8 +451,9 @@ class DenseCells:
                 return cell, (shape[0], shape[1], shape[2])
             cell *= 2.0
 
-    def reserve(self, capacity: int, cell: float) -> None:
-        """Arrays for ``capacity`` particles and the grid of ``cell`` (outside any graph capture)."""
+    def reserve(self, capacity: int, cell: float) -> tuple[float, tuple[int, int, int]]:
+        """Arrays for ``capacity`` particles and the grid of ``cell`` (outside any graph capture);
+        returns the layout (the cell size used and the grid's shape)."""
         cell, shape = self.layout(cell, capacity)
         cells = shape[0] * shape[1] * shape[2]
         if self.keys is None or self.keys.shape[0] < 2 * capacity:
@@ -457,10 +461,10 @@ class DenseCells:
             self.values = wp.empty(2 * max(int(capacity), 1), dtype=wp.int32, device=self.device)
         if self.first is None or self.first.shape[0] < cells + 1:
             self.first = wp.empty(cells + 1, dtype=wp.int32, device=self.device)
+        return cell, shape
 
     def build(self, x, n: int, capacity: int, cell: float) -> None:
-        self.reserve(capacity, cell)
-        self.cell, self.shape = self.layout(cell, capacity)
+        self.cell, self.shape = self.reserve(capacity, cell)
         nx, ny, nz = self.shape
         dev = self.device
         launch(dense_key_kernel, dim=n, inputs=[x, self.lo, 1.0 / self.cell, nx, ny, nz], outputs=[self.keys, self.values], device=dev)

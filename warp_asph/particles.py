@@ -96,6 +96,8 @@ class ParticleArrays:
         self.n = 0
         self.count = wp.zeros(1, dtype=wp.int32, device=device)
         self.next_id = wp.zeros(1, dtype=wp.int32, device=device)
+        #: permute's scratch arrays, by (dtype, slot)
+        self._scratch: dict = {}
         for f in FIELDS:
             setattr(self, f.name, wp.zeros(self.capacity, dtype=f.dtype, device=device))
 
@@ -140,46 +142,18 @@ class ParticleArrays:
         the slots from n_new to the old n are zeroed (a split's children start from zero in the
         fields it does not set, as every slot past n is).
 
-        Reordering (n_new = n) and compaction (n_new < n, perm listing the survivors)
-        are the same gather over the one registry of fields (_gather_fields).  In place, so
-        that a graph captured on these arrays stays valid across a compaction (the host step's
-        replayed pressure solve, Solver.solve_graph: with new arrays per compaction it was
-        captured again after every step with a merge, 454 times in 1,603 steps of a 2-D
-        adaptive run on the H200, docs/performance.md session 18).
+        Reordering (n_new = n, Solver.reorder_particles) and compaction (n_new < n, perm listing
+        the survivors) are the same gather over the one registry of fields, GATHER_WIDTH fields
+        of one dtype per launch (_gather4) into scratch arrays, then copied back (_copy4, which
+        also zeroes the vacated slots): 10 launches for the 15 persistent fields, where one per
+        field were 30 (at small sizes a launch's host cost exceeds its kernel, docs/performance.md
+        session 16).  In place, so that captured CUDA graphs keep pointing at the same buffers:
+        Solver.advance_to reorders between replays, and the host step's replayed pressure solve
+        (Solver.solve_graph) was captured again after every compaction while compaction made new
+        arrays (454 times in 1,603 steps of a 2-D adaptive run on the H200, session 18).
         """
         n_old = self.n
         n = n_old if n_new is None else int(n_new)
-        self._gather_fields(perm, n, self._scratch_of, copy_back=True, n_tail=max(n_old, n))
-        self.n = n
-        self.count.fill_(n)
-
-    def permute_in_place(self, perm: wp.array) -> None:
-        """Reorder every persistent field by ``perm`` (n entries) keeping each array's memory
-        (permute with n_new = n).
-
-        Gather into scratch arrays, then copy back: captured CUDA graphs keep pointing at the
-        same buffers (Solver.advance_to reorders between replays).
-        """
-        self._gather_fields(perm, self.n, self._scratch_of, copy_back=True)
-
-    def _scratch_of(self, name, dtype, q):
-        """The gathers' scratch array of one dtype and slot of a launch group, reused by every group."""
-        if not hasattr(self, "_scratch"):
-            self._scratch = {}
-        tmp = self._scratch.get((dtype, q))
-        if tmp is None or tmp.shape[0] < self.capacity:
-            tmp = wp.empty(self.capacity, dtype=dtype, device=self.device)
-            self._scratch[(dtype, q)] = tmp
-        return tmp
-
-    def _gather_fields(self, perm: wp.array, n: int, dst_of, copy_back: bool, n_tail: int | None = None) -> None:
-        """dst_of(name, dtype, slot)[k] = field[perm[k]] for k < n and every persistent field,
-        GATHER_WIDTH fields of one dtype per launch (_gather4); ``copy_back``: then dst -> field
-        (_copy4), and field[k] = 0 for n <= k < ``n_tail`` (a compaction's vacated slots).
-        5 launches (10 with the copy) for the 15 persistent fields, where one per field
-        were 15 (30): the adaptivity stage reorders every step and compacts after merges, and at
-        small sizes a launch's host cost exceeds its kernel (docs/performance.md, session 16)."""
-        n_tail = n if n_tail is None else int(n_tail)
         groups: dict = {}
         for f in FIELDS:
             if f.persistent:
@@ -189,13 +163,22 @@ class ParticleArrays:
                 chunk = names[k0 : k0 + GATHER_WIDTH]
                 used = len(chunk)
                 srcs = [getattr(self, name) for name in chunk]
-                dsts = [dst_of(name, dtype, q) for q, name in enumerate(chunk)]
+                tmps = [self._scratch_of(dtype, q) for q in range(used)]
                 # unused slots repeat the first array: the kernels never write them (``used``)
                 srcs += [srcs[0]] * (GATHER_WIDTH - used)
-                dsts += [dsts[0]] * (GATHER_WIDTH - used)
-                launch(_GATHER4[dtype], dim=n, inputs=[perm, used] + srcs, outputs=dsts, device=self.device)
-                if copy_back:
-                    launch(_COPY4[dtype], dim=n_tail, inputs=[used, n] + dsts, outputs=srcs, device=self.device)
+                tmps += [tmps[0]] * (GATHER_WIDTH - used)
+                launch(_GATHER4[dtype], dim=n, inputs=[perm, used] + srcs, outputs=tmps, device=self.device)
+                launch(_COPY4[dtype], dim=max(n_old, n), inputs=[used, n] + tmps, outputs=srcs, device=self.device)
+        self.n = n
+        self.count.fill_(n)
+
+    def _scratch_of(self, dtype, q: int) -> wp.array:
+        """permute's scratch array of one dtype and slot of a launch group, reused by every group."""
+        tmp = self._scratch.get((dtype, q))
+        if tmp is None or tmp.shape[0] < self.capacity:
+            tmp = wp.empty(self.capacity, dtype=dtype, device=self.device)
+            self._scratch[(dtype, q)] = tmp
+        return tmp
 
     def state_dict(self) -> dict[str, np.ndarray]:
         return {f.name: self.numpy(f.name) for f in FIELDS if f.persistent}

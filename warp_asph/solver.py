@@ -20,7 +20,7 @@ from .launch import launch
 from . import iisph
 from .boundary import enforce_walls, make_tables
 from .gather import pack_vec3_float_kernel
-from .neighbors import DenseCells, LevelGrids, NeighbourLists
+from .neighbors import DenseCells, LevelGrids, NeighbourLists, dense_key_kernel
 from .mesh_boundary import MeshObstacles, density_mesh_walls_kernel, enforce_mesh_walls
 from .particles import ParticleArrays
 from .scene import Scene
@@ -237,12 +237,6 @@ class Solver:
         self.grid_valid = False
 
     # ------------------------------------------------------------------
-    def records(self, state: ParticleArrays) -> tuple:
-        """(xp, ap4): the sweeps' (x, P) and (a_p, 0) records.  (Session 17's knob that kept both
-        records of a particle side by side in one 32-byte sector measured slower on the H200 and is
-        gone: docs/performance.md, session 18.)"""
-        return state.xp, state.ap4
-
     @property
     def packed_gathers(self) -> bool:
         """The sweeps gather x_j, P_j and a_j as 16-byte records, one 128-bit load each
@@ -412,7 +406,7 @@ class Solver:
 
     def advect(self, state: ParticleArrays, dt: wp.array | None = None) -> None:
         """v_adv and its (v_adv, m) record (iisph.advect_kernel), from the pw the density left;
-        ``dt``: a one-element step length [s] (default the solver's).
+        ``dt``: a one-element step length [s] (default the solver's; the momentum tests pass their own).
         The pair loops gather 16-byte records (gather.py): (x, h) of the lists' build, and (v, m)
         packed here."""
         m = self.model
@@ -430,12 +424,11 @@ class Solver:
         nl = self.nl
         self.density(state)
         self.advect(state)
-        xp, _ = self.records(state)
         launch(
             iisph.iisph_setup,
             dim=state.n,
             inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm_adv, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode],
-            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef, xp],
+            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef, state.xp],
             device=m.device,
         )
 
@@ -477,36 +470,33 @@ class Solver:
         return stats
 
     # ------------------------------------------------------------------
-    def _pressure_accel(self, state: ParticleArrays, active=None, packed: bool = False, record: bool = False, dim: int | None = None):
-        """a_p of SPEC (8) from the kept pressure terms pw (each sweep and the final one).
-        ``active``: the sweeps pass the loop flag (nothing once the solve has ended); None: always.
-        ``packed``: the sweeps' 16-byte records (packed_gathers): from xp into ap4.
-        ``record``: return the launch as a wp.Launch instead (_pressure_sweep).
-        ``dim``: the packed sweep's launch size (default n; the capacity in the replayed solve
-        graph, where the kernel stops at the device-side count)."""
+    def _pressure_accel(self, state: ParticleArrays, sweep: bool = False, dim: int | None = None) -> None:
+        """a_p of SPEC (8) from the kept pressure terms (each sweep, and the final one after the solve).
+        ``sweep``: a sweep's, which does nothing once the loop flag says the solve has ended, and
+        with the packed records (pair mode 2) writes the (a_p, 0) records the update gathers.
+        ``dim``: the launch size (default n; the capacity in the replayed solve graph, where the
+        packed kernel stops at the device-side count)."""
         nl = self.nl
-        active = self._one if active is None else active
+        active = self.loop_flag if sweep else self._one
         dev = self.model.device
-        if self.pair_mode == 2:
-            xp, ap4 = self.records(state)
-            if packed:
-                return launch(iisph.pressure_accel_packed, dim=state.n if dim is None else dim, inputs=[nl.start, nl.end, nl.index, nl.coef, xp, state.gw, active, state.count],
-                              outputs=[ap4], device=dev, record_cmd=record)
-            # the final a_p after the solve (xp's P is the final one)
-            return launch(iisph.pressure_accel_final_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, xp, state.gw], outputs=[state.a_p], device=dev, record_cmd=record)
-        return launch(
+        if self.packed_gathers:
+            if sweep:
+                launch(iisph.pressure_accel_packed, dim=state.n if dim is None else dim, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw, active, state.count],
+                       outputs=[state.ap4], device=dev)
+            else:
+                # the final a_p after the solve (xp's P is the final one)
+                launch(iisph.pressure_accel_final_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw], outputs=[state.a_p], device=dev)
+            return
+        launch(
             iisph.pressure_accel,
             dim=state.n,
             inputs=[nl.start, nl.end, nl.index, state.x, state.m, state.h, state.pw, state.gw, self.model.params, active],
             outputs=[state.a_p],
             device=dev,
-            record_cmd=record,
         )
 
-    def _pressure_sweep(self, state: ParticleArrays, record: bool = False, over_capacity: bool = False):
+    def _pressure_sweep(self, state: ParticleArrays, over_capacity: bool = False) -> None:
         """One Jacobi sweep: a_p, the update, the convergence check, the best iterate kept.
-        ``record``: return the four launches as wp.Launch objects instead of launching them
-        (pressure_solve replays them: a replay skips packing the arguments).
         ``over_capacity``: launched over the capacity, each kernel stopping at the device-side
         count (the replayed solve graph; packed sweeps only)."""
         m = self.model
@@ -515,27 +505,27 @@ class Solver:
         packed = self.packed_gathers
         n = state.capacity if over_capacity and packed else state.n
         fp = self._sweep_params()
-        cmds = [self._pressure_accel(state, self.loop_flag, packed, record, dim=n)]
+        self._pressure_accel(state, sweep=True, dim=n)
         nl = self.nl
-        xp, ap4 = self.records(state)
-        sweep_args = [state.rho, state.omega, state.gw, ap4 if packed else state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation,
+        sweep_args = [state.rho, state.omega, state.gw, state.ap4 if packed else state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation,
                       self.relaxation_band, self.loop_flag]
         if packed:
-            kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, xp, state.m]
+            kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, state.xp, state.m]
             sweep_args.append(state.count)
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
-        cmds.append(launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev, record_cmd=record))
+        launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev)
         # one block: sums the slots, decides, and clears the slots for the next sweep (on the CPU
         # one thread: the tile reductions are slow there)
         conv_in = [self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt]
         conv_out = [self.it, self.err_avg, self.err_last_max, self.loop_flag, self.best_err, self.best_flags]
         if wp.get_device(dev).is_cpu:
-            cmds.append(launch(iisph.pressure_convergence_serial_kernel, dim=1, inputs=conv_in, outputs=conv_out, device=dev, record_cmd=record))
+            launch(iisph.pressure_convergence_serial_kernel, dim=1, inputs=conv_in, outputs=conv_out, device=dev)
         else:
-            cmds.append(wp.launch_tiled(iisph.pressure_convergence_kernel, dim=[1], inputs=conv_in, outputs=conv_out, block_dim=int(iisph.ERROR_SLOTS), device=dev, record_cmd=record))
-        cmds.append(launch(iisph.keep_best_kernel, dim=n, inputs=[self.best_flags, state.p_prev, state.count], outputs=[state.p_best], device=dev, record_cmd=record))
-        return cmds if record else None
+            # wp.launch_tiled's launch (one block of ERROR_SLOTS lanes), through the replayed launches
+            slots = int(iisph.ERROR_SLOTS)
+            launch(iisph.pressure_convergence_kernel, dim=[1, slots], inputs=conv_in, outputs=conv_out, device=dev, block_dim=slots)
+        launch(iisph.keep_best_kernel, dim=n, inputs=[self.best_flags, state.p_prev, state.count], outputs=[state.p_best], device=dev)
 
     def pressure_solve(self, state: ParticleArrays) -> None:
         """Relaxed Jacobi until converged (SPEC 5), as a device-controlled loop.
@@ -564,23 +554,19 @@ class Solver:
         if over_capacity:
             wp.capture_while(self.loop_flag, self._pressure_sweep, state=state, over_capacity=True)
         elif self.solve_batch > 1 and not wp.get_device(dev).is_capturing:
-            # the sweep's four launches recorded once per solve and replayed: a replay skips
-            # wp.launch's packing of the arguments (14-24 of them), 0.1-0.15 ms of host time
-            # per sweep on the H200 machine (docs/performance.md, session 17)
-            # (a launch of no threads records nothing: none with n = 0, e.g. before an emitter's first layer)
-            cmds = [c for c in self._pressure_sweep(state, record=True) if c is not None]
+            # (each launch replays its recorded wp.Launch, launch.py: the sweeps' 14-24 arguments
+            # are not packed again, 0.1-0.15 ms of host time per sweep on the H200 machine,
+            # docs/performance.md session 17)
             while True:
                 for _ in range(self.solve_batch):
-                    for cmd in cmds:
-                        cmd.launch()
+                    self._pressure_sweep(state)
                 if not int(self.loop_flag.numpy()[0]):
                     break
         else:
             wp.capture_while(self.loop_flag, self._pressure_sweep, state=state)
         # an unconverged solve hands back its best iterate (iisph.pressure_convergence_kernel)
-        xp, _ = self.records(state)
         n = state.capacity if over_capacity else state.n
-        launch(iisph.restore_best_kernel, dim=n, inputs=[self.best_flags, state.p_best, state.rho, state.omega, state.count], outputs=[state.p, state.pw, xp], device=dev)
+        launch(iisph.restore_best_kernel, dim=n, inputs=[self.best_flags, state.p_best, state.rho, state.omega, state.count], outputs=[state.p, state.pw, state.xp], device=dev)
 
     @property
     def solve_graph(self) -> bool:
@@ -595,9 +581,8 @@ class Solver:
     def _solve_graph_key(self, state: ParticleArrays) -> tuple:
         """What the captured solve holds: the arrays' addresses, the launch size, and the values of
         its scalar and struct arguments (FluidParams by value: the graph keeps the captured copy)."""
-        xp, ap4 = self.records(state)
         nl = self.nl
-        arrays = (nl.start, nl.end, nl.index, nl.coef, xp, ap4, state.m, state.rho, state.omega, state.gw, state.rho_adv, state.a_ii, state.p, state.pw, state.p_prev, state.p_best,
+        arrays = (nl.start, nl.end, nl.index, nl.coef, state.xp, state.ap4, state.m, state.rho, state.omega, state.gw, state.rho_adv, state.a_ii, state.p, state.pw, state.p_prev, state.p_best,
                   state.count, self.dt)
         cfg = self.model.scene.solver
         return (state.capacity, tuple(a.ptr for a in arrays), self._sweep_params_key(), self.accel_tolerance, self.relaxation_band,
@@ -776,11 +761,11 @@ class Solver:
             if self.model.dim == 2:
                 dims[2] = 1
         launch(
-            iisph.cell_key_kernel,
+            dense_key_kernel,
             dim=n,
             inputs=[state.x, fp.domain_lo, 1.0 / cell, int(dims[0]), int(dims[1]), int(dims[2])],
             outputs=[self._sort_keys, self._sort_values],
             device=dev,
         )
         wp.utils.radix_sort_pairs(self._sort_keys, self._sort_values, n)
-        state.permute_in_place(self._sort_values)
+        state.permute(self._sort_values)
