@@ -3,6 +3,9 @@ benchmarks/splishsplash_compare.py can build SPlisHSPlasH's scene where Warp is 
 
 from __future__ import annotations
 
+import json
+import os
+
 import numpy as np
 
 #: the 3-D column and tank (as benchmarks/step_time.py and examples/dam_break_3d_adaptive.toml)
@@ -35,6 +38,11 @@ def scene_dict(dim: int, spacing: float, ratio: float | None = None, cfl: float 
     # 320 tall exploded (the GPU suite's 2-D runs at 2.5 mm, session 7; docs/validation.md)
     if cfl is not None:
         doc["solver"]["cfl"] = cfl
+    # WARP_ASPH_BENCH_SOLVER='{"chebyshev": 0.95}': [solver] keys for every benchmark scene (the A/B
+    # runs of benchmarks/device_large.sh; a bad key fails the scene's validation, exit 2)
+    extra = os.environ.get("WARP_ASPH_BENCH_SOLVER")
+    if extra:
+        doc["solver"].update(json.loads(extra))
     if ratio is not None and ratio > 1:
         doc["adaptivity"] = {"enabled": True, "ratio": float(ratio)}
     return doc

@@ -601,6 +601,7 @@ def jacobi_finish(
     err_sum: wp.array(dtype=wp.float64),
     err_max: wp.array(dtype=float),
     p_prev: wp.array(dtype=float),
+    cheb: wp.array(dtype=float),
 ):
     """The Jacobi update of particle i from acc = sum_j m_j (a_i - a_j) . grad W_ij + a_i . gw_i
     (its (A p)_i = dt^2 acc / Omega_i, SPEC 8), and its two density errors (pressure_update);
@@ -634,12 +635,21 @@ def jacobi_finish(
     if ki < 1.0:
         wp.atomic_add(err_sum, 2 * ERROR_SLOTS + slot, mi * wp.float64(res / ki - err))
     wp.atomic_max(err_max, slot, err)
+    # Chebyshev semi-iterative acceleration (chebyshev_weight): the new iterate is
+    # w (p_jacobi - p^(k-1)) + p^(k-1), where p_prev still holds p^(k-1) (the iterate this
+    # sweep's predecessor measured); w = 1 is the plain relaxed Jacobi sweep of SPEC 5
+    w = cheb[0]
+    p_km1 = pi
+    if w != 1.0:
+        p_km1 = p_prev[i]
     p_prev[i] = pi
     diag = a_ii[i]
     if wp.abs(diag) > 1.0e-20:
         pi = wp.max(pi + relaxation * (rho0 - rho_pred) / diag, 0.0)
     else:
         pi = 0.0
+    if w != 1.0:
+        pi = wp.max(w * (pi - p_km1) + p_km1, 0.0)
     p[i] = pi
     pw[i] = pressure_term(pi, rho_i, om)
 
@@ -665,6 +675,7 @@ def pressure_update(
     kappa_wall: float,
     band: float,
     active: wp.array(dtype=wp.int32),
+    cheb: wp.array(dtype=float),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
     err_sum: wp.array(dtype=wp.float64),
@@ -700,7 +711,7 @@ def pressure_update(
     gwi = gw[i]
     acc += wp.dot(ai, gwi)
     ki = particle_kappa(gwi, kappa, kappa_wall)
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev)
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb)
 
 
 # --- the sweeps with 16-byte records (Solver.packed_gathers) ----------------------------------
@@ -797,6 +808,7 @@ def pressure_update_packed(
     kappa_wall: float,
     band: float,
     active: wp.array(dtype=wp.int32),
+    cheb: wp.array(dtype=float),
     count: wp.array(dtype=wp.int32),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
@@ -824,7 +836,7 @@ def pressure_update_packed(
     gwi = gw[i]
     acc += wp.dot(ai, gwi)
     ki = particle_kappa(gwi, kappa, kappa_wall)
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev)
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb)
     xp[i][3] = pw[i]
 
 
@@ -967,6 +979,7 @@ def pressure_loop_start_kernel(
     improved: wp.array(dtype=wp.int32),
     err_sum: wp.array(dtype=wp.float64),
     err_max: wp.array(dtype=float),
+    cheb: wp.array(dtype=float),
 ):
     """The solve's loop state, and the error slots cleared (one thread per slot, ERROR_SLOTS
     threads: what two memsets did before; each sweep's convergence check clears them again)."""
@@ -979,6 +992,24 @@ def pressure_loop_start_kernel(
         best[1] = 0.0
         improved[0] = 0
         improved[1] = 0
+        cheb[0] = 1.0
+
+
+@wp.func
+def chebyshev_weight(sweep: int, rho_s: float, start: int, w_prev: float) -> float:
+    """The Chebyshev semi-iterative weight of sweep ``sweep`` (1-based) of the relaxed Jacobi
+    iteration whose spectral radius is estimated at rho_s (Golub & Varga 1961; Wang 2015 for
+    position-based dynamics): 1 for the first ``start`` sweeps, then 2 / (2 - rho_s^2), then
+    w_k = 4 / (4 - rho_s^2 w_(k-1)), falling towards 2 / (1 + sqrt(1 - rho_s^2)).  rho_s = 0: off
+    (w = 1 every sweep, the plain sweep of SPEC 5)."""
+    w = float(1.0)
+    if rho_s > 0.0 and sweep > start:
+        r2 = rho_s * rho_s
+        if sweep == start + 1:
+            w = 2.0 / (2.0 - r2)
+        else:
+            w = 4.0 / (4.0 - r2 * w_prev)
+    return w
 
 
 @wp.func
@@ -998,6 +1029,9 @@ def convergence_decide(
     flag: wp.array(dtype=wp.int32),
     best: wp.array(dtype=float),
     improved: wp.array(dtype=wp.int32),
+    cheb_rho: float,
+    cheb_start: int,
+    cheb: wp.array(dtype=float),
 ):
     """pressure_convergence_kernel's decision from the slot sums (num, den, res) and the largest
     error: count the sweep, record the average, keep the best, go on or stop."""
@@ -1034,6 +1068,7 @@ def convergence_decide(
             avg_out[0] = best[0]
             max_out[0] = best[1]
     flag[0] = go
+    cheb[0] = chebyshev_weight(n + 1, cheb_rho, cheb_start, cheb[0])
 
 
 @wp.kernel
@@ -1045,12 +1080,15 @@ def pressure_convergence_kernel(
     tolerance: float,
     accel_tolerance: float,
     dt: wp.array(dtype=float),
+    cheb_rho: float,
+    cheb_start: int,
     it: wp.array(dtype=wp.int32),
     avg_out: wp.array(dtype=float),
     max_out: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
     best: wp.array(dtype=float),
     improved: wp.array(dtype=wp.int32),
+    cheb: wp.array(dtype=float),
 ):
     """After a Jacobi sweep: count it, record the mass-weighted average error, decide whether to go on.
 
@@ -1101,7 +1139,7 @@ def pressure_convergence_kernel(
     # every lane has loaded its slots (the reductions are cooperative): clear them for the next sweep
     clear_error_slots(lane, wp.block_dim(), err_sum, err_max)
     if lane == 0:
-        convergence_decide(num, den, res, emax, min_iterations, max_iterations, tolerance, accel_tolerance, dt, it, avg_out, max_out, flag, best, improved)
+        convergence_decide(num, den, res, emax, min_iterations, max_iterations, tolerance, accel_tolerance, dt, it, avg_out, max_out, flag, best, improved, cheb_rho, cheb_start, cheb)
 
 
 @wp.kernel
@@ -1113,12 +1151,15 @@ def pressure_convergence_serial_kernel(
     tolerance: float,
     accel_tolerance: float,
     dt: wp.array(dtype=float),
+    cheb_rho: float,
+    cheb_start: int,
     it: wp.array(dtype=wp.int32),
     avg_out: wp.array(dtype=float),
     max_out: wp.array(dtype=float),
     flag: wp.array(dtype=wp.int32),
     best: wp.array(dtype=float),
     improved: wp.array(dtype=wp.int32),
+    cheb: wp.array(dtype=float),
 ):
     """pressure_convergence_kernel as one thread, for the CPU (the same arguments; the clearing
     and the decision are the shared functions).  Warp's CPU backend costs a tiled kernel about
@@ -1138,7 +1179,7 @@ def pressure_convergence_serial_kernel(
         res += err_sum[2 * ERROR_SLOTS + q]
         emax = wp.max(emax, err_max[q])
     clear_error_slots(0, 1, err_sum, err_max)
-    convergence_decide(num, den, res, emax, min_iterations, max_iterations, tolerance, accel_tolerance, dt, it, avg_out, max_out, flag, best, improved)
+    convergence_decide(num, den, res, emax, min_iterations, max_iterations, tolerance, accel_tolerance, dt, it, avg_out, max_out, flag, best, improved, cheb_rho, cheb_start, cheb)
 
 
 @wp.kernel

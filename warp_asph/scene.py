@@ -171,6 +171,13 @@ class SolverConfig:
     diverge: on a 2-D tank 20 particles deep 0.6 and 0.7 held, 0.8 diverged in the third
     step (the run then stops, runner.DIVERGED_ERROR); the 2-D dam break example (CFL 0.2)
     blew up with 0.6 (front 112 % ahead at T = 1.63) and 0.7 (T = 1.19), session 6"""
+    chebyshev: float = 0.0
+    """rho_s, the estimated spectral radius of the relaxed Jacobi sweep, for Chebyshev semi-iterative
+    acceleration of the pressure solve (iisph.chebyshev_weight; Golub & Varga 1961, Wang 2015);
+    0 = off, the plain sweeps of SPEC 5.  The same stop criterion in fewer sweeps (docs/performance.md,
+    session 19)"""
+    chebyshev_start: int = 1
+    """plain sweeps before the Chebyshev weights start (iisph.chebyshev_weight), at least 1"""
     warm_start: float = 0.5
     """initial pressure of a step as a fraction of the previous step's (SPEC 5, Ihmsen et al.).
     1.0 takes 31 % fewer iterations on the dam break but the hydrostatic tanks no longer
@@ -555,7 +562,7 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         if min(hi[k] - lo[k] for k in range(dim)) < dx:
             raise SceneError(name, f"smaller than one particle spacing ({dx})")
     sv = _table(doc, "solver")
-    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "wall_density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h", "gravity_cfl", "gravity_tolerance", "dt_growth", "dt_start"})
+    _no_unknown(sv, "solver", {"tolerance", "max_iterations", "min_iterations", "relaxation", "warm_start", "density_relaxation", "wall_density_relaxation", "cfl", "dt_min", "dt_max", "velocity_floor", "grad_h", "gravity_cfl", "gravity_tolerance", "dt_growth", "dt_start", "chebyshev", "chebyshev_start"})
     solver = SolverConfig(
         tolerance=_number(sv, "tolerance", "solver", 0.001, positive=True),
         max_iterations=_number(sv, "max_iterations", "solver", 100, positive=True, integer=True),
@@ -573,7 +580,11 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         gravity_tolerance=_number(sv, "gravity_tolerance", "solver", SolverConfig.gravity_tolerance, nonneg=True),
         dt_growth=_number(sv, "dt_growth", "solver", SolverConfig.dt_growth, positive=True),
         dt_start=_number(sv, "dt_start", "solver", SolverConfig.dt_start, nonneg=True),
+        chebyshev=_number(sv, "chebyshev", "solver", SolverConfig.chebyshev, nonneg=True),
+        chebyshev_start=_number(sv, "chebyshev_start", "solver", SolverConfig.chebyshev_start, positive=True, integer=True),
     )
+    if solver.chebyshev >= 1.0:
+        raise SceneError("solver.chebyshev", f"must be in [0, 1) (a spectral radius; 0 = off), got {solver.chebyshev}")
     if solver.dt_growth < 1.0:
         raise SceneError("solver.dt_growth", f"must be at least 1, got {solver.dt_growth}")
     if solver.min_iterations > solver.max_iterations:

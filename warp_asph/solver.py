@@ -156,6 +156,9 @@ class Solver:
         #: (this sweep's iterate is the best; restore the best at the end), iisph.pressure_convergence_kernel
         self.best_err = wp.zeros(2, dtype=float, device=dev)
         self.best_flags = wp.zeros(2, dtype=wp.int32, device=dev)
+        #: the Chebyshev weight of the next sweep (iisph.chebyshev_weight; 1 = the plain sweep),
+        #: set by the convergence check of the sweep before
+        self.cheb_w = wp.ones(1, dtype=float, device=dev)
         self.t = wp.zeros(1, dtype=wp.float64, device=dev)
         self.t_end = wp.zeros(1, dtype=wp.float64, device=dev)
         self.dt_last = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -508,7 +511,7 @@ class Solver:
         self._pressure_accel(state, sweep=True, dim=n)
         nl = self.nl
         sweep_args = [state.rho, state.omega, state.gw, state.ap4 if packed else state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation,
-                      self.relaxation_band, self.loop_flag]
+                      self.relaxation_band, self.loop_flag, self.cheb_w]
         if packed:
             kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, state.xp, state.m]
             sweep_args.append(state.count)
@@ -517,8 +520,8 @@ class Solver:
         launch(kernel, dim=n, inputs=head + sweep_args, outputs=[state.p, state.pw, self.err_sum, self.err_max, state.p_prev], device=dev)
         # one block: sums the slots, decides, and clears the slots for the next sweep (on the CPU
         # one thread: the tile reductions are slow there)
-        conv_in = [self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt]
-        conv_out = [self.it, self.err_avg, self.err_last_max, self.loop_flag, self.best_err, self.best_flags]
+        conv_in = [self.err_sum, self.err_max, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, self.accel_tolerance, self.dt, cfg.chebyshev, cfg.chebyshev_start]
+        conv_out = [self.it, self.err_avg, self.err_last_max, self.loop_flag, self.best_err, self.best_flags, self.cheb_w]
         if wp.get_device(dev).is_cpu:
             launch(iisph.pressure_convergence_serial_kernel, dim=1, inputs=conv_in, outputs=conv_out, device=dev)
         else:
@@ -550,7 +553,7 @@ class Solver:
         dev = self.model.device
         # the loop state and the error slots (the slots start at zero; each sweep's convergence
         # check clears them again)
-        launch(iisph.pressure_loop_start_kernel, dim=int(iisph.ERROR_SLOTS), outputs=[self.it, self.loop_flag, self.best_err, self.best_flags, self.err_sum, self.err_max], device=dev)
+        launch(iisph.pressure_loop_start_kernel, dim=int(iisph.ERROR_SLOTS), outputs=[self.it, self.loop_flag, self.best_err, self.best_flags, self.err_sum, self.err_max, self.cheb_w], device=dev)
         if over_capacity:
             wp.capture_while(self.loop_flag, self._pressure_sweep, state=state, over_capacity=True)
         elif self.solve_batch > 1 and not wp.get_device(dev).is_capturing:
@@ -583,10 +586,10 @@ class Solver:
         its scalar and struct arguments (FluidParams by value: the graph keeps the captured copy)."""
         nl = self.nl
         arrays = (nl.start, nl.end, nl.index, nl.coef, state.xp, state.ap4, state.m, state.rho, state.omega, state.gw, state.rho_adv, state.a_ii, state.p, state.pw, state.p_prev, state.p_best,
-                  state.count, self.dt)
+                  state.count, self.dt, self.cheb_w)
         cfg = self.model.scene.solver
         return (state.capacity, tuple(a.ptr for a in arrays), self._sweep_params_key(), self.accel_tolerance, self.relaxation_band,
-                cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation, cfg.min_iterations, cfg.max_iterations, cfg.tolerance)
+                cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, cfg.chebyshev, cfg.chebyshev_start)
 
     def _sweep_params_key(self) -> tuple:
         """The FluidParams values the sweeps get (_sweep_params): every field but h_max."""

@@ -1,0 +1,110 @@
+"""Chebyshev-accelerated pressure sweeps ([solver] chebyshev, iisph.chebyshev_weight).
+
+The accelerated iteration stops on the same criterion as the plain one (SPEC 5: the average
+density error at most the tolerance), so on a moving scene it must give the same physics in
+fewer sweeps.  Where it must not be used is recorded too: in a resting tank the density
+criterion stops it on a pressure that is not pinned (docs/validation.md, session 19)."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from conftest import DEVICE
+from warp_asph import Simulation, load_scene
+from warp_asph import iisph
+from warp_asph.validation import run_dam_break_front
+
+
+@wp.kernel
+def _weights_kernel(rho_s: float, start: int, out: wp.array(dtype=float)):
+    w = float(1.0)
+    for s in range(1, out.shape[0] + 1):
+        w = iisph.chebyshev_weight(s, rho_s, start, w)
+        out[s - 1] = w
+
+
+def _weights(rho_s, start, n=40):
+    out = wp.zeros(n, dtype=float, device="cpu")
+    wp.launch(_weights_kernel, dim=1, inputs=[rho_s, start], outputs=[out], device="cpu")
+    return out.numpy().astype(np.float64)
+
+
+@pytest.mark.parametrize("rho_s,start", [(0.95, 1), (0.9, 3), (0.99, 2)])
+def test_chebyshev_weights_follow_the_recurrence(rho_s, start):
+    """w = 1 for the first ``start`` sweeps, 2 / (2 - rho^2), then 4 / (4 - rho^2 w), tending to
+    the optimal SOR factor 2 / (1 + sqrt(1 - rho^2)) (Golub & Varga 1961)."""
+    w = _weights(rho_s, start)
+    assert np.all(w[:start] == 1.0)
+    ref = [2.0 / (2.0 - rho_s**2)]
+    while len(ref) < len(w) - start:
+        ref.append(4.0 / (4.0 - rho_s**2 * ref[-1]))
+    assert w[start:] == pytest.approx(ref, rel=1e-6)
+    limit = 2.0 / (1.0 + np.sqrt(1.0 - rho_s**2))
+    assert np.all(np.diff(w[start + 1 :]) <= 1e-7)  # falls monotonically after the second weight
+    assert w[-1] == pytest.approx(limit, rel=0.02 if rho_s < 0.99 else 0.1)
+
+
+def test_chebyshev_off_is_the_plain_sweep():
+    assert np.all(_weights(0.0, 1) == 1.0)
+
+
+def _dam_break(chebyshev: float):
+    scene = load_scene(__import__("pathlib").Path(__file__).resolve().parents[1] / "examples" / "dam_break_2d.toml")
+    scene.fluid.spacing = 0.02  # a / 20, the coarse test's resolution
+    scene.solver.chebyshev = chebyshev
+    sim = Simulation(scene, device=DEVICE)
+    steps = []
+    advance = sim.advance
+
+    def counted(seconds):
+        st = advance(seconds)
+        steps.extend(st)
+        return st
+
+    sim.advance = counted
+    (T, Zr, Zs, err), sim, _ = run_dam_break_front(scene, DEVICE, sim=sim)
+    return T, err, steps, sim
+
+
+def test_chebyshev_dam_break_same_front_in_fewer_sweeps():
+    """The coarse 2-D dam break with rho_s = 0.95 against the plain sweeps, the same run otherwise:
+    the front within 10 % of Martin & Moyce for T <= 2.5 and within 2 points of the plain run's,
+    every step's average density error at most the tolerance, and at most 0.75 x the plain run's
+    sweeps per simulated second (measured, CPU: see docs/performance.md, session 19)."""
+    T0, e0, s0, _ = _dam_break(0.0)
+    T1, e1, s1, sim = _dam_break(0.95)
+    sel = T1 <= 2.5
+    assert sel.sum() >= 9 and np.array_equal(T0, T1)
+    print("fronts plain / chebyshev: " + ", ".join(f"T={t:.2f}: {100 * a:+.1f} / {100 * b:+.1f}%" for t, a, b in zip(T1[sel], e0[sel], e1[sel])))
+    assert np.abs(e1[sel]).max() < 0.10
+    assert np.abs(e1[sel] - e0[sel]).max() < 0.02
+    tol = sim.scene.solver.tolerance
+    assert max(s.avg_density_error for s in s1) <= tol * 1.0001
+    sweeps0, sweeps1 = sum(s.iterations for s in s0), sum(s.iterations for s in s1)
+    print(f"sweeps: plain {sweeps0} in {len(s0)} steps, chebyshev {sweeps1} in {len(s1)} steps")
+    assert sweeps1 <= 0.75 * sweeps0
+
+
+@pytest.mark.xfail(strict=True, reason="a resting tank: the density criterion stops the accelerated sweeps on a pressure it does not pin (docs/validation.md, session 19); chebyshev is off by default")
+def test_chebyshev_resting_tank_is_hydrostatic():
+    """The 2-D tank of test_hydrostatic with rho_s = 0.95: every layer deeper than 2 h within 5 %
+    of rho_0 g d over 25 snapshots after settling.  Measured (CPU): the deep layers 5-9 % high
+    (1.047-1.092 on the mean, single snapshots 0.60-1.82), against 0.985-1.028 with the plain
+    sweeps, at every step's error within the tolerance.  Accelerating only while the error is above 4 tolerances pinned it again, and took
+    away the whole gain on the dam break (6.42 sweeps per step against 6.33 plain)."""
+    from test_hydrostatic import _layer_ratios, _tank
+    from warp_asph.scene import parse_scene
+
+    doc, H, t_settle = _tank(2)
+    doc["solver"] = {"chebyshev": 0.95}
+    scene = parse_scene(doc)
+    sim = Simulation(scene, device=DEVICE)
+    sim.advance(t_settle)
+    snaps = []
+    for _ in range(25):
+        sim.advance(0.02)
+        snaps.append(sim.particles())
+    h = sim.state.numpy("h").max()
+    rows = _layer_ratios(scene, sim, H, snaps)
+    assert sum(1 for d, *_ in rows if d > 2 * h) >= 3
+    assert all(abs(r - 1.0) < 0.05 for d, r, _, _ in rows if d > 2 * h)
