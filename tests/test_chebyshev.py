@@ -24,8 +24,8 @@ def _weights_kernel(rho_s: float, start: int, out: wp.array(dtype=float)):
 
 
 def _weights(rho_s, start, n=40):
-    out = wp.zeros(n, dtype=float, device="cpu")
-    wp.launch(_weights_kernel, dim=1, inputs=[rho_s, start], outputs=[out], device="cpu")
+    out = wp.zeros(n, dtype=float, device=DEVICE)
+    wp.launch(_weights_kernel, dim=1, inputs=[rho_s, start], outputs=[out], device=DEVICE)
     return out.numpy().astype(np.float64)
 
 
