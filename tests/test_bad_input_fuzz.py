@@ -63,7 +63,7 @@ def base_scene(dim: int) -> dict:
         "solver": {
             "tolerance": 0.001, "max_iterations": 100, "min_iterations": 2, "relaxation": 0.5, "warm_start": 0.5,
             "density_relaxation": 1.0, "wall_density_relaxation": 1.0, "cfl": 0.2, "dt_min": 1e-6, "dt_max": 0.005, "velocity_floor": 0.1, "grad_h": False,
-            "dt_growth": 1.1, "dt_start": 0.0,
+            "dt_growth": 1.1, "dt_start": 0.0, "chebyshev": 0.0, "chebyshev_start": 1,
         },
         "adaptivity": {"enabled": dim == 3, "ratio": 16.0, "phi_max": 0.2},
         "output": {"usd": "fluid.usdc", "schema": "both", "preview": True},
@@ -128,8 +128,8 @@ VECTORS = ["simulation.domain_min", "simulation.domain_max", "simulation.gravity
 POSITIVE = ["simulation.end_time", "simulation.fps", "simulation.max_particles", "fluid.spacing", "fluid.rest_density",
             "fluid.sphere[0].radius", "solver.tolerance", "solver.max_iterations", "solver.min_iterations",
             "solver.relaxation", "solver.density_relaxation", "solver.wall_density_relaxation", "solver.cfl", "solver.dt_min", "solver.dt_max", "solver.velocity_floor",
-            "solver.dt_growth", "adaptivity.ratio", "adaptivity.phi_max"]
-NONNEG = ["fluid.viscosity", "fluid.jitter", "solver.warm_start", "solver.dt_start"]
+            "solver.dt_growth", "solver.chebyshev_start", "adaptivity.ratio", "adaptivity.phi_max"]
+NONNEG = ["fluid.viscosity", "fluid.jitter", "solver.warm_start", "solver.dt_start", "solver.chebyshev"]
 MATRICES = ["fluid.sphere[0].velocity_gradient", "fluid.block[0].velocity_gradient"]
 NUMBERS = POSITIVE + NONNEG
 BOOLS = ["solver.grad_h", "adaptivity.enabled", "output.preview"]
@@ -283,7 +283,7 @@ def generate_cases() -> list[Case]:
         # zero, negative, out of range
         for path in POSITIVE:
             for label, bad in (("zero", 0), ("negative", -1.0), ("tiny-negative", -1e-300)):
-                integer = path in ("simulation.max_particles", "solver.max_iterations", "solver.min_iterations")
+                integer = path in ("simulation.max_particles", "solver.max_iterations", "solver.min_iterations", "solver.chebyshev_start")
                 add(f"{label}-{path}", mutated(path, bad), path,
                     "must be an integer" if integer and label == "tiny-negative" else "must be > 0")
         for path in NONNEG:
@@ -292,6 +292,7 @@ def generate_cases() -> list[Case]:
             ("solver.max_iterations", 2.5, "must be an integer"), ("simulation.max_particles", 1e3 + 0.5, "must be an integer"),
             ("solver.warm_start", 1.5, "must be in [0, 1]"), ("solver.relaxation", 1.5, "must be in (0, 1]"),
             ("solver.density_relaxation", 1.5, "must be in (0, 1]"), ("solver.wall_density_relaxation", 1.5, "must be in (0, 1]"),
+            ("solver.chebyshev", 1.0, "must be in [0, 1)"), ("solver.chebyshev_start", 1.5, "must be an integer"),
             ("adaptivity.ratio", 0.5, "must be >= 1"), ("solver.min_iterations", 500, "must not exceed max_iterations"),
             ("solver.dt_min", 0.01, "must not exceed dt_max"), ("output.schema", "mesh", "must be one of"),
             ("fluid.initial_pressure", "hydrodynamic", "must be one of"), ("fluid.jitter", 0.3, "must be at most"),
