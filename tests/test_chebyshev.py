@@ -48,8 +48,8 @@ def test_chebyshev_off_is_the_plain_sweep():
     assert np.all(_weights(0.0, 1) == 1.0)
 
 
-def _dam_break(chebyshev: float):
-    scene = load_scene(__import__("pathlib").Path(__file__).resolve().parents[1] / "examples" / "dam_break_2d.toml")
+def _dam_break(root, chebyshev: float):
+    scene = load_scene(root / "examples" / "dam_break_2d.toml")
     scene.fluid.spacing = 0.02  # a / 20, the coarse test's resolution
     scene.solver.chebyshev = chebyshev
     sim = Simulation(scene, device=DEVICE)
@@ -66,13 +66,13 @@ def _dam_break(chebyshev: float):
     return T, err, steps, sim
 
 
-def test_chebyshev_dam_break_same_front_in_fewer_sweeps():
+def test_chebyshev_dam_break_same_front_in_fewer_sweeps(root):
     """The coarse 2-D dam break with rho_s = 0.95 against the plain sweeps, the same run otherwise:
     the front within 10 % of Martin & Moyce for T <= 2.5 and within 2 points of the plain run's,
     every step's average density error at most the tolerance, and at most 0.75 x the plain run's
     sweeps per simulated second (measured, CPU: see docs/performance.md, session 19)."""
-    T0, e0, s0, _ = _dam_break(0.0)
-    T1, e1, s1, sim = _dam_break(0.95)
+    T0, e0, s0, _ = _dam_break(root, 0.0)
+    T1, e1, s1, sim = _dam_break(root, 0.95)
     sel = T1 <= 2.5
     assert sel.sum() >= 9 and np.array_equal(T0, T1)
     print("fronts plain / chebyshev: " + ", ".join(f"T={t:.2f}: {100 * a:+.1f} / {100 * b:+.1f}%" for t, a, b in zip(T1[sel], e0[sel], e1[sel])))

@@ -100,7 +100,7 @@ def visit_candidate(
 
 
 @wp.func
-def fill_kept(
+def pass_start(
     i: int,
     fill: int,
     start: wp.array(dtype=wp.int32),
@@ -112,15 +112,17 @@ def fill_kept(
     overflow: wp.array(dtype=wp.int32),
     width: int,
 ) -> int:
-    """Fill pass of a list the count pass kept whole (at most ``stride`` entries): copy it from
-    its scratch row into its slice lanes (the same order as a query) and return 1; else 0 (count
-    pass, or a longer list: the caller queries the grid)."""
+    """The start of every list pass (grid_pass_kernel, cells_pass_kernel, levels_pass_kernel):
+    the first slot visit_candidate writes, 0 in the count pass and start[i] in the fill pass; or
+    -1 when the fill pass has nothing to query: a list the count pass kept whole (at most
+    ``stride`` entries) is copied from its scratch row into its slice lanes (the same order as a
+    query) here."""
     if fill == 0:
         return 0
+    k0 = start[i]
     c = counts[i]
     if c > stride:
-        return 0
-    k0 = start[i]
+        return k0
     row = i * stride
     for q in range(c):
         k = k0 + width * q
@@ -128,7 +130,15 @@ def fill_kept(
             index[k] = scratch[row + q]
         else:
             wp.atomic_add(overflow, 0, 1)
-    return 1
+    return -1
+
+
+@wp.func
+def pass_end(i: int, fill: int, k: int, cand: int, counts: wp.array(dtype=wp.int32), candidates: wp.array(dtype=wp.int32)):
+    """The end of every list pass: the count pass records the list's length and its candidates."""
+    if fill == 0:
+        counts[i] = k
+        candidates[i] = cand
 
 
 @wp.kernel
@@ -153,21 +163,17 @@ def grid_pass_kernel(
     ri = xh[i]
     xi = xyz(ri)
     hi = ri[3]
-    if fill_kept(i, fill, start, counts, capacity, stride, scratch, index, overflow, width) == 1:
+    k = pass_start(i, fill, start, counts, capacity, stride, scratch, index, overflow, width)
+    if k < 0:
         return
     row = i * stride
-    k = int(0)
-    if fill == 1:
-        k = start[i]
     cand = int(0)
     query = wp.hash_grid_query(grid, xi, 0.5 * (hi + h_max))
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         cand += 1
         k = visit_candidate(j, xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
-    if fill == 0:
-        counts[i] = k
-        candidates[i] = cand
+    pass_end(i, fill, k, cand, counts, candidates)
 
 
 @wp.func
@@ -255,12 +261,10 @@ def cells_pass_kernel(
     ri = xh[i]
     xi = xyz(ri)
     hi = ri[3]
-    if fill_kept(i, fill, start, counts, capacity, stride, scratch, index, overflow, width) == 1:
+    k = pass_start(i, fill, start, counts, capacity, stride, scratch, index, overflow, width)
+    if k < 0:
         return
     row = i * stride
-    k = int(0)
-    if fill == 1:
-        k = start[i]
     cand = int(0)
     inv = 1.0 / cell
     # padded by 1e-5 r: a float32 rounding of the chord must not drop a pair at the support's edge
@@ -283,9 +287,7 @@ def cells_pass_kernel(
                 for q in range(q0, q1):
                     cand += 1
                     k = visit_candidate(ids[q], xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
-    if fill == 0:
-        counts[i] = k
-        candidates[i] = cand
+    pass_end(i, fill, k, cand, counts, candidates)
 
 
 @wp.kernel
@@ -362,12 +364,10 @@ def levels_pass_kernel(
     ri = xh[i]
     xi = xyz(ri)
     hi = ri[3]
-    if fill_kept(i, fill, start, counts, capacity, stride, scratch, index, overflow, width) == 1:
+    k = pass_start(i, fill, start, counts, capacity, stride, scratch, index, overflow, width)
+    if k < 0:
         return
     row = i * stride
-    k = int(0)
-    if fill == 1:
-        k = start[i]
     cand = int(0)
     for L in range(n_levels):
         query = wp.hash_grid_query(grids[L], xi, 0.5 * (hi + cell[L]), L)
@@ -375,9 +375,7 @@ def levels_pass_kernel(
         while wp.hash_grid_query_next(query, j):
             cand += 1
             k = visit_candidate(j, xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
-    if fill == 0:
-        counts[i] = k
-        candidates[i] = cand
+    pass_end(i, fill, k, cand, counts, candidates)
 
 
 class LevelGrids:
