@@ -105,9 +105,9 @@ VARIANTS = {
     # the operations' density offset off ([adaptivity] density_offset = 0; session 16): the offset
     # takes a split's or merge's density jump out of the pressure solve, which is what blending
     # and the optimised patterns were for; without it, do they still make the difference?
-    # Chebyshev-accelerated sweeps ([solver] chebyshev = 0.95; session 19): the same stop
+    # Chebyshev-accelerated sweeps ([solver] chebyshev = 0.9; session 20, 0.95 in session 19): the same stop
     # criterion in fewer sweeps; does the acceleration hold in a violent scene?
-    "chebyshev": {"solver": {"chebyshev": 0.95}},
+    "chebyshev": {"solver": {"chebyshev": 0.9}},
     "offset_off": {"adaptivity": {"density_offset": 0.0}},
     "offset_off_no_blending": {"adaptivity": {"density_offset": 0.0, "blending": False}},
     "offset_off_naive": {"adaptivity": {"density_offset": 0.0, "split_patterns": "naive"}},
@@ -357,7 +357,7 @@ def plot(doc: dict, png: Path) -> None:
         ax.set_xticks(np.arange(len(cfls)) + 0.5, [f"{c:g}" for c in cfls])
         ax.set_yticks(np.arange(len(ratios)) + 0.5, ["uniform" if r == 1 else f"1:{r:,.0f}" for r in ratios])
         ax.set_xlabel("CFL factor")
-        ax.set_title({"default": "default (blending, optimised patterns)", "no_blending": "blending off", "naive_patterns": "naive split patterns", "relaxed": "density_relaxation 0.3 (uniform row too)", "wall_relaxed": "wall_density_relaxation 0.5 (uniform row too)", "chebyshev": "chebyshev 0.95 (uniform row too)",
+        ax.set_title({"default": "default (blending, optimised patterns)", "no_blending": "blending off", "naive_patterns": "naive split patterns", "relaxed": "density_relaxation 0.3 (uniform row too)", "wall_relaxed": "wall_density_relaxation 0.5 (uniform row too)", "chebyshev": "chebyshev 0.9 (uniform row too)",
                       "offset_off": "density offset off", "offset_off_no_blending": "offset off, blending off",
                       "offset_off_naive": "offset off, naive patterns"}[var], fontsize=9)
         ax.set_aspect("auto")

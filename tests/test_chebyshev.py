@@ -2,8 +2,8 @@
 
 The accelerated iteration stops on the same criterion as the plain one (SPEC 5: the average
 density error at most the tolerance), so on a moving scene it must give the same physics in
-fewer sweeps.  Where it must not be used is recorded too: in a resting tank the density
-criterion stops it on a pressure that is not pinned (docs/validation.md, session 19)."""
+fewer sweeps.  Where it must not be used is recorded too: a deep pool settling under gravity
+keeps jittering with it (docs/validation.md, sessions 19-20)."""
 
 import numpy as np
 import pytest
@@ -85,18 +85,19 @@ def test_chebyshev_dam_break_same_front_in_fewer_sweeps(root):
     assert sweeps1 <= 0.75 * sweeps0
 
 
-@pytest.mark.xfail(strict=True, reason="a resting tank: the density criterion stops the accelerated sweeps on a pressure it does not pin (docs/validation.md, session 19); chebyshev is off by default")
-def test_chebyshev_resting_tank_is_hydrostatic():
-    """The 2-D tank of test_hydrostatic with rho_s = 0.95: every layer deeper than 2 h within 5 %
-    of rho_0 g d over 25 snapshots after settling.  Measured (CPU): the deep layers 5-9 % high
-    (1.047-1.092 on the mean, single snapshots 0.60-1.82), against 0.985-1.028 with the plain
-    sweeps, at every step's error within the tolerance.  Accelerating only while the error is above 4 tolerances pinned it again, and took
-    away the whole gain on the dam break (6.42 sweeps per step against 6.33 plain)."""
+def test_chebyshev_090_resting_tank_is_hydrostatic():
+    """The 2-D tank of test_hydrostatic with rho_s = 0.90, the value the GPU measured fastest
+    (docs/performance.md, session 20): every layer deeper than 2 h within 5 % of rho_0 g d over
+    25 snapshots after settling.  Measured (CPU): 0.984-1.022 at 8.6 sweeps per step, against
+    0.991-1.028 at 19.4 with the plain sweeps.  With rho_s = 0.95 the deep layers came out 5-12 %
+    high on the CPU (1.047-1.118 in three runs) and within 5 % on an H100 (session 20's CUDA
+    tests): rho_s = 0.95 overshoots this tank's slow modes, so it is no longer what the
+    documentation suggests."""
     from test_hydrostatic import _layer_ratios, _tank
     from warp_asph.scene import parse_scene
 
     doc, H, t_settle = _tank(2)
-    doc["solver"] = {"chebyshev": 0.95}
+    doc["solver"] = {"chebyshev": 0.9}
     scene = parse_scene(doc)
     sim = Simulation(scene, device=DEVICE)
     sim.advance(t_settle)
@@ -107,4 +108,21 @@ def test_chebyshev_resting_tank_is_hydrostatic():
     h = sim.state.numpy("h").max()
     rows = _layer_ratios(scene, sim, H, snaps)
     assert sum(1 for d, *_ in rows if d > 2 * h) >= 3
-    assert all(abs(r - 1.0) < 0.05 for d, r, _, _ in rows if d > 2 * h)
+    assert all(abs(r - 1.0) < 0.05 for d, r, _, _ in rows if d > 2 * h), rows
+
+
+@pytest.mark.xfail(DEVICE == "cpu", strict=True, reason="a deep settling pool: the accelerated sweeps keep it jittering (docs/validation.md, session 20); chebyshev is off by default")
+def test_chebyshev_deep_tank_with_wall_relaxation_comes_to_rest():
+    """test_hydrostatic's deep coarse tank (20 particles deep, wall_density_relaxation = 0.5),
+    which comes to rest with the plain sweeps, with rho_s = 0.90: the same limits (p99 under
+    0.01 sqrt(g H), mean under 0.003 sqrt(g H), largest under 0.1 sqrt(g H)).  Measured (CPU):
+    it keeps moving, the p99 speed 0.075 m/s against the 0.024 m/s limit; with one or two plain
+    sweeps after each accelerated convergence 0.069 and 0.130 m/s.  A strict expected failure on
+    the CPU only: on the GPU the trajectories differ (summation order), and this pool's outcome
+    there is not measured."""
+    from test_hydrostatic import _deep_tank, _settle_deep_tank
+
+    scene = _deep_tank(wall_density_relaxation=0.5, chebyshev=0.9)
+    p99, mean, vmax, c, steps = _settle_deep_tank(scene)
+    print(f"p99 {p99:.4f} mean {mean:.4f} max {vmax:.4f} m/s (c = {c:.3f} m/s)")
+    assert p99 < 0.01 * c and mean < 0.003 * c and vmax < 0.1 * c

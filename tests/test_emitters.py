@@ -222,6 +222,7 @@ def test_good_mesh_scene_parses(tmp_path):
 
 def test_shipped_mesh_examples_load(root):
     """The mesh / emitter examples parse (their meshes resolve relative to the scene file) and the assets stay small."""
+    pytest.importorskip("pxr", reason="the examples' rock is a USD mesh (usd-core, a dependency; the GPU machine's payload carries no usd-core)")
     from warp_asph import load_scene
 
     for name in ("mesh_emitter_3d.toml", "mesh_emitter_2d.toml"):
