@@ -100,16 +100,9 @@ def test_one_operation_per_particle_per_step(dim):
     ad.counters.zero_()
     ad.children_total.zero_()
     ap = ad.params
-    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, ad.children_total], device=DEVICE)
+    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.bid, st.keep, ad.children_total], device=DEVICE)
     st.deleted.zero_()
-    for mode in (0, 1):
-        wp.launch(
-            ops.merge_redistribute_kernel,
-            dim=n,
-            inputs=[solver.nl.start, solver.nl.end, solver.nl.index, n, ap, mode, st.m_opt, st.cls, st.split_wait, st.beta, st.rho],
-            outputs=[st.x, st.v, st.m, st.h, st.rho_o, st.v_o, st.claim, st.deleted, ad.counters],
-            device=DEVICE,
-        )
+    ops.merge_redistribute(st, solver.nl, n, ap, ad.counters, DEVICE)
     claim = st.numpy("claim")
     m_after = st.numpy("m").astype(np.float64)
     cls = st.numpy("cls")
@@ -128,6 +121,125 @@ def test_one_operation_per_particle_per_step(dim):
         dm = m_after[group] - m_before[group]
         assert np.allclose(dm, dm[0], rtol=1e-4)
         assert np.all(np.isin(cls[group], [ops.CLASS_S, ops.CLASS_s]))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_merge_bids_follow_the_smallest_donor_index(dim):
+    """The merge partners do not depend on the order in which threads run (session 20; the
+    compare-and-swap claims before it did, on a GPU): the merging donors are the eligible ones
+    with no eligible donor of smaller priority (operations.donor_priority) among their
+    candidates (merge_select_kernel), each particle's bid word is the smallest priority among the
+    donors that bid for it
+    (merge_bid_kernel), both computed here in numpy from the same lists, and
+    merge_redistribute_kernel gives each donor exactly the listed particles whose bid it holds."""
+    ad, solver, st = _setup(dim, 30 if dim == 2 else 10, seed=4)
+    n = st.n
+    ap = ad.params
+    ad.counters.zero_()
+    ad.children_total.zero_()
+    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.bid, st.keep, ad.children_total], device=DEVICE)
+    nl = solver.nl
+    wp.launch(
+        ops.merge_select_kernel,
+        dim=n,
+        inputs=[nl.start, nl.end, nl.index, n, ap, st.cls, st.split_wait, st.beta, st.x, st.h, st.claim],
+        outputs=[st.bid],
+        device=DEVICE,
+    )
+    wp.launch(
+        ops.merge_bid_kernel,
+        dim=n,
+        inputs=[nl.start, nl.end, nl.index, n, ap, 0, st.cls, st.split_wait, st.beta, st.x, st.h, st.claim],
+        outputs=[st.bid],
+        device=DEVICE,
+    )
+    bid = st.numpy("bid").astype(np.int64)
+    cls, age, beta, claim = st.numpy("cls"), st.numpy("split_wait"), st.numpy("beta"), st.numpy("claim")
+    x, h = st.numpy("x").astype(np.float64), st.numpy("h").astype(np.float64)
+    start, end, index = nl.start.numpy(), nl.end.numpy(), nl.index.numpy()
+    from warp_asph.neighbors import LIST_SLICE
+
+    ref = np.full(n, 2**31 - 1, dtype=np.int64)
+    eligible = (cls == ops.CLASS_S) & (age >= ap.split_delay) & (beta <= 0) & (claim == 0)
+    donors = np.nonzero(eligible)[0]
+
+    def candidates(i):
+        out = []
+        for k in range(start[i], end[i], LIST_SLICE):
+            j = index[k]
+            if j != i and cls[j] in (ops.CLASS_S, ops.CLASS_s) and beta[j] <= 0 and claim[j] == 0:
+                if np.linalg.norm(x[i] - x[j]) < ap.partner_radius * 0.5 * (h[i] + h[j]) * (1 - 1e-6):
+                    out.append(j)
+        return out
+
+    # the merging donors: no eligible donor of smaller priority among the candidates
+    prio = (np.arange(n, dtype=np.int64) * (48271**3 % (2**31 - 1))) % (2**31 - 1)
+    active = [i for i in donors if not any(eligible[j] and prio[j] < prio[i] for j in candidates(i))]
+    for i in active:
+        ref[i] = prio[i]
+    for i in active:
+        for j in candidates(i)[: min(ap.max_partners, 8)]:
+            ref[j] = min(ref[j], prio[i])
+    assert len(donors) > 20 and len(active) > 5
+    # (the lists need not be symmetric, so a donor of the independent set can still be bid for
+    # by one of smaller priority that lists it: it then receives instead of giving)
+    assert np.array_equal(bid, ref)
+    m0 = st.numpy("m").astype(np.float64)
+    st.deleted.zero_()
+    wp.launch(
+        ops.merge_redistribute_kernel,
+        dim=n,
+        inputs=[nl.start, nl.end, nl.index, n, ap, 0, st.m_opt, st.bid, st.rho],
+        outputs=[st.x, st.v, st.m, st.h, st.rho_o, st.v_o, st.beta, st.claim, st.deleted, ad.counters],
+        device=DEVICE,
+    )
+    deleted = np.nonzero(st.numpy("deleted"))[0]
+    claim = st.numpy("claim")
+    m1 = st.numpy("m").astype(np.float64)
+    partnered = {i for i in active if bid[i] == prio[i] and np.any((bid == prio[i]) & (np.arange(n) != i))}
+    assert set(deleted.tolist()) == partnered and len(partnered) >= 3  # one round of the three
+    for i in partnered:
+        group = np.nonzero((bid == prio[i]) & (np.arange(n) != i))[0]
+        assert np.all(claim[group] == i + 1) and claim[i] == i + 1
+        assert m1[group].sum() == pytest.approx(m0[group].sum() + m0[i], rel=1e-5)
+
+
+def test_split_slots_follow_the_particle_order():
+    """Children take slots and ids in the order of their parents (the exclusive scan of the
+    children asked for), not in the order threads run: parent i's children sit at slots
+    n + offset_i ... and carry ids next_id + offset_i ..., and the count and next_id move past
+    the last of them (the controller's launches of one stage, up to the merges)."""
+    ad, solver, st = _setup(2, 30, seed=6)
+    n = st.n
+    ap = ad.params
+    ad.counters.zero_()
+    ad.children_total.zero_()
+    next0 = int(st.next_id.numpy()[0])
+    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.bid, st.keep, ad.children_total], device=DEVICE)
+    total = int(ad.children_total.numpy()[0])
+    assert total > 20
+    st.grow(n + total + 16)
+    wp.utils.array_scan(st.keep[:n], st.scan[:n], inclusive=False)
+    wp.launch(ops.split_prepare_kernel, dim=1, inputs=[ad.children_total, st.count, ad.split_steps], outputs=[ad.split_end], device=DEVICE)
+    x0, h0 = st.numpy("x").copy(), st.numpy("h").copy()
+    wp.launch(
+        ops.split_kernel,
+        dim=n,
+        inputs=[st.n_split, st.scan, ad.pat_offsets, ad.pat_start, ap, ad.model.obstacles_lo, ad.model.obstacles_hi, 7919, ad.split_steps, st.capacity],
+        outputs=[st.x, st.v, st.m, st.h, st.rho, st.p, st.omega, st.id, st.beta, st.cls, st.phi, st.rho_o, st.v_o, st.split_wait, st.claim, st.count, st.next_id, ad.counters, ad.split_end],
+        device=DEVICE,
+    )  # fmt: skip
+    wp.launch(ops.split_finish_kernel, dim=1, inputs=[ad.split_end], outputs=[st.count, st.next_id], device=DEVICE)
+    ns, off = st.n_split.numpy()[:n], st.scan.numpy()[:n]
+    ids, x = st.id.numpy(), st.x.numpy()
+    parents = np.nonzero(ns >= 2)[0]
+    assert int(st.count.numpy()[0]) == n + total and int(st.next_id.numpy()[0]) == next0 + total
+    for i in parents:
+        kids = n + off[i] + np.arange(ns[i] - 1)
+        assert np.array_equal(ids[kids], next0 + off[i] + np.arange(ns[i] - 1))
+        # they are the parent's children: the pattern lies within its support radius
+        assert np.all(np.linalg.norm(x[kids] - x0[i], axis=1) < h0[i])
+    assert np.array_equal(np.sort(off[parents] + ns[parents] - 1), np.cumsum(ns[parents] - 1))
 
 
 def test_blending_schedule():

@@ -274,35 +274,31 @@ class Adaptivity:
             ops.classify_kernel,
             dim=n,
             inputs=[state.m, state.phi, state.beta, ap],
-            outputs=[state.m_opt, state.cls, state.split_wait, state.n_split, state.claim, self.children_total],
+            outputs=[state.m_opt, state.cls, state.split_wait, state.n_split, state.claim, state.bid, state.keep, self.children_total],
             device=dev,
         )
+        # the children's slots in particle order (split_kernel): keep and scan are the
+        # compaction's scratch, free until ops.compaction_index below
+        wp.utils.array_scan(state.keep[:n], state.scan[:n], inclusive=False)
         if n + max(1, int(SPLIT_HEADROOM * n)) > state.capacity:
             _grow_for(state, n, int(self.children_total.numpy()[0]))
         launch(ops.split_prepare_kernel, dim=1, inputs=[self.children_total, state.count, self.split_steps], outputs=[self.split_end], device=dev)
         launch(
             ops.split_kernel,
             dim=n,
-            inputs=[state.n_split, self.pat_offsets, self.pat_start, ap, self.model.obstacles_lo, self.model.obstacles_hi, self.seed * 7919, self.split_steps, state.capacity],
+            inputs=[state.n_split, state.scan, self.pat_offsets, self.pat_start, ap, self.model.obstacles_lo, self.model.obstacles_hi, self.seed * 7919, self.split_steps, state.capacity],
             outputs=[
                 state.x, state.v, state.m, state.h, state.rho, state.p, state.omega, state.id, state.beta, state.cls,
                 state.phi, state.rho_o, state.v_o, state.split_wait, state.claim, state.count, state.next_id, self.counters, self.split_end,
             ],
             device=dev,
         )  # fmt: skip
-        launch(ops.split_finish_kernel, dim=1, inputs=[self.split_end], outputs=[state.count], device=dev)
+        launch(ops.split_finish_kernel, dim=1, inputs=[self.split_end], outputs=[state.count, state.next_id], device=dev)
         n_listed = n  # the particles the stage's neighbour lists hold (a split appends after them)
         state.deleted.zero_()
         nl = solver.nl
-        for mode in (0, 1):
-            # donors and partners are listed particles (the children have no lists): dim n_listed
-            launch(
-                ops.merge_redistribute_kernel,
-                dim=n_listed,
-                inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.m_opt, state.cls, state.split_wait, state.beta, state.rho],
-                outputs=[state.x, state.v, state.m, state.h, state.rho_o, state.v_o, state.claim, state.deleted, self.counters],
-                device=dev,
-            )
+        # donors and partners are listed particles (the children have no lists): dim n_listed
+        ops.merge_redistribute(state, solver.nl, n_listed, ap, self.counters, dev)
         # the counters, the survivors' count (compaction index), their mass range, the children
         # asked for, the first list build's cut entries and the solve's statistics, read at once
         # (each read drains the GPU's queue while the host waits)

@@ -5,14 +5,20 @@ Every operation is a Warp kernel.  Topology changes follow mark -> claim -> scat
 
 - ``classify``: m_opt of SPEC (2) from phi, class S s o l L of SPEC (3), and for L
   the number of children n = round(m / m_opt) (capped, SPEC 3), summed on the device;
-- ``split``: slots for the children come from an atomic counter on the device
-  (the host only checks that the capacity suffices, growing it first: a split is
-  never dropped); children are placed at the optimised pattern (SPEC 3.1) of the
-  parent's support radius, randomly rotated;
-- ``merge`` / ``redistribute``: a donor claims itself and then its partners with
-  compare-and-swap on a per-particle claim word, so a particle takes part in at
-  most one operation per step (SPEC 3), partners within half the pair support;
-  receivers keep mass, momentum and centre of mass exactly;
+- ``split``: the children's slots and ids come from an exclusive scan of the children
+  each particle asks for, so they follow the particle order, not the order in which
+  threads run (the host only checks that the capacity suffices, growing it first: a
+  split is never dropped); children are placed at the optimised pattern (SPEC 3.1) of
+  the parent's support radius, randomly rotated;
+- ``merge`` / ``redistribute``: the merging donors are those with no donor of smaller index
+  among their candidates (an independent set); each donor bids for its first partners with
+  an atomic minimum of its index on a per-particle bid word, and takes the partners whose
+  bid it holds, marking them in the claim word, so a
+  particle takes part in at most one operation per step (SPEC 3), partners within half
+  the pair support; receivers keep mass, momentum and centre of mass exactly.  Both are
+  independent of the threads' order: the same state gives the same operations on
+  every device (the compare-and-swap claims before session 20 did not: on a GPU the
+  order in which threads ran decided the partners);
 - ``compact``: deleted particles leave by an exclusive scan and a scatter of every
   persistent field (particles.FIELDS): nothing can be forgotten.
 
@@ -93,9 +99,12 @@ def classify_kernel(
     split_wait: wp.array(dtype=wp.int32),
     n_split: wp.array(dtype=wp.int32),
     claim: wp.array(dtype=wp.int32),
+    bid: wp.array(dtype=wp.int32),
+    extra: wp.array(dtype=wp.int32),
     children_total: wp.array(dtype=wp.int32),
 ):
-    """m_opt (SPEC 2), class (SPEC 3); L particles that have waited long enough ask for children."""
+    """m_opt (SPEC 2), class (SPEC 3); L particles that have waited long enough ask for children
+    (n_split; extra: the slots beyond their own, n - 1, which split_kernel's offsets scan)."""
     i = wp.tid()
     mo = optimal_mass(phi[i], ap)
     m_opt[i] = mo
@@ -119,11 +128,13 @@ def classify_kernel(
     split_wait[i] = age
     cls[i] = c
     claim[i] = 0
+    bid[i] = BID_FREE
     ns = int(0)
     if c == CLASS_L and beta[i] <= 0.0 and age >= ap.split_delay:
         ns = wp.min(int(r + 0.5), ap.max_children)
         wp.atomic_add(children_total, 0, ns - 1)
     n_split[i] = ns
+    extra[i] = wp.max(ns - 1, 0)
 
 
 @wp.func
@@ -146,6 +157,7 @@ def random_rotation(state: wp.uint32, dim: int) -> wp.mat33:
 @wp.kernel
 def split_kernel(
     n_split: wp.array(dtype=wp.int32),
+    offset: wp.array(dtype=wp.int32),
     pat_offsets: wp.array(dtype=wp.vec3),
     pat_start: wp.array(dtype=wp.int32),
     ap: AdaptParams,
@@ -183,20 +195,22 @@ def split_kernel(
     A split whose children do not fit the capacity is refused, not dropped (SPEC 8): the
     parent is left whole, counted in counters[3], and splits in a later step, after the host
     has grown the capacity (controller.Adaptivity.distribute; no host read before this launch).
-    The slots are handed out in claim order, so the granted ones are a prefix: split_end, their
-    end (atomic max), is the new particle count (split_finish_kernel).  The random rotation's
-    seed is seed_base + split_steps[0], the number of steps with splits so far.
+    Particle i's children take the slots count + offset[i] onwards and the ids next_id +
+    offset[i] onwards (offset: the exclusive scan of the children asked for before i), so the
+    granted splits are a prefix in particle order: split_end, their end (atomic max), is the new
+    particle count, and split_finish_kernel advances count and next_id to it.  The random
+    rotation's seed is seed_base + split_steps[0], the number of steps with splits so far.
     """
     i = wp.tid()
     ns = n_split[i]
     if ns < 2:
         return
-    base = wp.atomic_add(count, 0, ns - 1)
+    base = count[0] + offset[i]
     if base + ns - 1 > capacity:
         wp.atomic_add(counters, 3, 1)
         return
     wp.atomic_max(split_end, 0, base + ns - 1)
-    first_id = wp.atomic_add(next_id, 0, ns - 1)
+    first_id = next_id[0] + offset[i]
     wp.atomic_add(counters, 0, 1)
     state = wp.rand_init(seed_base + split_steps[0], i)
     R = random_rotation(state, ap.dim)
@@ -245,10 +259,135 @@ def split_prepare_kernel(children_total: wp.array(dtype=wp.int32), count: wp.arr
 
 
 @wp.kernel
-def split_finish_kernel(split_end: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32)):
-    """One thread, after split_kernel: the particle count is the end of the granted children
-    (split_kernel's atomic counter also holds the refused claims)."""
+def split_finish_kernel(split_end: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), next_id: wp.array(dtype=wp.int32)):
+    """One thread, after split_kernel: the particle count is the end of the granted children,
+    and the next free id moves on by their number."""
+    next_id[0] = next_id[0] + split_end[0] - count[0]
     count[0] = split_end[0]
+
+
+#: bid word of a particle no donor has bid for (operations.merge_bid_kernel): 2^31 - 1, which
+#: no donor_priority takes
+BID_FREE = wp.constant(2147483647)
+#: donor_priority's multiplier: 48271^3 mod (2^31 - 1) (48271: a primitive root, Park & Miller 1993)
+PRIORITY_MULTIPLIER = wp.constant(wp.int64(1291394886))
+
+
+@wp.func
+def donor_priority(i: int) -> int:
+    """A donor's priority in the merges' bids: i -> a i mod (2^31 - 1), a bijection of the particle
+    indices onto [0, 2^31 - 2] (so no two donors tie and none takes BID_FREE) that scatters
+    neighbouring indices.  With the index itself as the priority, a chain of donors along the
+    particle order would let only its first merge (each is blocked by its predecessor); with
+    scattered priorities the local minima are about one in (candidates + 1) (Luby 1986)."""
+    return int((wp.int64(i) * PRIORITY_MULTIPLIER) % wp.int64(2147483647))
+
+
+@wp.func
+def donor_eligible(i: int, mode: int, ap: AdaptParams, cls: wp.array(dtype=wp.int32), class_age: wp.array(dtype=wp.int32), beta: wp.array(dtype=float), claim: wp.array(dtype=wp.int32)) -> int:
+    """1 if particle i gives mass in this mode: class S that kept its class split_delay steps
+    (mode 0, merge) or class l (mode 1, redistribute), not blending, in no operation yet."""
+    c = cls[i]
+    ok = int(1)
+    if mode == 0 and (c != CLASS_S or class_age[i] < ap.split_delay):
+        ok = 0
+    if mode == 1 and c != CLASS_l:
+        ok = 0
+    if beta[i] > 0.0 or claim[i] != 0:
+        ok = 0
+    return ok
+
+
+@wp.func
+def partner_candidate(i: int, j: int, mode: int, ap: AdaptParams, cls: wp.array(dtype=wp.int32), beta: wp.array(dtype=float), claim: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3), h: wp.array(dtype=float)) -> int:
+    """1 if listed particle j may receive donor i's mass: class s (or S for merges), not
+    blending, in no operation yet, within partner_radius x the pair support (SPEC 3)."""
+    if j == i:
+        return 0
+    cj = cls[j]
+    ok = int(0)
+    if mode == 0 and (cj == CLASS_S or cj == CLASS_s):
+        ok = 1
+    if mode == 1 and cj == CLASS_s:
+        ok = 1
+    if ok == 1 and (beta[j] > 0.0 or claim[j] != 0):
+        ok = 0
+    if ok == 1 and wp.length(x[i] - x[j]) >= ap.partner_radius * 0.5 * (h[i] + h[j]):
+        ok = 0
+    return ok
+
+
+@wp.kernel
+def merge_select_kernel(
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    n_listed: int,
+    ap: AdaptParams,
+    cls: wp.array(dtype=wp.int32),
+    class_age: wp.array(dtype=wp.int32),
+    beta: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    h: wp.array(dtype=float),
+    claim: wp.array(dtype=wp.int32),
+    bid: wp.array(dtype=wp.int32),
+):
+    """Merges (mode 0) only, before merge_bid_kernel: the donors that merge this step are those
+    with no eligible donor of smaller priority (donor_priority) among their partner candidates
+    (bid = own priority).  Class S particles are donors and candidates at once, so without
+    this a donor bid for by another donor would be lost to it; the local minima are an
+    independent set (no two are candidates of each other, the relation being symmetric), which
+    depends on the particle order and not on the threads' (Luby 1986)."""
+    i = wp.tid()
+    if i >= n_listed or donor_eligible(i, 0, ap, cls, class_age, beta, claim) == 0:
+        return
+    pi = donor_priority(i)
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
+        j = nbr[k]
+        if partner_candidate(i, j, 0, ap, cls, beta, claim, x, h) == 1:
+            if donor_eligible(j, 0, ap, cls, class_age, beta, claim) == 1 and donor_priority(j) < pi:
+                return
+    bid[i] = pi
+
+
+@wp.kernel
+def merge_bid_kernel(
+    nbr_start: wp.array(dtype=wp.int32),
+    nbr_end: wp.array(dtype=wp.int32),
+    nbr: wp.array(dtype=wp.int32),
+    n_listed: int,
+    ap: AdaptParams,
+    mode: int,
+    cls: wp.array(dtype=wp.int32),
+    class_age: wp.array(dtype=wp.int32),
+    beta: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    h: wp.array(dtype=float),
+    claim: wp.array(dtype=wp.int32),
+    bid: wp.array(dtype=wp.int32),
+):
+    """Every donor of this step (mode 0: merge_select_kernel's, bid = own priority; mode 1,
+    where donors (class l) are never candidates: every eligible one, which takes its own bid
+    here) bids its priority for its first max_partners candidates in list order
+    (partner_candidate).  A candidate's bid word keeps the smallest bidder (atomic minimum: the
+    same result in any thread order); no donor is a candidate of another, so the donors' own
+    bids stay.  Nothing this kernel reads is written by it."""
+    i = wp.tid()
+    if i >= n_listed:
+        return
+    pi = donor_priority(i)
+    if mode == 0 and bid[i] != pi:
+        return
+    if mode == 1:
+        if donor_eligible(i, 1, ap, cls, class_age, beta, claim) == 0:
+            return
+        bid[i] = pi
+    n = int(0)
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
+        j = nbr[k]
+        if n < ap.max_partners and n < 8 and partner_candidate(i, j, mode, ap, cls, beta, claim, x, h) == 1:
+            wp.atomic_min(bid, j, pi)
+            n += 1
 
 
 @wp.kernel
@@ -260,9 +399,7 @@ def merge_redistribute_kernel(
     ap: AdaptParams,
     mode: int,
     m_opt: wp.array(dtype=float),
-    cls: wp.array(dtype=wp.int32),
-    class_age: wp.array(dtype=wp.int32),
-    beta: wp.array(dtype=float),
+    bid: wp.array(dtype=wp.int32),
     rho: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -270,12 +407,15 @@ def merge_redistribute_kernel(
     h: wp.array(dtype=float),
     rho_o: wp.array(dtype=float),
     v_o: wp.array(dtype=wp.vec3),
+    beta: wp.array(dtype=float),
     claim: wp.array(dtype=wp.int32),
     deleted: wp.array(dtype=wp.int32),
     counters: wp.array(dtype=wp.int32),
 ):
-    """mode 0: Merge (class S gives all its mass to partners of class s or S and is deleted);
-    mode 1: Redistribute (class l gives m - m_opt to partners of class s).
+    """Last of the three (after merge_bid_kernel): a donor that holds its own bid gives its mass
+    to the listed particles whose bid it holds; mode 0: Merge (class S gives all its mass to partners
+    of class s or S and is deleted); mode 1: Redistribute (class l gives m - m_opt to partners
+    of class s).  Donor and partners get claim = donor + 1: no other operation this step.
 
     Receivers j keep mass, momentum and centre of mass:
     x_j' = (m_j x_j + dm x_i) / (m_j + dm), v_j' likewise.
@@ -285,51 +425,36 @@ def merge_redistribute_kernel(
     The partner radius lies inside the pair support, so the lists hold every candidate, in the
     order of the hash-grid query they were built from: with one grid the same partners as a
     query of the grid itself (session 12: 1.7 ms per step at 389 k particles on the H200, about
-    420 candidates per query against 40 listed neighbours).
+    420 candidates per query against 40 listed neighbours).  Each particle is written by its
+    one owner only, and the bids are not written here: no thread's result depends on another's.
     """
     i = wp.tid()
     if i >= n_listed:
         return
-    c = cls[i]
-    if mode == 0 and (c != CLASS_S or class_age[i] < ap.split_delay):
-        return
-    if mode == 1 and c != CLASS_l:
-        return
-    if beta[i] > 0.0:
+    pi = donor_priority(i)
+    if bid[i] != pi:
         return
     me = i + 1
-    # claim myself: fails if a split, or another donor already took me as a partner
-    if wp.atomic_cas(claim, i, 0, me) != 0:
-        return
-    xi = x[i]
-    hi = h[i]
+    claim[i] = me  # a donor without partners keeps its claim: it takes part in nothing else this step either
     partners = wp.vector(dtype=wp.int32, length=8)
     n = int(0)
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
-        if j != i and n < ap.max_partners and n < 8:
-            cj = cls[j]
-            ok = int(0)
-            if mode == 0 and (cj == CLASS_S or cj == CLASS_s):
-                ok = 1
-            if mode == 1 and cj == CLASS_s:
-                ok = 1
-            if ok == 1 and beta[j] <= 0.0:
-                r = wp.length(xi - x[j])
-                if r < ap.partner_radius * 0.5 * (hi + h[j]):
-                    if wp.atomic_cas(claim, j, 0, me) == 0:
-                        partners[n] = j
-                        n += 1
+        if j != i and n < 8 and bid[j] == pi:
+            partners[n] = j
+            n += 1
     if n == 0:
-        return  # keep the self-claim: it takes part in nothing else this step either
+        return
     mi = m[i]
     give = mi
     if mode == 1:
         give = mi - m_opt[i]
     dm = give / float(n)
+    xi = x[i]
     vi = v[i]
     for k in range(n):
         jj = partners[k]
+        claim[jj] = me
         mj = m[jj]
         mn = mj + dm
         x[jj] = (mj * x[jj] + dm * xi) / mn
@@ -349,6 +474,58 @@ def merge_redistribute_kernel(
         m[i] = mi - give
         h[i] = support_from_mass(mi - give, ap)
         wp.atomic_add(counters, 2, 1)
+
+
+@wp.kernel
+def bid_reset_kernel(bid: wp.array(dtype=wp.int32)):
+    """Between the merges and the redistributions: every bid word free again (claim keeps who
+    took part)."""
+    bid[wp.tid()] = BID_FREE
+
+
+#: rounds of merges per step (merge_redistribute): each round's donors are an independent set
+#: of the donors left (about one in (candidates + 1)); greedy claiming in one pass took more
+MERGE_ROUNDS = 3
+
+
+def merge_redistribute(state, nl, n_listed: int, ap, counters, device, rounds: int | None = None) -> None:
+    """The merges, then the redistributions (SPEC 3): the merging donors (merge_select_kernel),
+    the bids for partners (merge_bid_kernel), the transfers (merge_redistribute_kernel); a
+    particle takes part in one at most.  The merges run in ``rounds`` rounds (MERGE_ROUNDS), each
+    over the particles no earlier round took: one round's independent set of donors is about
+    one in (candidates + 1) of them, 4 merges where the compare-and-swap claims before session 20
+    made 11 in test_adaptivity_switches' lattice.  The bid words come free from classify_kernel
+    and are freed again before every round but the first: 4 launches per round and 3 for the
+    redistributions, where the claims took two in all."""
+    rounds = MERGE_ROUNDS if rounds is None else int(rounds)
+    first = True
+    for mode in (0, 1):
+        for _ in range(rounds if mode == 0 else 1):
+            if not first:
+                launch(bid_reset_kernel, dim=n_listed, outputs=[state.bid], device=device)
+            first = False
+            if mode == 0:
+                launch(
+                    merge_select_kernel,
+                    dim=n_listed,
+                    inputs=[nl.start, nl.end, nl.index, n_listed, ap, state.cls, state.split_wait, state.beta, state.x, state.h, state.claim],
+                    outputs=[state.bid],
+                    device=device,
+                )
+            launch(
+                merge_bid_kernel,
+                dim=n_listed,
+                inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.cls, state.split_wait, state.beta, state.x, state.h, state.claim],
+                outputs=[state.bid],
+                device=device,
+            )
+            launch(
+                merge_redistribute_kernel,
+                dim=n_listed,
+                inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.m_opt, state.bid, state.rho],
+                outputs=[state.x, state.v, state.m, state.h, state.rho_o, state.v_o, state.beta, state.claim, state.deleted, counters],
+                device=device,
+            )
 
 
 @wp.kernel
