@@ -21,7 +21,9 @@ def _setup(dim, n_side, seed=0, ratio=100.0, delay=1):
     L = 1.0
     dx = L / n_side
     doc = {
-        "simulation": {"dimension": dim, "domain_min": [-0.5] * dim, "domain_max": [L + 0.5] * dim, "gravity": [0.0] * dim},
+        # walls far enough that no split child is clamped inside the domain (split_kernel, SPEC 8:
+        # a clamped child moves the family's centre of mass, which the conservation test checks)
+        "simulation": {"dimension": dim, "domain_min": [-2.0] * dim, "domain_max": [L + 2.0] * dim, "gravity": [0.0] * dim},
         "fluid": {"spacing": dx, "block": [{"min": [0.0] * dim, "max": [L] * dim}]},
         "adaptivity": {"enabled": True, "ratio": ratio, "phi_max": 0.5},
     }
