@@ -111,15 +111,14 @@ def test_chebyshev_090_resting_tank_is_hydrostatic():
     assert all(abs(r - 1.0) < 0.05 for d, r, _, _ in rows if d > 2 * h), rows
 
 
-@pytest.mark.xfail(DEVICE == "cpu", strict=True, reason="a deep settling pool: the accelerated sweeps keep it jittering (docs/validation.md, session 20); chebyshev is off by default")
+@pytest.mark.xfail(strict=True, reason="a deep settling pool: the accelerated sweeps keep it jittering (docs/validation.md, session 20); chebyshev is off by default")
 def test_chebyshev_deep_tank_with_wall_relaxation_comes_to_rest():
     """test_hydrostatic's deep coarse tank (20 particles deep, wall_density_relaxation = 0.5),
     which comes to rest with the plain sweeps, with rho_s = 0.90: the same limits (p99 under
     0.01 sqrt(g H), mean under 0.003 sqrt(g H), largest under 0.1 sqrt(g H)).  Measured (CPU):
     it keeps moving, the p99 speed 0.075 m/s against the 0.024 m/s limit; with one or two plain
-    sweeps after each accelerated convergence 0.069 and 0.130 m/s.  A strict expected failure on
-    the CPU only: on the GPU the trajectories differ (summation order), and this pool's outcome
-    there is not measured."""
+    sweeps after each accelerated convergence 0.069 and 0.130 m/s; on an H100 (session 20's CUDA
+    tests) p99 0.088 m/s."""
     from test_hydrostatic import _deep_tank, _settle_deep_tank
 
     scene = _deep_tank(wall_density_relaxation=0.5, chebyshev=0.9)
