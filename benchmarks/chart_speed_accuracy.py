@@ -57,9 +57,16 @@ def main(argv=None):
     ap.add_argument("results", help="JSON of benchmarks/gpu_suite.py")
     ap.add_argument("--out", default="docs/speed_accuracy.png")
     ap.add_argument("--title", default=None)
+    ap.add_argument("--variant", metavar="JSON:LABEL", action="append", default=[],
+                    help="runs of another suite (e.g. WARP_ASPH_BENCH_SOLVER='{\"chebyshev\": 0.9}'), drawn hollow and dashed as LABEL")
     args = ap.parse_args(argv)
     doc = json.loads(Path(args.results).read_text())
     runs = [r for r in doc["runs"] if r.get("status") == "ok"]
+    for spec in args.variant:
+        path, _, tag = spec.partition(":")
+        for r in json.loads(Path(path).read_text())["runs"]:
+            if r.get("status") == "ok":
+                runs.append(dict(r, kind=r["kind"] + "+" + (tag or Path(path).stem)))
     fig, (ax1, ax3, ax2) = plt.subplots(1, 3, figsize=(18, 5.2))
     uni2 = [r for r in runs if r["kind"] == "2d_uniform" and r.get("front_T")]
     ref = min(uni2, key=lambda r: r["spacing"]) if uni2 else None
@@ -70,6 +77,10 @@ def main(argv=None):
         "3d_adaptive": dict(color="#9467bd", marker="D", ls="none"),
     }
     names = {"2d_uniform": "2-D uniform", "2d_adaptive": "2-D adaptive", "3d_uniform": "3-D uniform", "3d_adaptive": "3-D adaptive"}
+    for kind in sorted({r["kind"] for r in runs if "+" in r["kind"]}):
+        base, tag = kind.split("+", 1)
+        style[kind] = dict(style[base], mfc="none", ls="--" if style[base]["ls"] == "-" else "none")
+        names[kind] = f"{names[base]}, {tag}"
     for kind, st in style.items():
         rs = sorted((r for r in runs if r["kind"] == kind), key=lambda r: r["wall_s_per_sim_s"])
         if not rs:
@@ -78,17 +89,17 @@ def main(argv=None):
         if kind.startswith("2d"):
             y = [100 * r["front_error_worst_08_25"] for r in rs]
             ax1.plot(x, y, label=names[kind], ms=7, **st)
-            for r, xi, yi in zip(rs, x, y):
+            for r, xi, yi in zip(rs, x, y) if "+" not in kind else ():  # a variant's points: unlabelled
                 ax1.annotate(label(r), (xi, yi), textcoords="offset points", xytext=(5, 4), fontsize=7)
             if ref is not None:
                 pts = [(xi, 100 * d, r) for r, xi in zip(rs, x) if r is not ref and (d := difference_from(r, ref)) is not None]
                 if pts:
                     ax3.plot([p[0] for p in pts], [p[1] for p in pts], label=names[kind], ms=7, **st)
-                    for xi, yi, r in pts:
+                    for xi, yi, r in pts if "+" not in kind else ():
                         ax3.annotate(label(r), (xi, yi), textcoords="offset points", xytext=(5, 4), fontsize=7)
         y2 = [100 * r["avg_density_error"] for r in rs]
         ax2.plot(x, y2, label=names[kind], ms=7, **st)
-        for r, xi, yi in zip(rs, x, y2) if kind.startswith("3d") else ():  # 2-D points: labelled in panel 1
+        for r, xi, yi in zip(rs, x, y2) if kind.startswith("3d") and "+" not in kind else ():  # 2-D points: labelled in panel 1
             ax2.annotate(label(r), (xi, yi), textcoords="offset points", xytext=(5, 4), fontsize=7)
     for ax in (ax1, ax3, ax2):
         ax.set_xscale("log")
