@@ -87,9 +87,10 @@ def test_chebyshev_dam_break_same_front_in_fewer_sweeps(root):
 
 def test_chebyshev_090_resting_tank_is_hydrostatic():
     """The 2-D tank of test_hydrostatic with rho_s = 0.90, the value the GPU measured fastest
-    (docs/performance.md, session 20): every layer deeper than 2 h within 5 % of rho_0 g d over
-    25 snapshots after settling.  Measured (CPU): 0.984-1.022 at 8.6 sweeps per step, against
-    0.991-1.028 at 19.4 with the plain sweeps.  With rho_s = 0.95 the deep layers came out 5-12 %
+    (docs/performance.md, session 20), and the default start (2 plain sweeps): every layer deeper
+    than 2 h within 5 % of rho_0 g d over 25 snapshots after settling.  Measured (CPU): 1.002-1.040
+    at 9.2 sweeps per step (0.984-1.022 at 8.6 with start 1), against 0.991-1.028 at 19.4 with
+    the plain sweeps.  With rho_s = 0.95 the deep layers came out 5-12 %
     high on the CPU (1.047-1.118 in three runs) and within 5 % on an H100 (session 20's CUDA
     tests): rho_s = 0.95 overshoots this tank's slow modes, so it is no longer what the
     documentation suggests."""
@@ -109,6 +110,42 @@ def test_chebyshev_090_resting_tank_is_hydrostatic():
     rows = _layer_ratios(scene, sim, H, snaps)
     assert sum(1 for d, *_ in rows if d > 2 * h) >= 3
     assert all(abs(r - 1.0) < 0.05 for d, r, _, _ in rows if d > 2 * h), rows
+
+
+def _adaptive_dam_break(root, chebyshev: float):
+    scene = load_scene(root / "examples" / "dam_break_2d_adaptive.toml")
+    scene.fluid.spacing = 0.005  # finer than the example, at 1:100: splits from the start on
+    scene.adaptivity.ratio = 100.0
+    scene.solver.chebyshev = chebyshev
+    sim = Simulation(scene, device=DEVICE)
+    steps = []
+    advance = sim.advance
+
+    def counted(seconds):
+        st = advance(seconds)
+        steps.extend(st)
+        return st
+
+    sim.advance = counted
+    (T, Zr, Zs, err), sim, _ = run_dam_break_front(scene, DEVICE, sim=sim)
+    return T, err, sum(s.splits for s in steps), sim.state.n
+
+
+def test_chebyshev_adaptive_dam_break_splits_as_the_plain_sweeps(root):
+    """The 2-D adaptive dam break at 1:100 (finest spacing 5 mm) with rho_s = 0.90 and the default
+    start against the plain sweeps: as many splits (at most 2 x + 4), the particle count within
+    0.5 %, the front within 10 % of Martin & Moyce for T <= 2.5.  Measured (CPU): 7 splits and
+    2,679 particles against 8 and 2,680.  With chebyshev_start = 1, most steps (the minimum two
+    sweeps) ended on an extrapolated sweep: 36 splits and 2,709 particles here, and at 2.5 mm on
+    the GPU 100 x the splits and the front 43 % ahead (docs/performance.md, session 20)."""
+    T0, e0, s0, n0 = _adaptive_dam_break(root, 0.0)
+    T1, e1, s1, n1 = _adaptive_dam_break(root, 0.9)
+    print(f"splits plain {s0}, chebyshev {s1}; particles {n0}, {n1}")
+    sel = T1 <= 2.5
+    assert sel.sum() >= 9
+    assert s1 <= 2 * s0 + 4
+    assert abs(n1 - n0) <= 0.005 * n0
+    assert np.abs(e1[sel]).max() < 0.10
 
 
 @pytest.mark.xfail(strict=True, reason="a deep settling pool: the accelerated sweeps keep it jittering (docs/validation.md, session 20); chebyshev is off by default")

@@ -176,8 +176,11 @@ class SolverConfig:
     acceleration of the pressure solve (iisph.chebyshev_weight; Golub & Varga 1961, Wang 2015);
     0 = off, the plain sweeps of SPEC 5.  The same stop criterion in fewer sweeps (docs/performance.md,
     session 19)"""
-    chebyshev_start: int = 1
-    """plain sweeps before the Chebyshev weights start (iisph.chebyshev_weight), at least 1"""
+    chebyshev_start: int = 2
+    """plain sweeps before the Chebyshev weights start (iisph.chebyshev_weight), at least 1.  2, so
+    that a step that converges in the minimum two sweeps (most adaptive steps) ends on a plain
+    one: with 1 every such step ended on a sweep extrapolated by 2 / (2 - rho_s^2), and the 2-D
+    adaptive dam break at 1:100 split 100 x as often and ran 43 % ahead (GPU suite, session 20)"""
     warm_start: float = 0.5
     """initial pressure of a step as a fraction of the previous step's (SPEC 5, Ihmsen et al.).
     1.0 takes 31 % fewer iterations on the dam break but the hydrostatic tanks no longer
