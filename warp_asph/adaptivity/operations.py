@@ -336,8 +336,10 @@ def merge_select_kernel(
     with no eligible donor of smaller priority (donor_priority) among their partner candidates
     (bid = own priority).  Class S particles are donors and candidates at once, so without
     this a donor bid for by another donor would be lost to it; the local minima are an
-    independent set (no two are candidates of each other, the relation being symmetric), which
-    depends on the particle order and not on the threads' (Luby 1986)."""
+    independent set (Luby 1986) where the lists are symmetric, and depend on the particle order,
+    not on the threads'.  Where a list is cut and the relation is not symmetric, a selected donor
+    can still be bid for by a smaller one: it then receives instead of giving
+    (merge_redistribute_kernel gives only from a donor that still holds its own bid)."""
     i = wp.tid()
     if i >= n_listed or donor_eligible(i, 0, ap, cls, class_age, beta, claim) == 0:
         return
