@@ -144,14 +144,14 @@ def test_merge_bids_follow_the_smallest_donor_index(dim):
     wp.launch(
         ops.merge_select_kernel,
         dim=n,
-        inputs=[nl.start, nl.end, nl.index, n, ap, st.cls, st.split_wait, st.beta, st.x, st.h, st.claim],
-        outputs=[st.bid],
+        inputs=[nl.start, nl.end, nl.index, n, ap, 0, st.cls, st.split_wait, st.beta, st.x, st.h, st.claim],
+        outputs=[st.bid, st.donor],
         device=DEVICE,
     )
     wp.launch(
         ops.merge_bid_kernel,
         dim=n,
-        inputs=[nl.start, nl.end, nl.index, n, ap, 0, st.cls, st.split_wait, st.beta, st.x, st.h, st.claim],
+        inputs=[nl.start, nl.end, nl.index, n, ap, 0, st.cls, st.beta, st.x, st.h, st.claim, st.donor],
         outputs=[st.bid],
         device=DEVICE,
     )
@@ -191,7 +191,7 @@ def test_merge_bids_follow_the_smallest_donor_index(dim):
     wp.launch(
         ops.merge_redistribute_kernel,
         dim=n,
-        inputs=[nl.start, nl.end, nl.index, n, ap, 0, st.m_opt, st.bid, st.rho],
+        inputs=[nl.start, nl.end, nl.index, n, ap, 0, st.m_opt, st.donor, st.bid, st.rho],
         outputs=[st.x, st.v, st.m, st.h, st.rho_o, st.v_o, st.beta, st.claim, st.deleted, ad.counters],
         device=DEVICE,
     )

@@ -324,6 +324,7 @@ def merge_select_kernel(
     nbr: wp.array(dtype=wp.int32),
     n_listed: int,
     ap: AdaptParams,
+    mode: int,
     cls: wp.array(dtype=wp.int32),
     class_age: wp.array(dtype=wp.int32),
     beta: wp.array(dtype=float),
@@ -331,25 +332,37 @@ def merge_select_kernel(
     h: wp.array(dtype=float),
     claim: wp.array(dtype=wp.int32),
     bid: wp.array(dtype=wp.int32),
+    donor: wp.array(dtype=wp.int32),
 ):
-    """Merges (mode 0) only, before merge_bid_kernel: the donors that merge this step are those
-    with no eligible donor of smaller priority (donor_priority) among their partner candidates
-    (bid = own priority).  Class S particles are donors and candidates at once, so without
-    this a donor bid for by another donor would be lost to it; the local minima are an
-    independent set (Luby 1986) where the lists are symmetric, and depend on the particle order,
-    not on the threads'.  Where a list is cut and the relation is not symmetric, a selected donor
-    can still be bid for by a smaller one: it then receives instead of giving
-    (merge_redistribute_kernel gives only from a donor that still holds its own bid)."""
+    """Before merge_bid_kernel, every particle sets its own donor flag and bid word: a donor of this
+    round bids its own priority (donor_priority), every other particle is free (BID_FREE), so no
+    launch of its own frees the words between rounds.  Mode 1 (redistribute): every eligible donor, since
+    its donors (class l) are never candidates.  Mode 0 (merge): the donors with no eligible donor
+    of smaller priority among their partner candidates.  Class S particles are donors and
+    candidates at once, so without this a donor bid for by another donor would be lost to it; the
+    local minima are an independent set (Luby 1986) where the lists are symmetric, and depend on
+    the particle order, not on the threads'.  Where a list is cut and the relation is not
+    symmetric, a selected donor can still be bid for by a smaller one: it then receives instead
+    of giving (merge_redistribute_kernel gives only from a donor that still holds its own bid)."""
     i = wp.tid()
-    if i >= n_listed or donor_eligible(i, 0, ap, cls, class_age, beta, claim) == 0:
+    if i >= n_listed:
         return
-    pi = donor_priority(i)
-    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
-        j = nbr[k]
-        if partner_candidate(i, j, 0, ap, cls, beta, claim, x, h) == 1:
-            if donor_eligible(j, 0, ap, cls, class_age, beta, claim) == 1 and donor_priority(j) < pi:
-                return
-    bid[i] = pi
+    d = int(0)
+    if donor_eligible(i, mode, ap, cls, class_age, beta, claim) == 1:
+        d = int(1)
+        if mode == 0:
+            pi = donor_priority(i)
+            for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
+                j = nbr[k]
+                if partner_candidate(i, j, 0, ap, cls, beta, claim, x, h) == 1:
+                    if donor_eligible(j, 0, ap, cls, class_age, beta, claim) == 1 and donor_priority(j) < pi:
+                        d = int(0)
+                        break
+    donor[i] = d
+    if d == 1:
+        bid[i] = donor_priority(i)
+    else:
+        bid[i] = BID_FREE
 
 
 @wp.kernel
@@ -361,29 +374,22 @@ def merge_bid_kernel(
     ap: AdaptParams,
     mode: int,
     cls: wp.array(dtype=wp.int32),
-    class_age: wp.array(dtype=wp.int32),
     beta: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
     h: wp.array(dtype=float),
     claim: wp.array(dtype=wp.int32),
+    donor: wp.array(dtype=wp.int32),
     bid: wp.array(dtype=wp.int32),
 ):
-    """Every donor of this step (mode 0: merge_select_kernel's, bid = own priority; mode 1,
-    where donors (class l) are never candidates: every eligible one, which takes its own bid
-    here) bids its priority for its first max_partners candidates in list order
-    (partner_candidate).  A candidate's bid word keeps the smallest bidder (atomic minimum: the
-    same result in any thread order); no donor is a candidate of another, so the donors' own
-    bids stay.  Nothing this kernel reads is written by it."""
+    """Every donor of this round (merge_select_kernel's donor flag) bids its priority for its first
+    max_partners candidates in list order (partner_candidate).  A candidate's bid word keeps the
+    smallest bidder (atomic minimum: the same result in any thread order); a selected donor is
+    no one's candidate where the lists are symmetric, so the donors' own bids stay.  Nothing
+    this kernel reads is written by it (the flag, not the bid word, says who bids)."""
     i = wp.tid()
-    if i >= n_listed:
+    if i >= n_listed or donor[i] == 0:
         return
     pi = donor_priority(i)
-    if mode == 0 and bid[i] != pi:
-        return
-    if mode == 1:
-        if donor_eligible(i, 1, ap, cls, class_age, beta, claim) == 0:
-            return
-        bid[i] = pi
     n = int(0)
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
@@ -401,6 +407,7 @@ def merge_redistribute_kernel(
     ap: AdaptParams,
     mode: int,
     m_opt: wp.array(dtype=float),
+    donor: wp.array(dtype=wp.int32),
     bid: wp.array(dtype=wp.int32),
     rho: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
@@ -431,11 +438,11 @@ def merge_redistribute_kernel(
     one owner only, and the bids are not written here: no thread's result depends on another's.
     """
     i = wp.tid()
-    if i >= n_listed:
+    if i >= n_listed or donor[i] == 0:
         return
     pi = donor_priority(i)
     if bid[i] != pi:
-        return
+        return  # a donor bid for by a smaller one (a cut list): it receives instead
     me = i + 1
     claim[i] = me  # a donor without partners keeps its claim: it takes part in nothing else this step either
     partners = wp.vector(dtype=wp.int32, length=8)
@@ -478,13 +485,6 @@ def merge_redistribute_kernel(
         wp.atomic_add(counters, 2, 1)
 
 
-@wp.kernel
-def bid_reset_kernel(bid: wp.array(dtype=wp.int32)):
-    """Between the merges and the redistributions: every bid word free again (claim keeps who
-    took part)."""
-    bid[wp.tid()] = BID_FREE
-
-
 #: rounds of merges per step (merge_redistribute): each round's donors are an independent set
 #: of the donors left (about one in (candidates + 1)); greedy claiming in one pass took more
 MERGE_ROUNDS = 3
@@ -496,35 +496,29 @@ def merge_redistribute(state, nl, n_listed: int, ap, counters, device, rounds: i
     particle takes part in one at most.  The merges run in ``rounds`` rounds (MERGE_ROUNDS), each
     over the particles no earlier round took: one round's independent set of donors is about
     one in (candidates + 1) of them, 4 merges where the compare-and-swap claims before session 20
-    made 11 in test_adaptivity_switches' lattice.  The bid words come free from classify_kernel
-    and are freed again before every round but the first: 4 launches per round and 3 for the
-    redistributions, where the claims took two in all."""
+    made 11 in test_adaptivity_switches' lattice.  3 launches per round (select, bid, transfer),
+    12 in all, where the claims took two."""
     rounds = MERGE_ROUNDS if rounds is None else int(rounds)
-    first = True
     for mode in (0, 1):
         for _ in range(rounds if mode == 0 else 1):
-            if not first:
-                launch(bid_reset_kernel, dim=n_listed, outputs=[state.bid], device=device)
-            first = False
-            if mode == 0:
-                launch(
-                    merge_select_kernel,
-                    dim=n_listed,
-                    inputs=[nl.start, nl.end, nl.index, n_listed, ap, state.cls, state.split_wait, state.beta, state.x, state.h, state.claim],
-                    outputs=[state.bid],
-                    device=device,
-                )
+            launch(
+                merge_select_kernel,
+                dim=n_listed,
+                inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.cls, state.split_wait, state.beta, state.x, state.h, state.claim],
+                outputs=[state.bid, state.donor],
+                device=device,
+            )
             launch(
                 merge_bid_kernel,
                 dim=n_listed,
-                inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.cls, state.split_wait, state.beta, state.x, state.h, state.claim],
+                inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.cls, state.beta, state.x, state.h, state.claim, state.donor],
                 outputs=[state.bid],
                 device=device,
             )
             launch(
                 merge_redistribute_kernel,
                 dim=n_listed,
-                inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.m_opt, state.bid, state.rho],
+                inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.m_opt, state.donor, state.bid, state.rho],
                 outputs=[state.x, state.v, state.m, state.h, state.rho_o, state.v_o, state.beta, state.claim, state.deleted, counters],
                 device=device,
             )
