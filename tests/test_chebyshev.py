@@ -48,10 +48,8 @@ def test_chebyshev_off_is_the_plain_sweep():
     assert np.all(_weights(0.0, 1) == 1.0)
 
 
-def _dam_break(root, chebyshev: float):
-    scene = load_scene(root / "examples" / "dam_break_2d.toml")
-    scene.fluid.spacing = 0.02  # a / 20, the coarse test's resolution
-    scene.solver.chebyshev = chebyshev
+def _front_run(scene):
+    """run_dam_break_front on DEVICE, keeping every step's record: (T, front errors, steps, sim)."""
     sim = Simulation(scene, device=DEVICE)
     steps = []
     advance = sim.advance
@@ -64,6 +62,13 @@ def _dam_break(root, chebyshev: float):
     sim.advance = counted
     (T, Zr, Zs, err), sim, _ = run_dam_break_front(scene, DEVICE, sim=sim)
     return T, err, steps, sim
+
+
+def _dam_break(root, chebyshev: float):
+    scene = load_scene(root / "examples" / "dam_break_2d.toml")
+    scene.fluid.spacing = 0.02  # a / 20, the coarse test's resolution
+    scene.solver.chebyshev = chebyshev
+    return _front_run(scene)
 
 
 def test_chebyshev_dam_break_same_front_in_fewer_sweeps(root):
@@ -117,17 +122,7 @@ def _adaptive_dam_break(root, chebyshev: float):
     scene.fluid.spacing = 0.005  # finer than the example, at 1:100: splits from the start on
     scene.adaptivity.ratio = 100.0
     scene.solver.chebyshev = chebyshev
-    sim = Simulation(scene, device=DEVICE)
-    steps = []
-    advance = sim.advance
-
-    def counted(seconds):
-        st = advance(seconds)
-        steps.extend(st)
-        return st
-
-    sim.advance = counted
-    (T, Zr, Zs, err), sim, _ = run_dam_break_front(scene, DEVICE, sim=sim)
+    T, err, steps, sim = _front_run(scene)
     return T, err, sum(s.splits for s in steps), sim.state.n
 
 
