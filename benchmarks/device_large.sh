@@ -18,13 +18,9 @@
 # sizes run after the comparison and the adaptive suite.
 # benchmarks/merge_suite.py joins the per-size JSON files afterwards.
 set -o pipefail
-export PYTHONUNBUFFERED=1 WARP_CACHE_PATH=/tmp/wcache WARP_ASPH_QUIET=1
 t0=$(date +%s); el() { echo "== $1 at $(( $(date +%s) - t0 )) s"; }
 f() { grep -v "release_now\|^Module\|^   \|^Warp 1\|Warning\|warn" | tail -${1:-14}; }
-sh benchmarks/device_setup.sh 2>&1 | tail -1
-# kernels compiled ahead of time for sm_90 (benchmarks/aot_cache.py; carry .gpu/wcache.tar.xz): saves the ~100 s compile
-[ -f .gpu/wcache.tar.xz ] && tar xJf .gpu/wcache.tar.xz -C /tmp && echo "kernel cache: $(ls /tmp/wcache/*/ | wc -l) modules"
-export PYTHONPATH=/tmp/site:$PWD
+. benchmarks/device_env.sh
 nvidia-smi --query-gpu=name,clocks.max.sm,memory.total --format=csv,noheader
 python3 -c "import warp as wp; wp.config.log_level = 20; wp.init(); import warp_asph.iisph as m; wp.load_module(m, device='cuda:0')" 2>&1 | grep "warp_asph.iisph"  # (cached) or (compiled)
 mkdir -p /tmp/u; failed=0; extra=100  # the first process compiles every kernel (~80 s on a cold machine)

@@ -5,14 +5,12 @@
 #   the adaptive runs of AB_RUNS with this tree and with OLD, alternating (ABAB), each in its own process,
 #   joined into $OUT/ab_new.json and $OUT/ab_old.json (REPRO_S=0 skips the reproducibility runs).
 set -o pipefail
-export PYTHONUNBUFFERED=1 WARP_CACHE_PATH=/tmp/wcache WARP_ASPH_QUIET=1
-sh benchmarks/device_setup.sh 2>&1 | tail -1
-[ -f .gpu/wcache.tar.xz ] && tar xJf .gpu/wcache.tar.xz -C /tmp && echo "kernel cache: $(ls /tmp/wcache/*/ | wc -l) modules"
+. benchmarks/device_env.sh
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 mkdir -p /tmp/ab
 if [ -n "$TESTS" ]; then echo "== tests $(date +%T)"
-  PYTHONPATH=/tmp/site:$PWD WARP_ASPH_TEST_DEVICE=cuda:0 timeout ${TEST_S:-150} python3 -m pytest -q -p no:cacheprovider -rfEx $TESTS 2>&1 | tee $OUT/pytest_cuda.txt | tail -6; fi
-[ "${REPRO_S:-90}" != 0 ] && echo "== reproducible $(date +%T)" && PYTHONPATH=/tmp/site:$PWD timeout ${REPRO_S:-90} python3 benchmarks/reproducible.py --device cuda:0 --steps ${REPRO_STEPS:-60} --out $OUT/reproducible.json 2>&1 | grep "^{" 
+  WARP_ASPH_TEST_DEVICE=cuda:0 timeout ${TEST_S:-150} python3 -m pytest -q -p no:cacheprovider -rfEx $TESTS 2>&1 | tee $OUT/pytest_cuda.txt | tail -6; fi
+[ "${REPRO_S:-90}" != 0 ] && echo "== reproducible $(date +%T)" && timeout ${REPRO_S:-90} python3 benchmarks/reproducible.py --device cuda:0 --steps ${REPRO_STEPS:-60} --out $OUT/reproducible.json 2>&1 | grep "^{" 
 for rep in 1 2; do for v in new old; do for name in ${AB_RUNS:-2d_adaptive_1to100 3d_adaptive_1to10}; do
   pp=$PWD; [ $v = old ] && pp=$PWD/$OLD
   echo "== $name $v $rep $(date +%T)"

@@ -18,17 +18,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-
-def geyser(ratio: float, spacing: float) -> dict:
-    """The stability map's geyser (benchmarks/stability_map.py): splits from the depth and merges."""
-    return {
-        "simulation": {"dimension": 2, "domain_min": [0.0, 0.0], "domain_max": [1.0, 1.2], "gravity": [0.0, -9.81]},
-        "fluid": {"spacing": spacing, "viscosity": 0.01,
-                  "block": [{"min": [0.4, 0.0], "max": [0.6, 0.4], "velocity": [0.0, 3.0]}, {"min": [0.0, 0.0], "max": [1.0, 0.4]}]},
-        "solver": {"tolerance": 0.001, "max_iterations": 100, "cfl": 0.4, "dt_max": 0.1, "velocity_floor": 1.98},
-        "adaptivity": {"enabled": True, "ratio": ratio},
-    }  # fmt: skip
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from stability_map import scene_doc  # noqa: E402  (the geyser: splits from the depth and merges)
 
 
 def run(doc: dict, device: str, steps: int):
@@ -52,7 +43,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     rows = []
     for ratio in args.ratios:
-        (a, ia), (b, ib) = (run(geyser(ratio, args.spacing), args.device, args.steps) for _ in range(2))
+        (a, ia), (b, ib) = (run(scene_doc(args.spacing, 0.4, ratio, "default"), args.device, args.steps) for _ in range(2))
         same_ids = len(a["id"]) == len(b["id"]) and bool(np.array_equal(a["id"], b["id"]))
         dx = float(np.abs(a["position"].astype(np.float64) - b["position"]).max()) if same_ids else None
         row = {"ratio": ratio, "steps": args.steps, "particles": [len(a["id"]), len(b["id"])], "same_ids": same_ids,

@@ -102,7 +102,7 @@ def test_one_operation_per_particle_per_step(dim):
     ad.counters.zero_()
     ad.children_total.zero_()
     ap = ad.params
-    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.bid, st.keep, ad.children_total], device=DEVICE)
+    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.keep, ad.children_total], device=DEVICE)
     st.deleted.zero_()
     ops.merge_redistribute(st, solver.nl, n, ap, ad.counters, DEVICE)
     claim = st.numpy("claim")
@@ -139,7 +139,7 @@ def test_merge_bids_follow_the_smallest_donor_index(dim):
     ap = ad.params
     ad.counters.zero_()
     ad.children_total.zero_()
-    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.bid, st.keep, ad.children_total], device=DEVICE)
+    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.keep, ad.children_total], device=DEVICE)
     nl = solver.nl
     wp.launch(
         ops.merge_select_kernel,
@@ -210,28 +210,14 @@ def test_split_slots_follow_the_particle_order():
     """Children take slots and ids in the order of their parents (the exclusive scan of the
     children asked for), not in the order threads run: parent i's children sit at slots
     n + offset_i ... and carry ids next_id + offset_i ..., and the count and next_id move past
-    the last of them (the controller's launches of one stage, up to the merges)."""
+    the last of them (Adaptivity.classify_and_split, the stage up to the merges)."""
     ad, solver, st = _setup(2, 30, seed=6)
     n = st.n
-    ap = ad.params
-    ad.counters.zero_()
-    ad.children_total.zero_()
     next0 = int(st.next_id.numpy()[0])
-    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.bid, st.keep, ad.children_total], device=DEVICE)
-    total = int(ad.children_total.numpy()[0])
-    assert total > 20
-    st.grow(n + total + 16)
-    wp.utils.array_scan(st.keep[:n], st.scan[:n], inclusive=False)
-    wp.launch(ops.split_prepare_kernel, dim=1, inputs=[ad.children_total, st.count, ad.split_steps], outputs=[ad.split_end], device=DEVICE)
     x0, h0 = st.numpy("x").copy(), st.numpy("h").copy()
-    wp.launch(
-        ops.split_kernel,
-        dim=n,
-        inputs=[st.n_split, st.scan, ad.pat_offsets, ad.pat_start, ap, ad.model.obstacles_lo, ad.model.obstacles_hi, 7919, ad.split_steps, st.capacity],
-        outputs=[st.x, st.v, st.m, st.h, st.rho, st.p, st.omega, st.id, st.beta, st.cls, st.phi, st.rho_o, st.v_o, st.split_wait, st.claim, st.count, st.next_id, ad.counters, ad.split_end],
-        device=DEVICE,
-    )  # fmt: skip
-    wp.launch(ops.split_finish_kernel, dim=1, inputs=[ad.split_end], outputs=[st.count, st.next_id], device=DEVICE)
+    ad.classify_and_split(st)
+    total = int(ad.children_total.numpy()[0])
+    assert total > 20 and int(ad.counters.numpy()[3]) == 0  # none refused: every child is checked
     ns, off = st.n_split.numpy()[:n], st.scan.numpy()[:n]
     ids, x = st.id.numpy(), st.x.numpy()
     parents = np.nonzero(ns >= 2)[0]

@@ -131,8 +131,9 @@ def test_chebyshev_adaptive_dam_break_splits_as_the_plain_sweeps(root):
     start against the plain sweeps: as many splits (at most 2 x + 4), the particle count within
     0.5 %, the front within 10 % of Martin & Moyce for T <= 2.5.  Measured (CPU): 7 splits and
     2,679 particles against 8 and 2,680.  With chebyshev_start = 1, most steps (the minimum two
-    sweeps) ended on an extrapolated sweep: 36 splits and 2,709 particles here, and at 2.5 mm on
-    the GPU 100 x the splits and the front 43 % ahead (docs/performance.md, session 20)."""
+    sweeps) ended on an extrapolated sweep: 36 splits and 2,709 particles here; on the GPU at
+    2.5 mm 6,191 splits against 62 and the worst front 14.2 % against 6.7 %, at 1.25 mm 49 %
+    (docs/performance.md, session 20)."""
     T0, e0, s0, n0 = _adaptive_dam_break(root, 0.0)
     T1, e1, s1, n1 = _adaptive_dam_break(root, 0.9)
     print(f"splits plain {s0}, chebyshev {s1}; particles {n0}, {n1}")

@@ -180,7 +180,8 @@ class SolverConfig:
     """plain sweeps before the Chebyshev weights start (iisph.chebyshev_weight), at least 1.  2, so
     that a step that converges in the minimum two sweeps (most adaptive steps) ends on a plain
     one: with 1 every such step ended on a sweep extrapolated by 2 / (2 - rho_s^2), and the 2-D
-    adaptive dam break at 1:100 split 100 x as often and ran 43 % ahead (GPU suite, session 20)"""
+    adaptive dam break at 1:100 split 100 x as often (6,191 against 62) and its front ran 14 %
+    ahead, 49 % at the finest spacing (H200 suite, docs/performance.md, session 20)"""
     warm_start: float = 0.5
     """initial pressure of a step as a fraction of the previous step's (SPEC 5, Ihmsen et al.).
     1.0 takes 31 % fewer iterations on the dam break but the hydrostatic tanks no longer

@@ -265,35 +265,10 @@ class Adaptivity:
         """
         dev = self.device
         ap = self.params
-        self.counters.zero_()
-        self.children_total.zero_()
         n = state.n
         if self.bias_decay is not None:
             self._bias(solver, state)
-        launch(
-            ops.classify_kernel,
-            dim=n,
-            inputs=[state.m, state.phi, state.beta, ap],
-            outputs=[state.m_opt, state.cls, state.split_wait, state.n_split, state.claim, state.bid, state.keep, self.children_total],
-            device=dev,
-        )
-        # the children's slots in particle order (split_kernel): keep and scan are the
-        # compaction's scratch, free until ops.compaction_index below
-        wp.utils.array_scan(state.keep[:n], state.scan[:n], inclusive=False)
-        if n + max(1, int(SPLIT_HEADROOM * n)) > state.capacity:
-            _grow_for(state, n, int(self.children_total.numpy()[0]))
-        launch(ops.split_prepare_kernel, dim=1, inputs=[self.children_total, state.count, self.split_steps], outputs=[self.split_end], device=dev)
-        launch(
-            ops.split_kernel,
-            dim=n,
-            inputs=[state.n_split, state.scan, self.pat_offsets, self.pat_start, ap, self.model.obstacles_lo, self.model.obstacles_hi, self.seed * 7919, self.split_steps, state.capacity],
-            outputs=[
-                state.x, state.v, state.m, state.h, state.rho, state.p, state.omega, state.id, state.beta, state.cls,
-                state.phi, state.rho_o, state.v_o, state.split_wait, state.claim, state.count, state.next_id, self.counters, self.split_end,
-            ],
-            device=dev,
-        )  # fmt: skip
-        launch(ops.split_finish_kernel, dim=1, inputs=[self.split_end], outputs=[state.count, state.next_id], device=dev)
+        self.classify_and_split(state)
         n_listed = n  # the particles the stage's neighbour lists hold (a split appends after them)
         state.deleted.zero_()
         nl = solver.nl
@@ -343,6 +318,41 @@ class Adaptivity:
         # current positions stand (a list build is 2.6 ms at 390 k particles of mixed sizes
         # on the H200, two per adaptive step; docs/performance.md, session 12)
         return AdaptivityCounters(int(c[0]), int(c[1]), int(c[2]))
+
+    def classify_and_split(self, state: ParticleArrays) -> None:
+        """The stage's first half (distribute): zero the counters, classify (SPEC 2-3), and split
+        the L particles into children appended after state.n, their slots and ids in particle
+        order (the exclusive scan of the children asked for).  The count after the splits stays
+        on the device (state.count); state.n is unchanged."""
+        dev = self.device
+        ap = self.params
+        n = state.n
+        self.counters.zero_()
+        self.children_total.zero_()
+        launch(
+            ops.classify_kernel,
+            dim=n,
+            inputs=[state.m, state.phi, state.beta, ap],
+            outputs=[state.m_opt, state.cls, state.split_wait, state.n_split, state.claim, state.keep, self.children_total],
+            device=dev,
+        )
+        # the children's slots in particle order (split_kernel): keep and scan are the
+        # compaction's scratch, free until ops.compaction_index after the merges
+        wp.utils.array_scan(state.keep[:n], state.scan[:n], inclusive=False)
+        if n + max(1, int(SPLIT_HEADROOM * n)) > state.capacity:
+            _grow_for(state, n, int(self.children_total.numpy()[0]))
+        launch(ops.split_prepare_kernel, dim=1, inputs=[self.children_total, state.count, self.split_steps], outputs=[self.split_end], device=dev)
+        launch(
+            ops.split_kernel,
+            dim=n,
+            inputs=[state.n_split, state.scan, self.pat_offsets, self.pat_start, ap, self.model.obstacles_lo, self.model.obstacles_hi, self.seed * 7919, self.split_steps, state.capacity],
+            outputs=[
+                state.x, state.v, state.m, state.h, state.rho, state.p, state.omega, state.id, state.beta, state.cls,
+                state.phi, state.rho_o, state.v_o, state.split_wait, state.claim, state.count, state.next_id, self.counters, self.split_end,
+            ],
+            device=dev,
+        )  # fmt: skip
+        launch(ops.split_finish_kernel, dim=1, inputs=[self.split_end], outputs=[state.count, state.next_id], device=dev)
 
     def _bias(self, solver, state: ParticleArrays) -> None:
         """The operations' density offset rho_bias (iisph.density_pairs_kernel subtracts it).

@@ -99,7 +99,6 @@ def classify_kernel(
     split_wait: wp.array(dtype=wp.int32),
     n_split: wp.array(dtype=wp.int32),
     claim: wp.array(dtype=wp.int32),
-    bid: wp.array(dtype=wp.int32),
     extra: wp.array(dtype=wp.int32),
     children_total: wp.array(dtype=wp.int32),
 ):
@@ -128,7 +127,6 @@ def classify_kernel(
     split_wait[i] = age
     cls[i] = c
     claim[i] = 0
-    bid[i] = BID_FREE
     ns = int(0)
     if c == CLASS_L and beta[i] <= 0.0 and age >= ap.split_delay:
         ns = wp.min(int(r + 0.5), ap.max_children)
@@ -336,7 +334,7 @@ def merge_select_kernel(
 ):
     """Before merge_bid_kernel, every particle sets its own donor flag and bid word: a donor of this
     round bids its own priority (donor_priority), every other particle is free (BID_FREE), so no
-    launch of its own frees the words between rounds.  Mode 1 (redistribute): every eligible donor, since
+    launch of its own frees the words between rounds (nor classify_kernel before the first).  Mode 1 (redistribute): every eligible donor, since
     its donors (class l) are never candidates.  Mode 0 (merge): the donors with no eligible donor
     of smaller priority among their partner candidates.  Class S particles are donors and
     candidates at once, so without this a donor bid for by another donor would be lost to it; the
@@ -497,7 +495,8 @@ def merge_redistribute(state, nl, n_listed: int, ap, counters, device, rounds: i
     over the particles no earlier round took: one round's independent set of donors is about
     one in (candidates + 1) of them, 4 merges where the compare-and-swap claims before session 20
     made 11 in test_adaptivity_switches' lattice.  3 launches per round (select, bid, transfer),
-    12 in all, where the claims took two."""
+    12 in all, where the claims took two.  The claim words come from classify_kernel and the
+    splits."""
     rounds = MERGE_ROUNDS if rounds is None else int(rounds)
     for mode in (0, 1):
         for _ in range(rounds if mode == 0 else 1):
