@@ -102,7 +102,7 @@ def test_one_operation_per_particle_per_step(dim):
     ad.counters.zero_()
     ad.children_total.zero_()
     ap = ad.params
-    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.keep, ad.children_total], device=DEVICE)
+    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap, st.count], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.keep, ad.children_total], device=DEVICE)
     st.deleted.zero_()
     ops.merge_redistribute(st, solver.nl, n, ap, ad.counters, DEVICE)
     claim = st.numpy("claim")
@@ -139,19 +139,23 @@ def test_merge_bids_follow_the_smallest_donor_index(dim):
     ap = ad.params
     ad.counters.zero_()
     ad.children_total.zero_()
-    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.keep, ad.children_total], device=DEVICE)
+    wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap, st.count], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.keep, ad.children_total], device=DEVICE)
     nl = solver.nl
+    # launched over the capacity, as the stage's graph launches them, bounded by the listed count
+    listed = wp.array([n], dtype=wp.int32, device=DEVICE)
+    st.grow(n + 64)  # free slots past n, which the bound must leave alone
+    cap = st.capacity
     wp.launch(
         ops.merge_select_kernel,
-        dim=n,
-        inputs=[nl.start, nl.end, nl.index, n, ap, 0, st.cls, st.split_wait, st.beta, st.x, st.h, st.claim],
+        dim=cap,
+        inputs=[nl.start, nl.end, nl.index, listed, ap, 0, st.cls, st.split_wait, st.beta, st.x, st.h, st.claim],
         outputs=[st.bid, st.donor],
         device=DEVICE,
     )
     wp.launch(
         ops.merge_bid_kernel,
-        dim=n,
-        inputs=[nl.start, nl.end, nl.index, n, ap, 0, st.cls, st.beta, st.x, st.h, st.claim, st.donor],
+        dim=cap,
+        inputs=[nl.start, nl.end, nl.index, listed, ap, 0, st.cls, st.beta, st.x, st.h, st.claim, st.donor],
         outputs=[st.bid],
         device=DEVICE,
     )
@@ -190,8 +194,8 @@ def test_merge_bids_follow_the_smallest_donor_index(dim):
     st.deleted.zero_()
     wp.launch(
         ops.merge_redistribute_kernel,
-        dim=n,
-        inputs=[nl.start, nl.end, nl.index, n, ap, 0, st.m_opt, st.donor, st.bid, st.rho],
+        dim=cap,
+        inputs=[nl.start, nl.end, nl.index, listed, ap, 0, st.m_opt, st.donor, st.bid, st.rho],
         outputs=[st.x, st.v, st.m, st.h, st.rho_o, st.v_o, st.beta, st.claim, st.deleted, ad.counters],
         device=DEVICE,
     )

@@ -209,3 +209,35 @@ def test_refused_splits_are_retried_after_the_capacity_grows():
     assert c2.splits >= refused
     assert abs(float(np.sum(st.numpy("m").astype(np.float64))) - mass1) <= 1e-6 * mass1
     assert len(np.unique(st.numpy("id"))) == st.n
+
+
+def test_operations_over_the_capacity_give_the_same_trajectory(monkeypatch):
+    """The adaptivity stage's operations (Adaptivity._operations: classify, split, the merges'
+    rounds, the compaction index, the summary) launched over the capacity and bounded by the
+    device counts, against launches over n, on the adaptive geyser (splits, merges and
+    redistributions, the count changing between steps, free slots past it).  CPU: the launches
+    without the capture.  CUDA: the replayed graph (Adaptivity._replay_operations), captured once
+    per change of its arrays and replayed, against the eager launches over n; the adaptive runs
+    are reproducible on the GPU (session 20), so both compare to the bit."""
+    from warp_asph.adaptivity import controller
+
+    cuda = wp.get_device(DEVICE).is_cuda
+    runs = []
+    for over in (False, True):
+        monkeypatch.setattr(controller, "STAGE_GRAPH", over)
+        sim = Simulation(parse_scene(_geyser()), device=DEVICE)
+        ad = sim.solver.adaptivity
+        ad.ops_over_capacity = over
+        counts, ops = [], 0
+        for _ in range(40):
+            st = sim.step()
+            ops += st.splits + st.merges + st.redistributions
+            counts.append((sim.state.n, sim.state.capacity))
+        runs.append((_fingerprint(sim), counts, ops, ad.ops_graph_captures))
+    (a, counts_a, ops_a, captures_a), (b, counts_b, ops_b, captures_b) = runs
+    assert len({n for n, _ in counts_b}) > 1 and all(c > n for n, c in counts_b), counts_b
+    assert ops_b > 20
+    assert captures_a == 0
+    # CUDA: one capture per capacity (and list reallocation), not one per step
+    assert (1 <= captures_b <= 6) if cuda else captures_b == 0, captures_b
+    assert (a, counts_a, ops_a) == (b, counts_b, ops_b)

@@ -12,6 +12,7 @@ the capacity (operations.split_kernel), never dropped.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,10 @@ SPACING_GRADIENT = 0.1
 #: free particle slots the adaptivity stage keeps, as a share of the particle count: with fewer, the
 #: children asked for are read from the device and the capacity grown before the splits
 SPLIT_HEADROOM = 0.25
+
+#: WARP_ASPH_STAGE_GRAPH=0: the operations' launches (Adaptivity._operations) eagerly on CUDA too,
+#: not as the replayed graph (the A/B knob; the launches and results are the same either way)
+STAGE_GRAPH = os.environ.get("WARP_ASPH_STAGE_GRAPH", "1") != "0"
 
 #: largest magnitude of the operations' density offset (Adaptivity._bias), as a share of rest
 #: density (its decay per step is [adaptivity] density_offset)
@@ -118,6 +123,16 @@ class Adaptivity:
         self.split_steps = wp.zeros(1, dtype=wp.int32, device=self.device)
         #: split_kernel's end of the granted children (the particle count after the splits)
         self.split_end = wp.zeros(1, dtype=wp.int32, device=self.device)
+        #: the particle count before the splits (split_prepare_kernel): the merges' launch bound
+        self.listed = wp.zeros(1, dtype=wp.int32, device=self.device)
+        #: the operations as one CUDA graph (_replay_operations), the key it was captured for, and
+        #: its captures so far (one per change of an array it points at or a constant it holds)
+        self._ops_graph = None
+        self._ops_graph_key = None
+        self.ops_graph_captures = 0
+        #: the operations launched over the capacity (False: over n, as before session 21; the
+        #: test of the graph's launches, tests/test_host_reads.py)
+        self.ops_over_capacity = True
         #: splits refused for capacity so far (each retried in a later step)
         self.refused_splits = 0
         #: the solve's statistics of the last step, read with the stage's summary (Solver.step)
@@ -268,17 +283,19 @@ class Adaptivity:
         n = state.n
         if self.bias_decay is not None:
             self._bias(solver, state)
-        self.classify_and_split(state)
+        if n + max(1, int(SPLIT_HEADROOM * n)) > state.capacity or not self.ops_over_capacity:
+            # too few free slots: the children asked for are read and the capacity grown before
+            # the splits (a host read inside, so eager; the stage's growth below keeps this rare)
+            self._operations(solver, state, dim=n)
+        elif self._graph_ok():
+            self._replay_operations(solver, state)
+        else:
+            self._operations(solver, state, dim=state.capacity)
         n_listed = n  # the particles the stage's neighbour lists hold (a split appends after them)
-        state.deleted.zero_()
         nl = solver.nl
-        # donors and partners are listed particles (the children have no lists): dim n_listed
-        ops.merge_redistribute(state, solver.nl, n_listed, ap, self.counters, dev)
         # the counters, the survivors' count (compaction index), their mass range, the children
         # asked for, the first list build's cut entries and the solve's statistics, read at once
         # (each read drains the GPU's queue while the host waits)
-        ops.compaction_index(state, state.capacity)
-        self._queue_summary(state, state.capacity, use_keep=1, solver=solver)
         summary = self.summary.numpy()
         self.last_step_stats = summary[10:14]
         c = summary[:4].astype(np.int64)
@@ -319,32 +336,77 @@ class Adaptivity:
         # on the H200, two per adaptive step; docs/performance.md, session 12)
         return AdaptivityCounters(int(c[0]), int(c[1]), int(c[2]))
 
-    def classify_and_split(self, state: ParticleArrays) -> None:
+    def _operations(self, solver, state: ParticleArrays, dim: int) -> None:
+        """The stage's operations up to its one read: classification and splits
+        (classify_and_split), merges and redistributions, the compaction index and the summary.
+        Launched over ``dim`` (the capacity, or n where the capacity is short) and bounded by
+        the device counts, so that no launch depends on the host's n: on CUDA these about 24
+        launches are one replayed graph (_replay_operations)."""
+        self.classify_and_split(state, dim=dim)
+        state.deleted.zero_()
+        # donors and partners are listed particles (the children have no lists): self.listed
+        ops.merge_redistribute(state, solver.nl, self.listed, self.params, self.counters, self.device, dim=dim)
+        ops.compaction_index(state, state.capacity)
+        self._queue_summary(state, state.capacity, use_keep=1, solver=solver)
+
+    def _graph_ok(self) -> bool:
+        return STAGE_GRAPH and wp.get_device(self.device).is_cuda
+
+    def _ops_key(self, solver, state: ParticleArrays) -> tuple:
+        """What the captured operations hold: the arrays' addresses, the launch size and the
+        scalar and struct arguments' values (AdaptParams by value, but for h_max, which no kernel
+        of the operations reads: it changes with nearly every stage)."""
+        from ..particles import FIELDS
+
+        nl = solver.nl
+        arrays = [getattr(state, f.name) for f in FIELDS] + [state.count, state.next_id, nl.start, nl.end, nl.index, nl.overflow, solver.step_stats]
+        arrays += [self.counters, self.children_total, self.split_steps, self.split_end, self.listed, self.extrema, self._extrema_start, self.summary, self.pat_offsets, self.pat_start]
+        arrays += [self.model.obstacles_lo, self.model.obstacles_hi]
+        ap = self.params
+        values = tuple(tuple(v) if hasattr(v, "__len__") else v for v in (getattr(ap, k) for k in ap._cls.vars if k != "h_max"))
+        return (state.capacity, tuple(a.ptr for a in arrays), values, self.seed)
+
+    def _replay_operations(self, solver, state: ParticleArrays) -> None:
+        """_operations over the capacity as one CUDA graph, captured once and replayed every stage
+        (at 2-D sizes the stage's time is the host's cost of its launches: +0.4 ms per step for the
+        merges' 12 launches, H100, docs/performance.md session 21).  Captured again when _ops_key
+        changes (a growth, the lists' reallocation)."""
+        key = self._ops_key(solver, state)
+        if self._ops_graph is None or self._ops_graph_key != key:
+            with wp.ScopedCapture(device=self.device) as cap:
+                self._operations(solver, state, dim=state.capacity)
+            self._ops_graph, self._ops_graph_key = cap.graph, key
+            self.ops_graph_captures += 1
+        wp.capture_launch(self._ops_graph)
+
+    def classify_and_split(self, state: ParticleArrays, dim: int | None = None) -> None:
         """The stage's first half (distribute): zero the counters, classify (SPEC 2-3), and split
         the L particles into children appended after state.n, their slots and ids in particle
         order (the exclusive scan of the children asked for).  The count after the splits stays
-        on the device (state.count); state.n is unchanged."""
+        on the device (state.count); state.n is unchanged.  ``dim``: the launch size (default
+        state.n; the capacity in the stage's graph), the kernels bounded by the device count."""
         dev = self.device
         ap = self.params
         n = state.n
+        dim = n if dim is None else int(dim)
         self.counters.zero_()
         self.children_total.zero_()
         launch(
             ops.classify_kernel,
-            dim=n,
-            inputs=[state.m, state.phi, state.beta, ap],
+            dim=dim,
+            inputs=[state.m, state.phi, state.beta, ap, state.count],
             outputs=[state.m_opt, state.cls, state.split_wait, state.n_split, state.claim, state.keep, self.children_total],
             device=dev,
         )
         # the children's slots in particle order (split_kernel): keep and scan are the
         # compaction's scratch, free until ops.compaction_index after the merges
-        wp.utils.array_scan(state.keep[:n], state.scan[:n], inclusive=False)
+        wp.utils.array_scan(state.keep[:dim], state.scan[:dim], inclusive=False)
         if n + max(1, int(SPLIT_HEADROOM * n)) > state.capacity:
             _grow_for(state, n, int(self.children_total.numpy()[0]))
-        launch(ops.split_prepare_kernel, dim=1, inputs=[self.children_total, state.count, self.split_steps], outputs=[self.split_end], device=dev)
+        launch(ops.split_prepare_kernel, dim=1, inputs=[self.children_total, state.count, self.split_steps], outputs=[self.split_end, self.listed], device=dev)
         launch(
             ops.split_kernel,
-            dim=n,
+            dim=dim,
             inputs=[state.n_split, state.scan, self.pat_offsets, self.pat_start, ap, self.model.obstacles_lo, self.model.obstacles_hi, self.seed * 7919, self.split_steps, state.capacity],
             outputs=[
                 state.x, state.v, state.m, state.h, state.rho, state.p, state.omega, state.id, state.beta, state.cls,

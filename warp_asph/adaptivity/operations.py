@@ -94,6 +94,7 @@ def classify_kernel(
     phi: wp.array(dtype=float),
     beta: wp.array(dtype=float),
     ap: AdaptParams,
+    count: wp.array(dtype=wp.int32),
     m_opt: wp.array(dtype=float),
     cls: wp.array(dtype=wp.int32),
     split_wait: wp.array(dtype=wp.int32),
@@ -103,8 +104,14 @@ def classify_kernel(
     children_total: wp.array(dtype=wp.int32),
 ):
     """m_opt (SPEC 2), class (SPEC 3); L particles that have waited long enough ask for children
-    (n_split; extra: the slots beyond their own, n - 1, which split_kernel's offsets scan)."""
+    (n_split; extra: the slots beyond their own, n - 1, which split_kernel's offsets scan).
+    Launched over the capacity (the stage's graph, controller.Adaptivity._operations), the slots
+    from the device count on ask for none, so the scan and split_kernel may run over them too."""
     i = wp.tid()
+    if i >= count[0]:
+        n_split[i] = 0
+        extra[i] = 0
+        return
     mo = optimal_mass(phi[i], ap)
     m_opt[i] = mo
     r = m[i] / mo
@@ -248,12 +255,16 @@ def split_kernel(
 
 
 @wp.kernel
-def split_prepare_kernel(children_total: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), split_steps: wp.array(dtype=wp.int32), split_end: wp.array(dtype=wp.int32)):
+def split_prepare_kernel(
+    children_total: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), split_steps: wp.array(dtype=wp.int32), split_end: wp.array(dtype=wp.int32), listed: wp.array(dtype=wp.int32)
+):
     """One thread, before split_kernel: count this step if it asks for children (the rotation
-    seed's step index) and start split_end at the particle count."""
+    seed's step index), start split_end at the particle count, and keep that count in listed
+    (the particles the stage's lists hold, the merges' launch bound: the children come after)."""
     if children_total[0] > 0:
         split_steps[0] = split_steps[0] + 1
     split_end[0] = count[0]
+    listed[0] = count[0]
 
 
 @wp.kernel
@@ -320,7 +331,7 @@ def merge_select_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    n_listed: int,
+    listed: wp.array(dtype=wp.int32),
     ap: AdaptParams,
     mode: int,
     cls: wp.array(dtype=wp.int32),
@@ -343,7 +354,7 @@ def merge_select_kernel(
     symmetric, a selected donor can still be bid for by a smaller one: it then receives instead
     of giving (merge_redistribute_kernel gives only from a donor that still holds its own bid)."""
     i = wp.tid()
-    if i >= n_listed:
+    if i >= listed[0]:
         return
     d = int(0)
     if donor_eligible(i, mode, ap, cls, class_age, beta, claim) == 1:
@@ -368,7 +379,7 @@ def merge_bid_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    n_listed: int,
+    listed: wp.array(dtype=wp.int32),
     ap: AdaptParams,
     mode: int,
     cls: wp.array(dtype=wp.int32),
@@ -385,7 +396,7 @@ def merge_bid_kernel(
     no one's candidate where the lists are symmetric, so the donors' own bids stay.  Nothing
     this kernel reads is written by it (the flag, not the bid word, says who bids)."""
     i = wp.tid()
-    if i >= n_listed or donor[i] == 0:
+    if i >= listed[0] or donor[i] == 0:
         return
     pi = donor_priority(i)
     n = int(0)
@@ -401,7 +412,7 @@ def merge_redistribute_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    n_listed: int,
+    listed: wp.array(dtype=wp.int32),
     ap: AdaptParams,
     mode: int,
     m_opt: wp.array(dtype=float),
@@ -436,7 +447,7 @@ def merge_redistribute_kernel(
     one owner only, and the bids are not written here: no thread's result depends on another's.
     """
     i = wp.tid()
-    if i >= n_listed or donor[i] == 0:
+    if i >= listed[0] or donor[i] == 0:
         return
     pi = donor_priority(i)
     if bid[i] != pi:
@@ -488,7 +499,7 @@ def merge_redistribute_kernel(
 MERGE_ROUNDS = 3
 
 
-def merge_redistribute(state, nl, n_listed: int, ap, counters, device, rounds: int | None = None) -> None:
+def merge_redistribute(state, nl, listed, ap, counters, device, rounds: int | None = None, dim: int | None = None) -> None:
     """The merges, then the redistributions (SPEC 3): the merging donors (merge_select_kernel),
     the bids for partners (merge_bid_kernel), the transfers (merge_redistribute_kernel); a
     particle takes part in one at most.  The merges run in ``rounds`` rounds (MERGE_ROUNDS), each
@@ -496,28 +507,35 @@ def merge_redistribute(state, nl, n_listed: int, ap, counters, device, rounds: i
     one in (candidates + 1) of them, 4 merges where the compare-and-swap claims before session 20
     made 11 in test_adaptivity_switches' lattice.  3 launches per round (select, bid, transfer),
     12 in all, where the claims took two.  The claim words come from classify_kernel and the
-    splits."""
+    splits.
+
+    ``listed``: the particles the lists hold, a 1-element device array (split_prepare_kernel
+    writes it; the launches go over ``dim``, at least that many, and stop there: the stage's
+    graph launches over the capacity) or an int (launched over exactly that many)."""
     rounds = MERGE_ROUNDS if rounds is None else int(rounds)
+    if not isinstance(listed, wp.array):
+        dim = int(listed) if dim is None else int(dim)
+        listed = wp.array([int(listed)], dtype=wp.int32, device=device)
     for mode in (0, 1):
         for _ in range(rounds if mode == 0 else 1):
             launch(
                 merge_select_kernel,
-                dim=n_listed,
-                inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.cls, state.split_wait, state.beta, state.x, state.h, state.claim],
+                dim=dim,
+                inputs=[nl.start, nl.end, nl.index, listed, ap, mode, state.cls, state.split_wait, state.beta, state.x, state.h, state.claim],
                 outputs=[state.bid, state.donor],
                 device=device,
             )
             launch(
                 merge_bid_kernel,
-                dim=n_listed,
-                inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.cls, state.beta, state.x, state.h, state.claim, state.donor],
+                dim=dim,
+                inputs=[nl.start, nl.end, nl.index, listed, ap, mode, state.cls, state.beta, state.x, state.h, state.claim, state.donor],
                 outputs=[state.bid],
                 device=device,
             )
             launch(
                 merge_redistribute_kernel,
-                dim=n_listed,
-                inputs=[nl.start, nl.end, nl.index, n_listed, ap, mode, state.m_opt, state.donor, state.bid, state.rho],
+                dim=dim,
+                inputs=[nl.start, nl.end, nl.index, listed, ap, mode, state.m_opt, state.donor, state.bid, state.rho],
                 outputs=[state.x, state.v, state.m, state.h, state.rho_o, state.v_o, state.beta, state.claim, state.deleted, counters],
                 device=device,
             )
