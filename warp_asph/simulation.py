@@ -263,7 +263,7 @@ class Simulation:
         the hash grid is current (the adaptivity stage leaves it so), whether the
         next density pass sets the operations' density offset, the step
         control's cap on the next step, and the adaptivity controller's counters (the split rotations are seeded from
-        ``seed`` and ``step_index``).  ``Simulation(scene, device, saved=d)``
+        ``seed`` and ``step_index``; ``stages`` says which stages reorder).  ``Simulation(scene, device, saved=d)``
         continues from it as if never interrupted.
         """
         out = {f"particle.{k}": v.copy() for k, v in self.state.state_dict().items()}
@@ -284,6 +284,8 @@ class Simulation:
             out["adaptivity.seed"] = np.array(ad.seed, dtype=np.int64)
             out["adaptivity.step_index"] = np.array(ad.step_index, dtype=np.int64)
             out["adaptivity.h_max"] = np.array(ad.params.h_max, dtype=np.float32)
+            # the stages so far: which of the next stages reorder (solver.reorder_interval)
+            out["adaptivity.stages"] = np.array(ad.stages, dtype=np.int64)
         if self.sources is not None:
             out["emitters.next_layer"] = self.sources.next_layer.copy()
         return out
@@ -303,6 +305,8 @@ class Simulation:
             ad.seed = int(saved["adaptivity.seed"])
             ad.step_index = int(saved["adaptivity.step_index"])
             ad.params.h_max = float(saved["adaptivity.h_max"])
+            # (checkpoints from before session 21 reordered every stage: the count does not matter there)
+            ad.stages = int(saved["adaptivity.stages"]) if "adaptivity.stages" in saved else 0
         if self.sources is not None and "emitters.next_layer" in saved:
             self.sources.next_layer[:] = np.asarray(saved["emitters.next_layer"], dtype=np.int64)
         if "solver.dt_cap" in saved:  # (checkpoints from before the step control: it starts again)

@@ -40,12 +40,26 @@ LIST_GROWTH = float(os.environ.get("WARP_ASPH_LIST_GROWTH", "2.0"))  # 1.5: sess
 #: sweeps per host read of the loop flag in an eager solve on CUDA (Solver.pressure_solve; 1: a read
 #: before every sweep, as wp.capture_while)
 SOLVE_BATCH = int(os.environ.get("WARP_ASPH_SOLVE_BATCH", "4"))
-#: adaptivity stages per spatial reordering (WARP_ASPH_REORDER_INTERVAL; an A/B knob, default 1 = every
-#: stage): a reordering gathers and copies back each of the 15 persistent fields, 30 launches, which
-#: at small sizes cost more host time than the kernels (docs/performance.md, session 16)
-REORDER_INTERVAL = int(os.environ.get("WARP_ASPH_REORDER_INTERVAL", "1"))
-if REORDER_INTERVAL < 1:
+#: adaptivity stages per spatial reordering (reorder_interval; WARP_ASPH_REORDER_INTERVAL=N: every N-th
+#: stage at every size, the A/B knob).  A reordering is a radix sort and 10 gather / copy launches:
+#: at small sizes its host time is what it costs, at large ones the order it keeps saves more GPU
+#: time than the sort takes.  Measured ABAB (H200, session 21), every 8th stage against every stage:
+#: 2-D adaptive 6.8 k particles 2.12 -> 1.72 ms per step, 18 k 2.63 -> 2.42; 3-D 1:10 at 352 k
+#: 5.95 -> 6.16 (docs/performance.md)
+_REORDER_ENV = os.environ.get("WARP_ASPH_REORDER_INTERVAL")
+REORDER_INTERVAL = int(_REORDER_ENV) if _REORDER_ENV else None
+if REORDER_INTERVAL is not None and REORDER_INTERVAL < 1:
     raise ValueError(f"WARP_ASPH_REORDER_INTERVAL must be at least 1, got {REORDER_INTERVAL}")
+#: below this many particles the stage reorders every REORDER_INTERVAL_SMALL-th stage, from it on every stage
+REORDER_EVERY_STAGE_FROM = 100_000
+REORDER_INTERVAL_SMALL = 8
+
+
+def reorder_interval(n: int) -> int:
+    """Adaptivity stages per spatial reordering at n particles (REORDER_INTERVAL when set)."""
+    if REORDER_INTERVAL is not None:
+        return REORDER_INTERVAL
+    return 1 if n >= REORDER_EVERY_STAGE_FROM else REORDER_INTERVAL_SMALL
 
 #: the hash grid's cell as a share of h_max (WARP_ASPH_GRID_CELL; an A/B knob of the list build):
 #: 1 = cells of the largest support, 27 cells per query covering 27 h^3; 0.5 = 125 cells per

@@ -23,7 +23,7 @@ from ..kernels import ETA, support_radius
 from ..particles import ParticleArrays
 from . import operations as ops
 from .. import iisph
-from ..solver import REORDER_INTERVAL
+from ..solver import reorder_interval
 
 #: largest growth of the particle spacing per unit depth at the surface, d s / d phi
 #: (sets the default phi_max: see base_masses)
@@ -148,7 +148,7 @@ class Adaptivity:
         self._no_stats = wp.zeros(4, dtype=wp.float64, device=self.device)
         self.surface = SurfaceDistance(self.device, 1)
         self.seed = seed
-        #: adaptivity stages run (the reordering's interval, solver.REORDER_INTERVAL)
+        #: adaptivity stages run (the reordering's interval, solver.reorder_interval)
         self.stages = 0
         #: the operations' density offset (_bias): share kept per step ([adaptivity] density_offset;
         #: None: off), and its clamp as a share of rest density
@@ -241,7 +241,9 @@ class Adaptivity:
     def apply(self, solver, state: ParticleArrays) -> AdaptivityCounters:
         """One adaptivity stage on the state after integration; leaves a valid hash grid.
 
-        First the spatial reordering (Solver.reorder_particles): splits append their children
+        First, every solver.reorder_interval(n)-th stage (every stage from 100,000 particles,
+        every 8th below, where the sort's host time costs more than the order saves), the
+        spatial reordering (Solver.reorder_particles): splits append their children
         at the end of the arrays and compaction closes the merges' gaps, so without it the
         index order of a host-stepped adaptive run decays from the seed's, and every neighbour
         loop gathers from scattered memory (H200, 389 k particles at 1:10, never reordered: a
@@ -250,7 +252,7 @@ class Adaptivity:
         docs/performance.md, session 13).  This stage builds
         the lists right after it, so the sort costs no extra build.
         """
-        if solver.reorder and state.n > 1 and self.stages % REORDER_INTERVAL == 0:
+        if solver.reorder and state.n > 1 and self.stages % reorder_interval(state.n) == 0:
             solver.reorder_particles(state)
         self.stages += 1
         # unchecked: the lists hold LIST_HEADROOM x the pairs of the last checked build (the one
