@@ -41,7 +41,10 @@ LIST_GROWTH = float(os.environ.get("WARP_ASPH_LIST_GROWTH", "2.0"))  # 1.5: sess
 #: before every sweep, as wp.capture_while)
 SOLVE_BATCH = int(os.environ.get("WARP_ASPH_SOLVE_BATCH", "4"))
 #: WARP_ASPH_ONE_GATHER=1: the pressure sweeps' update gathers one 16-byte record per list entry, not
-#: two (iisph.pressure_update_one_gather; an A/B knob until measured on a GPU, session 21)
+#: two (iisph.pressure_update_one_gather).  H100, 1 M uniform, ABAB: 8.34 / 8.40 -> 8.08 / 8.10 ms
+#: per step (the solve 4.85 -> 4.33 ms).  Off by default: its rounding stops the solve at another
+#: iterate within the tolerance, and the 2-D tank on a mesh floor (test_mesh_boundary) then settles
+#: with a layer 5.8 % under rho g d against 2.1 % (both forms agree at tolerance 0.02 %; session 21)
 ONE_GATHER = os.environ.get("WARP_ASPH_ONE_GATHER", "0") == "1"
 #: adaptivity stages per spatial reordering (reorder_interval; WARP_ASPH_REORDER_INTERVAL=N: every N-th
 #: stage at every size, the A/B knob).  A reordering is a radix sort and 10 gather / copy launches:
