@@ -17,7 +17,7 @@ for rep in 1 2; do for v in new old; do for name in ${AB_RUNS:-2d_adaptive_1to10
   pp=$PWD; ev=""; [ $v = old ] && { [ -n "$OLD" ] && pp=$PWD/$OLD; ev="$OLD_ENV"; }
   echo "== $name $v $rep $(date +%T)"
   env $ev PYTHONPATH=/tmp/site:$pp timeout ${RUN_S:-60} python3 benchmarks/gpu_suite.py --device cuda:0 --only $name --warmup 3 --steps 10 \
-    --out /tmp/ab/${name}_${v}_$rep.json --budget-s 5 --run-timeout $(( ${RUN_S:-60} - 10 )) 2>&1 | grep -v "^Module\|^Warp\|^   " | tail -1
+    --out /tmp/ab/${name}_${v}_$rep.json --budget-s ${BUDGET_S:-5} --run-timeout $(( ${RUN_S:-60} - 10 )) 2>&1 | grep -v "^Module\|^Warp\|^   " | tail -1
 done; done; done
 # one file per variant (at most 8 files come back from a call): the runs in the order run, each
 # tagged with its rep
