@@ -7,6 +7,7 @@ import warp as wp
 
 from test_pressure_forces import _random_state
 from warp_asph.neighbors import LIST_SLICE, NeighbourLists
+from warp_asph.solver import LEVELS_FROM
 
 #: slice widths of the layout tests: the plain CSR layout and a warp's width (the default)
 WIDTHS = sorted({1, 32, int(LIST_SLICE)})
@@ -18,7 +19,7 @@ def _lists(model, solver, st, width, levels=None):
     ``levels``: None as the solver chooses, False the one grid (rebuilt, also for the solver's)."""
     nl = solver.nl if width == solver.nl.slice else NeighbourLists(DEVICE, st.capacity, solver.nl.pairs_per_particle, solver.nl.pair_mode, slice_width=width)
     h_min, h_max = model.h_min, model.params.h_max
-    lv = solver.levels if levels is None and 0.0 < h_min < 0.5 * h_max else None
+    lv = solver.levels if levels is None and 0.0 < h_min * LEVELS_FROM < h_max else None
     if nl is not solver.nl or levels is not None:
         nl.build(solver.one_grid, st.x, st.h, st.n, h_max, True, levels=lv)
     return nl

@@ -40,6 +40,9 @@ LIST_GROWTH = float(os.environ.get("WARP_ASPH_LIST_GROWTH", "2.0"))  # 1.5: sess
 #: sweeps per host read of the loop flag in an eager solve on CUDA (Solver.pressure_solve; 1: a read
 #: before every sweep, as wp.capture_while)
 SOLVE_BATCH = int(os.environ.get("WARP_ASPH_SOLVE_BATCH", "4"))
+#: the list build uses the size levels' grids (neighbors.LevelGrids) where h_max / h_min exceeds this
+#: (WARP_ASPH_LEVELS_FROM; below it the one grid of cell h_max)
+LEVELS_FROM = float(os.environ.get("WARP_ASPH_LEVELS_FROM", "2.0"))
 #: WARP_ASPH_ONE_GATHER=1: the pressure sweeps' update gathers one 16-byte record per list entry, not
 #: two (iisph.pressure_update_one_gather).  H100, 1 M uniform, ABAB: 8.34 / 8.40 -> 8.08 / 8.10 ms
 #: per step (the solve 4.85 -> 4.33 ms).  Off by default: its rounding stops the solve at another
@@ -360,7 +363,7 @@ class Solver:
 
     def neighbours(self, state: ParticleArrays, check: bool = True, headroom: bool = False) -> None:
         """The CSR neighbour lists of the current positions, from one hash grid (cell h_max) or,
-        where sizes vary by more than 2, the size-level grids (neighbors.LevelGrids; the one
+        where sizes vary by more than LEVELS_FROM (2), the size-level grids (neighbors.LevelGrids; the one
         grid is then not built: nothing else reads it).
 
         ``check``: size the pair capacity from the count on the host (one integer read);
@@ -373,7 +376,7 @@ class Solver:
         h_min, h_max = self.model.h_min, self.model.params.h_max
         lv = None
         grid = self.grid
-        if 0.0 < h_min < 0.5 * h_max:
+        if 0.0 < h_min * LEVELS_FROM < h_max:
             self.levels.build(state.x, state.h, state.n, h_min, h_max)
             lv = self.levels
         elif self.dense is not None:
