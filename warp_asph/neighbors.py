@@ -51,10 +51,14 @@ from .kernels import pair_support
 #: most size levels of the multi-level build (h from h_min to h_min 2^MAX_LEVELS)
 MAX_LEVELS = 12
 
-#: the level grids' list build queries each particle's own and coarser levels only and pushes it into
-#: its coarser neighbours' lists (levels_up_pass_kernel); WARP_ASPH_LEVEL_PUSH=0: every level queried
-#: from every particle (levels_pass_kernel)
-LEVEL_PUSH = os.environ.get("WARP_ASPH_LEVEL_PUSH", "1") != "0"
+#: WARP_ASPH_LEVEL_PUSH=1 (with WARP_ASPH_DENSE_LEVELS=0): the level hash grids queried upwards only,
+#: each particle pushed into its coarser neighbours' lists (levels_up_pass_kernel).  H100, 3-D 1:100:
+#: 5.2 ms per step against levels_pass_kernel's 4.8 (session 21): off
+LEVEL_PUSH = os.environ.get("WARP_ASPH_LEVEL_PUSH", "0") == "1"
+#: the size levels as one sort into a dense grid of cells per level (level_cells_pass_kernel) instead
+#: of a grouped hash grid per level (WARP_ASPH_DENSE_LEVELS=0: the hash grids, levels_pass_kernel or,
+#: with WARP_ASPH_LEVEL_PUSH=1, levels_up_pass_kernel)
+DENSE_LEVELS = os.environ.get("WARP_ASPH_DENSE_LEVELS", "1") != "0"
 
 #: the pair capacity grows to at most this many times the particles' rest-state allowance
 #: (NeighbourLists.capped_pairs; pairs_per_particle is already twice the rest count)
@@ -503,6 +507,92 @@ def sort_pushed_kernel(start: wp.array(dtype=wp.int32), end: wp.array(dtype=wp.i
         p += width
 
 
+@wp.kernel
+def level_key_kernel(x: wp.array(dtype=wp.vec3), level: wp.array(dtype=wp.int32), lo: wp.vec3, inv_cell: wp.array(dtype=float),
+                     shape: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.int32)):  # fmt: skip
+    """Sort key of each particle in the level cells (LevelGrids, dense): its level's first cell
+    (shape[4 L + 3]) plus its linear cell index in that level's grid (x fastest)."""
+    i = wp.tid()
+    L = level[i]
+    nx = shape[4 * L]
+    ny = shape[4 * L + 1]
+    nz = shape[4 * L + 2]
+    inv = inv_cell[L]
+    xi = x[i]
+    cx = cell_of(xi[0], lo[0], inv, nx)
+    cy = cell_of(xi[1], lo[1], inv, ny)
+    cz = cell_of(xi[2], lo[2], inv, nz)
+    keys[i] = shape[4 * L + 3] + (cz * ny + cy) * nx + cx
+    values[i] = i
+
+
+@wp.kernel
+def level_cells_pass_kernel(
+    first: wp.array(dtype=wp.int32),
+    ids: wp.array(dtype=wp.int32),
+    lo: wp.vec3,
+    cell: wp.array(dtype=float),
+    h_top: wp.array(dtype=float),
+    shape: wp.array(dtype=wp.int32),
+    n_levels: int,
+    xh: wp.array(dtype=wp.vec4),
+    fill: int,
+    start: wp.array(dtype=wp.int32),
+    capacity: int,
+    counts: wp.array(dtype=wp.int32),
+    candidates: wp.array(dtype=wp.int32),
+    index: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    stride: int,
+    scratch: wp.array(dtype=wp.int32),
+    width: int,
+):
+    """As levels_pass_kernel, from the level cells (LevelGrids, dense): level L's particles sorted
+    by a dense grid of its own over the domain box, queried as cells_pass_kernel queries the one
+    dense grid (rows along x trimmed to the sphere's chord, each one run of the sorted particles),
+    radius (h_i + h_top[L]) / 2 with h_top[L] the largest support of level L.  Where the hash
+    grids of levels_pass_kernel are one grid per level over every particle, grouped by level,
+    each cell's group found by two binary searches of 64-bit keys (4.8 of 8.4 ms of device time per
+    3-D 1:100 step on the H100, session 21), here a level's cells hold only its particles."""
+    i = wp.tid()
+    ri = xh[i]
+    xi = xyz(ri)
+    hi = ri[3]
+    k = pass_start(i, fill, start, counts, capacity, stride, scratch, index, overflow, width)
+    if k < 0:
+        return
+    row = i * stride
+    cand = int(0)
+    for L in range(n_levels):
+        c = cell[L]
+        inv = 1.0 / c
+        nx = shape[4 * L]
+        ny = shape[4 * L + 1]
+        nz = shape[4 * L + 2]
+        b = shape[4 * L + 3]
+        # padded by 1e-5 r: a float32 rounding of the chord must not drop a pair at the support's edge
+        r = 0.5 * (hi + h_top[L]) * 1.00001
+        r2 = r * r
+        y0 = cell_of(xi[1] - r, lo[1], inv, ny)
+        y1 = cell_of(xi[1] + r, lo[1], inv, ny)
+        z0 = cell_of(xi[2] - r, lo[2], inv, nz)
+        z1 = cell_of(xi[2] + r, lo[2], inv, nz)
+        for iz in range(z0, z1 + 1):
+            dz = distance_to_cell(xi[2], lo[2], c, iz, nz)
+            for iy in range(y0, y1 + 1):
+                dy = distance_to_cell(xi[1], lo[1], c, iy, ny)
+                d2 = dy * dy + dz * dz
+                if d2 <= r2:
+                    w = wp.sqrt(r2 - d2)
+                    base = b + (iz * ny + iy) * nx
+                    q0 = first[base + cell_of(xi[0] - w, lo[0], inv, nx)]
+                    q1 = first[base + cell_of(xi[0] + w, lo[0], inv, nx) + 1]
+                    for q in range(q0, q1):
+                        cand += 1
+                        k = visit_candidate(ids[q], xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
+    pass_end(i, fill, k, cand, counts, candidates)
+
+
 class LevelGrids:
     """One hash grid per size level (factor 2 in h), each bucketing only its level's particles.
 
@@ -511,25 +601,33 @@ class LevelGrids:
     grids give every query cells of the size of the particles it can find there.
     """
 
-    def __init__(self, device, dims):
+    def __init__(self, device, dims, lo=None, hi=None, dim: int = 3):
         self.device = device
         self.dims = dims
         self.grids: list[wp.HashGrid] = []
         self.level = None
         self.n_levels = 0
+        #: the level cells (DENSE_LEVELS: one sort, a dense grid per level over the domain box
+        #: ``lo``..``hi``) instead of a grouped hash grid per level
+        self.dense = DENSE_LEVELS and lo is not None
+        self.cells_of = [DenseCells(device, lo, hi, dim) for _ in range(MAX_LEVELS)] if self.dense else []
+        self.keys = self.values = self.first = None
 
     def build(self, x, h, n: int, h_min: float, h_max: float) -> None:
         dev = self.device
         nl = 1
         while nl < MAX_LEVELS and h_min * 2.0**nl < h_max * (1.0 - 1e-6):
             nl += 1
-        while len(self.grids) < nl:
-            self.grids.append(wp.HashGrid(*self.dims, device=dev))
         if self.level is None or self.level.shape[0] < x.shape[0]:
             self.level = wp.zeros(x.shape[0], dtype=wp.int32, device=dev)
         self.n_levels = nl
         launch(level_kernel, dim=n, inputs=[h, 1.0 / h_min, nl], outputs=[self.level], device=dev)
         cells = [min(h_min * 2.0 ** (L + 1), h_max) for L in range(nl)]
+        if self.dense:
+            self._build_dense(x, n, cells)
+            return
+        while len(self.grids) < nl:
+            self.grids.append(wp.HashGrid(*self.dims, device=dev))
         for L in range(nl):
             self.grids[L].build(x[:n], cells[L], groups=self.level[:n])
         key = (tuple(g.id for g in self.grids[:nl]), tuple(cells))
@@ -537,6 +635,38 @@ class LevelGrids:
             self.ids = wp.array([g.id for g in self.grids[:nl]], dtype=wp.uint64, device=dev)
             self.cells = wp.array(cells, dtype=float, device=dev)
             self._key = key
+
+    def _build_dense(self, x, n: int, tops: list) -> None:
+        """The level cells: level L's grid of cells tops[L] (its largest support; coarser where the
+        box would hold too many, DenseCells.layout) over the domain box, every level's cells in one
+        range of keys, the particles sorted once by key (level_key_kernel), and first[c] per cell."""
+        dev = self.device
+        cap = x.shape[0]
+        sizes, shape, base = [], [], 0
+        for L, top in enumerate(tops):
+            c, (nx, ny, nz) = self.cells_of[L].layout(top, max(cap // len(tops), 1))
+            sizes.append(c)
+            shape += [nx, ny, nz, base]
+            base += nx * ny * nz
+        if base >= 2**31 - 1:
+            raise RuntimeError(f"level cells: {base} cells do not fit int32 keys")
+        if self.keys is None or self.keys.shape[0] < 2 * cap:
+            self.keys = wp.empty(2 * max(cap, 1), dtype=wp.int32, device=dev)
+            self.values = wp.empty(2 * max(cap, 1), dtype=wp.int32, device=dev)
+        if self.first is None or self.first.shape[0] < base + 1:
+            self.first = wp.empty(base + 1, dtype=wp.int32, device=dev)
+        key = (tuple(sizes), tuple(shape), tuple(tops))
+        if getattr(self, "_dense_key", None) != key:  # tiny arrays, rebuilt only when the levels change
+            self.cell_sizes = wp.array(sizes, dtype=float, device=dev)
+            self.inv_cells = wp.array([1.0 / c for c in sizes], dtype=float, device=dev)
+            self.tops = wp.array(tops, dtype=float, device=dev)
+            self.shape = wp.array(shape, dtype=wp.int32, device=dev)
+            self._dense_key = key
+        lo = self.cells_of[0].lo
+        launch(level_key_kernel, dim=n, inputs=[x, self.level, lo, self.inv_cells, self.shape], outputs=[self.keys, self.values], device=dev)
+        if n > 1:
+            wp.utils.radix_sort_pairs(self.keys, self.values, n)
+        launch(cell_first_kernel, dim=base + 1, inputs=[self.keys, n], outputs=[self.first], device=dev)
 
 
 class DenseCells:
@@ -663,10 +793,12 @@ class NeighbourLists:
         if n > self.capacity:
             self.reserve(max(n, 2 * self.capacity), max(self.pair_capacity, n * self.pairs_per_particle))
         launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
-        if levels is not None and LEVEL_PUSH:
+        if levels is not None and levels.dense:
+            kernel, head = level_cells_pass_kernel, [levels.first, levels.values, levels.cells_of[0].lo, levels.cell_sizes, levels.tops, levels.shape, levels.n_levels, self.xh]
+        elif levels is not None and LEVEL_PUSH:
             self._build_levels_up(levels, n, check, headroom, growth)
             return
-        if levels is not None:
+        elif levels is not None:
             kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, self.xh]
         elif isinstance(grid, DenseCells):
             nx, ny, nz = grid.shape

@@ -240,7 +240,7 @@ class Solver:
             raise ValueError(f"WARP_ASPH_PAIR_GRAD must be 0 or 2, got {pair_mode}")
         self.nl = NeighbourLists(dev, 1, int(2 * per) + 1, pair_mode)
         #: per-size-level grids for the list build when sizes vary by more than 2 (neighbors.py)
-        self.levels = LevelGrids(dev, dims)
+        self.levels = LevelGrids(dev, dims, [fp.domain_lo[k] for k in range(3)], [fp.domain_hi[k] for k in range(3)], model.dim)
         #: neighbour lists cut in the device loop since the last read (must stay 0)
         self.lists_overflowed = 0
         #: CUDA graphs captured by advance_to (one per change of the arrays it points at)
