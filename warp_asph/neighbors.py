@@ -25,7 +25,11 @@ Where one grid serves every size, the candidates come from Warp's hash grid (27 
 ``grid_pass_kernel``) or, with ``WARP_ASPH_DENSE_CELLS=1`` (an A/B knob, off until measured on a
 GPU), from ``DenseCells``: a dense grid over the domain box whose rows of cells along x are
 trimmed to the query sphere (``cells_pass_kernel``; 3.6 candidates per neighbour in 3-D at
-cells of h_max / 2 against the hash grid's 8.9).  Where sizes vary by more than 2, ``LevelGrids``.
+cells of h_max / 2 against the hash grid's 8.9).  Where sizes vary by more than 2, ``LevelGrids``:
+the particles sorted once by (size level, cell of that level's dense grid), each level queried
+with cells of its own largest support (``level_cells_pass_kernel``; since session 21, in place of
+a hash grid per level grouped by level, whose per-cell binary searches cost most of a 3-D 1:100
+step's list build).
 
 Particle i's own index is in its list (the density's self term), the other kernels skip
 it.  Built by count -> block allocation (atomic, one per slice) -> fill on the device;
@@ -594,7 +598,9 @@ def level_cells_pass_kernel(
 
 
 class LevelGrids:
-    """One hash grid per size level (factor 2 in h), each bucketing only its level's particles.
+    """The size levels (factor 2 in h) of the list build: one dense grid of cells per level over the
+    domain box, every particle sorted once into its level's cells (DENSE_LEVELS, the default), or
+    one hash grid per level over every particle, grouped by level (WARP_ASPH_DENSE_LEVELS=0).
 
     With one grid of cell h_max a fine particle scans cells sized for the coarsest
     particle: at 1:1000 in 3-D (h ratio 10) about 10^3 times its neighbour count.  Level
