@@ -55,13 +55,9 @@ from .kernels import pair_support
 #: most size levels of the multi-level build (h from h_min to h_min 2^MAX_LEVELS)
 MAX_LEVELS = 12
 
-#: WARP_ASPH_LEVEL_PUSH=1 (with WARP_ASPH_DENSE_LEVELS=0): the level hash grids queried upwards only,
-#: each particle pushed into its coarser neighbours' lists (levels_up_pass_kernel).  H100, 3-D 1:100:
-#: 5.2 ms per step against levels_pass_kernel's 4.8 (session 21): off
-LEVEL_PUSH = os.environ.get("WARP_ASPH_LEVEL_PUSH", "0") == "1"
 #: the size levels as one sort into a dense grid of cells per level (level_cells_pass_kernel) instead
-#: of a grouped hash grid per level (WARP_ASPH_DENSE_LEVELS=0: the hash grids, levels_pass_kernel or,
-#: with WARP_ASPH_LEVEL_PUSH=1, levels_up_pass_kernel)
+#: of a grouped hash grid per level (WARP_ASPH_DENSE_LEVELS=0: the hash grids, levels_pass_kernel;
+#: session 21 also measured those queried upwards only, with pushed reverse entries: slower, removed)
 DENSE_LEVELS = os.environ.get("WARP_ASPH_DENSE_LEVELS", "1") != "0"
 
 #: the pair capacity grows to at most this many times the particles' rest-state allowance
@@ -392,126 +388,6 @@ def levels_pass_kernel(
 
 
 @wp.kernel
-def levels_up_pass_kernel(
-    grids: wp.array(dtype=wp.uint64),
-    cell: wp.array(dtype=float),
-    n_levels: int,
-    level: wp.array(dtype=wp.int32),
-    xh: wp.array(dtype=wp.vec4),
-    fill: int,
-    start: wp.array(dtype=wp.int32),
-    end: wp.array(dtype=wp.int32),
-    own: wp.array(dtype=wp.int32),
-    capacity: int,
-    counts: wp.array(dtype=wp.int32),
-    candidates: wp.array(dtype=wp.int32),
-    index: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-    stride: int,
-    scratch: wp.array(dtype=wp.int32),
-    width: int,
-    rev: wp.array(dtype=wp.int32),
-):
-    """The level grids' build queried upwards only (LEVEL_PUSH): particle i of level L_i queries the
-    levels L >= L_i, each with cells of at most twice its own support, so that no query visits the
-    fine levels' many small cells around a coarse particle (levels_pass_kernel's cost: 4.8 of 8.5 ms
-    of a 3-D 1:100 step, H100, session 21).  A neighbour j of a coarser level gets i in its list
-    from here ("pushed"): fill = 0 counts i's own entries (counts, own) and each push
-    (atomic_add on rev[j]); the host adds rev into counts before the allocation
-    (add_pushed_kernel).  fill = 1 writes i's own entries (copied from the scratch row or queried
-    again, as levels_pass_kernel) and appends i to each coarser neighbour's list behind that list's
-    own entries, at a slot taken from rev[j] (zeroed again before this pass): the pushed part's order
-    is the threads', put in index order by sort_pushed_kernel."""
-    i = wp.tid()
-    ri = xh[i]
-    xi = xyz(ri)
-    hi = ri[3]
-    li = level[i]
-    k = int(0)
-    requery = int(1)
-    if fill == 1:
-        k = start[i]
-        c = own[i]
-        if c <= stride:
-            requery = 0
-            row = i * stride
-            for q in range(c):
-                j = scratch[row + q]
-                kq = k + width * q
-                if kq < capacity and kq < end[i]:
-                    index[kq] = j
-                else:
-                    wp.atomic_add(overflow, 0, 1)
-                if level[j] > li:
-                    slot = start[j] + width * (own[j] + wp.atomic_add(rev, j, 1))
-                    if slot < end[j]:
-                        index[slot] = i
-                    else:
-                        wp.atomic_add(overflow, 0, 1)
-    if requery == 0:
-        return
-    row = i * stride
-    cand = int(0)
-    for L in range(li, n_levels):
-        query = wp.hash_grid_query(grids[L], xi, 0.5 * (hi + cell[L]), L)
-        j = int(0)
-        while wp.hash_grid_query_next(query, j):
-            cand += 1
-            rj = gather16(xh, j)
-            if wp.length(xi - xyz(rj)) < pair_support(hi, rj[3]):
-                if fill == 1:
-                    if k < capacity and k < end[i]:
-                        index[k] = j
-                    else:
-                        wp.atomic_add(overflow, 0, 1)
-                    k += width
-                    if L > li:
-                        slot = start[j] + width * (own[j] + wp.atomic_add(rev, j, 1))
-                        if slot < end[j]:
-                            index[slot] = i
-                        else:
-                            wp.atomic_add(overflow, 0, 1)
-                else:
-                    if k < stride:
-                        scratch[row + k] = j
-                    k += 1
-                    if L > li:
-                        wp.atomic_add(rev, j, 1)
-    if fill == 0:
-        own[i] = k
-        counts[i] = k
-        candidates[i] = cand
-
-
-@wp.kernel
-def add_pushed_kernel(rev: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
-    """Each list's length: its own entries and those its finer neighbours pushed (levels_up_pass_kernel)."""
-    i = wp.tid()
-    counts[i] = counts[i] + rev[i]
-
-
-@wp.kernel
-def sort_pushed_kernel(start: wp.array(dtype=wp.int32), end: wp.array(dtype=wp.int32), own: wp.array(dtype=wp.int32), width: int, index: wp.array(dtype=wp.int32)):
-    """The pushed entries of each list (behind its own, levels_up_pass_kernel) in ascending index
-    order: the lists, and every sum over them, then do not depend on the order in which the GPU ran
-    the pushing threads (insertion sort; a coarse particle holds tens of pushed entries)."""
-    i = wp.tid()
-    b = start[i] + width * own[i]
-    e = end[i]
-    if e - b < 2 * width:
-        return
-    p = b + width
-    while p < e:
-        v = index[p]
-        q = p - width
-        while q >= b and index[q] > v:
-            index[q + width] = index[q]
-            q -= width
-        index[q + width] = v
-        p += width
-
-
-@wp.kernel
 def level_key_kernel(x: wp.array(dtype=wp.vec3), level: wp.array(dtype=wp.int32), lo: wp.vec3, inv_cell: wp.array(dtype=float),
                      shape: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.int32)):  # fmt: skip
     """Sort key of each particle in the level cells (LevelGrids, dense): its level's first cell
@@ -757,9 +633,6 @@ class NeighbourLists:
         self.total = wp.zeros(1, dtype=wp.int64, device=device)
         #: the pair total the last checked build read (None: none since the lists may have changed)
         self.last_total: int | None = None
-        #: the upward level build's own-entry counts and pushed counts (_build_levels_up)
-        self.own = None
-        self.rev = None
         self.reserve(capacity, capacity * self.pairs_per_particle)
 
     def reserve(self, capacity: int, pair_capacity: int) -> None:
@@ -801,9 +674,6 @@ class NeighbourLists:
         launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
         if levels is not None and levels.dense:
             kernel, head = level_cells_pass_kernel, [levels.first, levels.values, levels.cells_of[0].lo, levels.cell_sizes, levels.tops, levels.shape, levels.n_levels, self.xh]
-        elif levels is not None and LEVEL_PUSH:
-            self._build_levels_up(levels, n, check, headroom, growth)
-            return
         elif levels is not None:
             kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, self.xh]
         elif isinstance(grid, DenseCells):
@@ -825,32 +695,6 @@ class NeighbourLists:
                 tail[2] = self.index
                 self._allocate(n)  # again, clamped to the grown capacity
         launch(kernel, dim=n, inputs=head + [1, self.start, self.pair_capacity] + tail, device=dev)
-
-    def _build_levels_up(self, levels: "LevelGrids", n: int, check: bool, headroom: float, growth: float) -> None:
-        """build() with the level grids queried upwards and the pairs to finer particles pushed
-        (levels_up_pass_kernel): count, add the pushed counts, allocate, fill, sort the pushed."""
-        dev = self.device
-        if self.own is None or self.own.shape[0] < self.capacity:
-            self.own = wp.zeros(self.capacity, dtype=wp.int32, device=dev)
-            self.rev = wp.zeros(self.capacity, dtype=wp.int32, device=dev)
-        head = [levels.ids, levels.cells, levels.n_levels, levels.level, self.xh]
-        self.rev.zero_()
-
-        def tail():
-            return [self.start, self.end, self.own, self.pair_capacity, self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch, self.slice, self.rev]
-
-        launch(levels_up_pass_kernel, dim=n, inputs=head + [0] + tail(), device=dev)
-        launch(add_pushed_kernel, dim=n, inputs=[self.rev], outputs=[self.counts], device=dev)
-        self._allocate(n)
-        if check:
-            total = int(self.total.numpy()[0])
-            self.last_total = total
-            if headroom * total > self.pair_capacity:
-                self.reserve(self.capacity, self.capped_pairs(int(growth * total) + 1, n))
-                self._allocate(n)
-        self.rev.zero_()
-        launch(levels_up_pass_kernel, dim=n, inputs=head + [1] + tail(), device=dev)
-        launch(sort_pushed_kernel, dim=n, inputs=[self.start, self.end, self.own, self.slice], outputs=[self.index], device=dev)
 
     def capped_pairs(self, want: int, n: int) -> int:
         """A pair capacity of ``want`` entries, at most MAX_PAIR_FACTOR x n x pairs_per_particle and
