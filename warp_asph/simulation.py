@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import functools
 import math
-import time as _time
 
 import numpy as np
 import warp as wp

@@ -11,7 +11,6 @@ the capacity (operations.split_kernel), never dropped.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 
@@ -280,8 +279,6 @@ class Adaptivity:
         happen; a step that asks for more children than there are free slots has the excess
         refused, counted and done in a later step instead.
         """
-        dev = self.device
-        ap = self.params
         n = state.n
         if self.bias_decay is not None:
             self._bias(solver, state)
