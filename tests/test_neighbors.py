@@ -61,16 +61,23 @@ def _blocks_tile(nl, n, start, counts, limit, cap=None):
 
 
 @pytest.mark.parametrize("width", WIDTHS, ids=lambda w: f"W{w}")
-@pytest.mark.parametrize("levels", [False, True], ids=["one-grid", "level-grids"])
+@pytest.mark.parametrize("levels", [False, True, "hash"], ids=["one-grid", "level-cells", "level-hash-grids"])
 @pytest.mark.parametrize("dim", [2, 3])
 def test_lists_equal_brute_force_and_are_symmetric(dim, levels, width):
-    model, solver, st, rng = _random_state(dim, 700, seed=20 + dim)
+    """Every pair within its support listed, both ways, from the one grid, the level cells (the
+    default) and the level hash grids (WARP_ASPH_DENSE_LEVELS=0, kept for A/B runs).  The level
+    cells' domain box is 3 m a side around the 1 m of particles: in _random_state's 20 m box the
+    3-D level grids would need coarser cells than the supports, and the build takes the hash
+    grids there (test_large_box_takes_the_level_hash_grids)."""
+    model, solver, st, rng = _random_state(dim, 700, seed=20 + dim, box=1.5 if levels is True else 10.0)
     n = st.n
     h_all = st.numpy("h")
+    solver.levels.dense = levels is True
     if levels:  # sizes over 1:100 in mass: several factor-2 levels of h
         model.set_h_max(float(h_all.max()), float(h_all.min()))
         solver.neighbours(st)
         assert solver.levels.n_levels >= 3
+        assert solver.levels.use_dense == (levels is True)
     nl = _lists(model, solver, st, width)
     assert nl.slice == width
     cpn = nl.candidates_per_neighbour(n)
@@ -226,3 +233,24 @@ def test_dense_cells_find_every_neighbour(dim, box, cell):
         assert len(lists[i]) == counts[i]
     if box == "tight" and cell < 1.0:
         assert cpn < 0.8 * hash_cpn
+
+
+def test_large_box_takes_the_level_hash_grids():
+    """A 3-D domain box 20 m a side around 1 m of fluid: the level cells of the finest supports would
+    exceed DenseCells' limit, so the build takes the level hash grids (whose cost follows the
+    particles, not the box) and lists the same pairs."""
+    model, solver, st, rng = _random_state(3, 700, seed=23)
+    h_all = st.numpy("h")
+    model.set_h_max(float(h_all.max()), float(h_all.min()))
+    solver.neighbours(st)
+    assert solver.levels.n_levels >= 3 and solver.levels.dense and not solver.levels.use_dense
+    def pairs(nl, n):
+        index = nl.index.numpy()
+        return [set(index[p].tolist()) for p in _layout(nl, n)[2]]
+
+    lists = pairs(_lists(model, solver, st, 1), st.n)
+    small, s2, st2, _ = _random_state(3, 700, seed=23, box=1.5)
+    small.set_h_max(float(h_all.max()), float(h_all.min()))
+    s2.neighbours(st2)
+    assert s2.levels.use_dense
+    assert lists == pairs(_lists(small, s2, st2, 1), st2.n)

@@ -12,11 +12,13 @@ from warp_asph.solver import Model, Solver
 from warp_asph.particles import ParticleArrays
 
 
-def _random_state(dim, n, seed):
+def _random_state(dim, n, seed, box: float = 10.0):
+    """n particles of random positions in [0, 1]^dim and masses over 1:100, in a domain box of
+    half-width ``box`` around the origin."""
     rng = np.random.default_rng(seed)
     L = 1.0
     doc = {
-        "simulation": {"dimension": dim, "domain_min": [-10.0] * dim, "domain_max": [10.0] * dim, "gravity": [0.0] * dim},
+        "simulation": {"dimension": dim, "domain_min": [-box] * dim, "domain_max": [box] * dim, "gravity": [0.0] * dim},
         "fluid": {"spacing": 0.05, "block": [{"min": [0.0] * dim, "max": [L] * dim}]},
     }
     scene = parse_scene(doc)

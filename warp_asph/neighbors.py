@@ -492,8 +492,12 @@ class LevelGrids:
         #: the level cells (DENSE_LEVELS: one sort, a dense grid per level over the domain box
         #: ``lo``..``hi``) instead of a grouped hash grid per level
         self.dense = DENSE_LEVELS and lo is not None
-        self.cells_of = [DenseCells(device, lo, hi, dim) for _ in range(MAX_LEVELS)] if self.dense else []
+        self.cells_of = [DenseCells(device, lo, hi, dim) for _ in range(MAX_LEVELS)] if lo is not None else []
         self.keys = self.values = self.first = None
+        #: whether the last build made the level cells (dense, and no level's cells had to be
+        #: coarser than its largest support: a large box around little fluid, where a level's
+        #: grid would hold too many cells, builds the hash grids instead)
+        self.use_dense = False
 
     def build(self, x, h, n: int, h_min: float, h_max: float) -> None:
         dev = self.device
@@ -505,8 +509,8 @@ class LevelGrids:
         self.n_levels = nl
         launch(level_kernel, dim=n, inputs=[h, 1.0 / h_min, nl], outputs=[self.level], device=dev)
         cells = [min(h_min * 2.0 ** (L + 1), h_max) for L in range(nl)]
-        if self.dense:
-            self._build_dense(x, n, cells)
+        self.use_dense = self.dense and self._build_dense(x, n, cells)
+        if self.use_dense:
             return
         while len(self.grids) < nl:
             self.grids.append(wp.HashGrid(*self.dims, device=dev))
@@ -518,20 +522,22 @@ class LevelGrids:
             self.cells = wp.array(cells, dtype=float, device=dev)
             self._key = key
 
-    def _build_dense(self, x, n: int, tops: list) -> None:
-        """The level cells: level L's grid of cells tops[L] (its largest support; coarser where the
-        box would hold too many, DenseCells.layout) over the domain box, every level's cells in one
-        range of keys, the particles sorted once by key (level_key_kernel), and first[c] per cell."""
+    def _build_dense(self, x, n: int, tops: list) -> bool:
+        """The level cells: level L's grid of cells tops[L] (its largest support) over the domain
+        box, every level's cells in one range of keys, the particles sorted once by key
+        (level_key_kernel), and first[c] per cell.  False (nothing built) where a level's grid would
+        need coarser cells (DenseCells.layout's limit, a large box around little fluid): there its
+        queries would scan more candidates than the hash grids'."""
         dev = self.device
         cap = x.shape[0]
         sizes, shape, base = [], [], 0
         for L, top in enumerate(tops):
             c, (nx, ny, nz) = self.cells_of[L].layout(top, max(cap // len(tops), 1))
+            if c > top * (1.0 + 1e-6):
+                return False
             sizes.append(c)
             shape += [nx, ny, nz, base]
             base += nx * ny * nz
-        if base >= 2**31 - 1:
-            raise RuntimeError(f"level cells: {base} cells do not fit int32 keys")
         if self.keys is None or self.keys.shape[0] < 2 * cap:
             self.keys = wp.empty(2 * max(cap, 1), dtype=wp.int32, device=dev)
             self.values = wp.empty(2 * max(cap, 1), dtype=wp.int32, device=dev)
@@ -549,6 +555,7 @@ class LevelGrids:
         if n > 1:
             wp.utils.radix_sort_pairs(self.keys, self.values, n)
         launch(cell_first_kernel, dim=base + 1, inputs=[self.keys, n], outputs=[self.first], device=dev)
+        return True
 
 
 class DenseCells:
@@ -672,7 +679,7 @@ class NeighbourLists:
         if n > self.capacity:
             self.reserve(max(n, 2 * self.capacity), max(self.pair_capacity, n * self.pairs_per_particle))
         launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
-        if levels is not None and levels.dense:
+        if levels is not None and levels.use_dense:
             kernel, head = level_cells_pass_kernel, [levels.first, levels.values, levels.cells_of[0].lo, levels.cell_sizes, levels.tops, levels.shape, levels.n_levels, self.xh]
         elif levels is not None:
             kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, self.xh]
