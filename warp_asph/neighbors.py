@@ -239,6 +239,59 @@ def cell_first_kernel(keys: wp.array(dtype=wp.int32), n: int, first: wp.array(dt
     first[c] = a
 
 
+@wp.func
+def visit_rows(
+    first: wp.array(dtype=wp.int32),
+    ids: wp.array(dtype=wp.int32),
+    lo: wp.vec3,
+    cell: float,
+    nx: int,
+    ny: int,
+    nz: int,
+    base0: int,
+    r: float,
+    i: int,
+    xi: wp.vec3,
+    hi: float,
+    xh: wp.array(dtype=wp.vec4),
+    fill: int,
+    k: int,
+    capacity: int,
+    index: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    stride: int,
+    scratch: wp.array(dtype=wp.int32),
+    width: int,
+) -> wp.vec2i:
+    """The candidates of a dense grid (cells ``cell``, shape nx x ny x nz, its first cell at key
+    base0) within r of xi: the rows of cells along x whose (y, z) square comes within r, each
+    trimmed to the chord it needs, x +- sqrt(r^2 - d_yz^2), and read as one run of the sorted
+    particles (first[c0] .. first[c1 + 1]), each visited (visit_candidate).  Returns (k, the
+    candidates visited)."""
+    row = i * stride
+    cand = int(0)
+    inv = 1.0 / cell
+    r2 = r * r
+    y0 = cell_of(xi[1] - r, lo[1], inv, ny)
+    y1 = cell_of(xi[1] + r, lo[1], inv, ny)
+    z0 = cell_of(xi[2] - r, lo[2], inv, nz)
+    z1 = cell_of(xi[2] + r, lo[2], inv, nz)
+    for iz in range(z0, z1 + 1):
+        dz = distance_to_cell(xi[2], lo[2], cell, iz, nz)
+        for iy in range(y0, y1 + 1):
+            dy = distance_to_cell(xi[1], lo[1], cell, iy, ny)
+            d2 = dy * dy + dz * dz
+            if d2 <= r2:
+                w = wp.sqrt(r2 - d2)
+                base = base0 + (iz * ny + iy) * nx
+                q0 = first[base + cell_of(xi[0] - w, lo[0], inv, nx)]
+                q1 = first[base + cell_of(xi[0] + w, lo[0], inv, nx) + 1]
+                for q in range(q0, q1):
+                    cand += 1
+                    k = visit_candidate(ids[q], xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
+    return wp.vec2i(k, cand)
+
+
 @wp.kernel
 def cells_pass_kernel(
     first: wp.array(dtype=wp.int32),
@@ -273,30 +326,9 @@ def cells_pass_kernel(
     k = pass_start(i, fill, start, counts, capacity, stride, scratch, index, overflow, width)
     if k < 0:
         return
-    row = i * stride
-    cand = int(0)
-    inv = 1.0 / cell
     # padded by 1e-5 r: a float32 rounding of the chord must not drop a pair at the support's edge
-    r = 0.5 * (hi + h_max) * 1.00001
-    r2 = r * r
-    y0 = cell_of(xi[1] - r, lo[1], inv, ny)
-    y1 = cell_of(xi[1] + r, lo[1], inv, ny)
-    z0 = cell_of(xi[2] - r, lo[2], inv, nz)
-    z1 = cell_of(xi[2] + r, lo[2], inv, nz)
-    for iz in range(z0, z1 + 1):
-        dz = distance_to_cell(xi[2], lo[2], cell, iz, nz)
-        for iy in range(y0, y1 + 1):
-            dy = distance_to_cell(xi[1], lo[1], cell, iy, ny)
-            d2 = dy * dy + dz * dz
-            if d2 <= r2:
-                w = wp.sqrt(r2 - d2)
-                base = (iz * ny + iy) * nx
-                q0 = first[base + cell_of(xi[0] - w, lo[0], inv, nx)]
-                q1 = first[base + cell_of(xi[0] + w, lo[0], inv, nx) + 1]
-                for q in range(q0, q1):
-                    cand += 1
-                    k = visit_candidate(ids[q], xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
-    pass_end(i, fill, k, cand, counts, candidates)
+    kc = visit_rows(first, ids, lo, cell, nx, ny, nz, 0, 0.5 * (hi + h_max) * 1.00001, i, xi, hi, xh, fill, k, capacity, index, overflow, stride, scratch, width)
+    pass_end(i, fill, kc[0], kc[1], counts, candidates)
 
 
 @wp.kernel
@@ -441,35 +473,13 @@ def level_cells_pass_kernel(
     k = pass_start(i, fill, start, counts, capacity, stride, scratch, index, overflow, width)
     if k < 0:
         return
-    row = i * stride
     cand = int(0)
     for L in range(n_levels):
-        c = cell[L]
-        inv = 1.0 / c
-        nx = shape[4 * L]
-        ny = shape[4 * L + 1]
-        nz = shape[4 * L + 2]
-        b = shape[4 * L + 3]
-        # padded by 1e-5 r: a float32 rounding of the chord must not drop a pair at the support's edge
-        r = 0.5 * (hi + h_top[L]) * 1.00001
-        r2 = r * r
-        y0 = cell_of(xi[1] - r, lo[1], inv, ny)
-        y1 = cell_of(xi[1] + r, lo[1], inv, ny)
-        z0 = cell_of(xi[2] - r, lo[2], inv, nz)
-        z1 = cell_of(xi[2] + r, lo[2], inv, nz)
-        for iz in range(z0, z1 + 1):
-            dz = distance_to_cell(xi[2], lo[2], c, iz, nz)
-            for iy in range(y0, y1 + 1):
-                dy = distance_to_cell(xi[1], lo[1], c, iy, ny)
-                d2 = dy * dy + dz * dz
-                if d2 <= r2:
-                    w = wp.sqrt(r2 - d2)
-                    base = b + (iz * ny + iy) * nx
-                    q0 = first[base + cell_of(xi[0] - w, lo[0], inv, nx)]
-                    q1 = first[base + cell_of(xi[0] + w, lo[0], inv, nx) + 1]
-                    for q in range(q0, q1):
-                        cand += 1
-                        k = visit_candidate(ids[q], xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
+        # padded by 1e-5 r, as cells_pass_kernel
+        kc = visit_rows(first, ids, lo, cell[L], shape[4 * L], shape[4 * L + 1], shape[4 * L + 2], shape[4 * L + 3], 0.5 * (hi + h_top[L]) * 1.00001,
+                        i, xi, hi, xh, fill, k, capacity, index, overflow, stride, scratch, width)  # fmt: skip
+        k = kc[0]
+        cand += kc[1]
     pass_end(i, fill, k, cand, counts, candidates)
 
 
