@@ -1,4 +1,4 @@
-# Sourced by the device-call scripts (device_large.sh, device_topology.sh), from the repository root:
+# Sourced by the device-call scripts (device_large.sh, device_variants.sh), from the repository root:
 # the slim Warp of .gpu/payload into /tmp/site (device_setup.sh), the kernels compiled ahead of
 # time for sm_90 (benchmarks/aot_cache.py; carry .gpu/wcache.tar.xz: saves the ~100 s compile),
 # and the environment every run of the call shares.

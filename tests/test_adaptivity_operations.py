@@ -104,7 +104,7 @@ def test_one_operation_per_particle_per_step(dim):
     ap = ad.params
     wp.launch(ops.classify_kernel, dim=n, inputs=[st.m, st.phi, st.beta, ap, st.count], outputs=[st.m_opt, st.cls, st.split_wait, st.n_split, st.claim, st.keep, ad.children_total], device=DEVICE)
     st.deleted.zero_()
-    ops.merge_redistribute(st, solver.nl, n, ap, ad.counters, DEVICE)
+    ops.merge_redistribute(st, solver.nl, wp.array([n], dtype=wp.int32, device=DEVICE), ap, ad.counters, DEVICE, dim=n)
     claim = st.numpy("claim")
     m_after = st.numpy("m").astype(np.float64)
     cls = st.numpy("cls")
@@ -253,6 +253,7 @@ def test_blending_schedule():
     for k in range(1, 6):
         wp.launch(iisph.integrate_kernel, dim=st.n, inputs=[st.v_adv, st.a_p, dt, st.v_o], outputs=[st.beta, st.x, st.v, st.x_old], device=DEVICE)
         assert np.allclose(st.numpy("beta"), np.maximum(b0 - 0.1 * k, 0), atol=1e-6)
+        assert np.array_equal(st.numpy("m"), m0)  # blending moves no mass
     # particles still blending take no part in the distribution: one pass after the split/merge
     st2_beta = st.numpy("beta")
     assert np.all(st2_beta == 0)

@@ -161,8 +161,6 @@ def test_allocation_beyond_int32_stays_in_bounds(width):
     total wrapped negative and the fill wrote below the array, CUDA error 700).  The slice
     allocation counts in 64 bits: the total is exact, every start and end stays in [0, capacity],
     and the capacity the solver would grow to stays below 2^31."""
-    import warp as wp
-
     n = max(4 * width + 3, 64)
     nl = NeighbourLists(DEVICE, n, 92, slice_width=width)
     counts = np.full(n, 50_000_000, dtype=np.int32)  # 50 M neighbours each: 2^31 passed after 43 particles

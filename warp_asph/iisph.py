@@ -481,7 +481,6 @@ def iisph_setup(
     pw: wp.array(dtype=float),
     pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
-    sum_grad_out: wp.array(dtype=wp.vec3),
 ):
     """Source term rho_adv (relaxed by kappa, module docstring), diagonal a_ii, warm start p = warm_start[0] * p_prev (SPEC 5: 1/2;
     1 in the first step, which starts from the hydrostatic pressure of hydrostatic.py),
@@ -543,8 +542,6 @@ def iisph_setup(
         # the packed sweeps' (x, P) record (pressure_accel_packed), written here instead of by a
         # pack pass of its own before the solve
         xp[i] = wp.vec4(xi[0], xi[1], xi[2], P0)
-        # sum_j c_ij x_ij, constant over the solve: the a_i term of pressure_update_one_gather
-        sum_grad_out[i] = sum_grad
 
 
 @wp.kernel
@@ -758,13 +755,11 @@ def pressure_accel_packed(
     pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
     gw: wp.array(dtype=wp.vec3),
-    origin: wp.vec3,
     active: wp.array(dtype=wp.int32),
     count: wp.array(dtype=wp.int32),
     ap4: wp.array(dtype=wp.vec4),
 ):
-    """A sweep's a_p (accel_from_records) as the record (a_p, a_p . (x - origin)) for the update's
-    gathers (pressure_update_packed reads a_p, pressure_update_one_gather all four).
+    """A sweep's a_p (accel_from_records), written padded for pressure_update_packed's gathers.
     ``active``: as pressure_accel.  ``count``: the particles in use (the device-side count): the
     sweeps may be launched over the capacity (Solver.pressure_solve's replayed graph)."""
     if active[0] == 0:
@@ -773,7 +768,7 @@ def pressure_accel_packed(
     if i >= count[0]:
         return
     acc = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, gw)
-    ap4[i] = wp.vec4(acc[0], acc[1], acc[2], wp.dot(acc, xyz(xp[i]) - origin))
+    ap4[i] = wp.vec4(acc[0], acc[1], acc[2], 0.0)
 
 
 @wp.kernel
@@ -840,66 +835,6 @@ def pressure_update_packed(
         acc += pair_coef[k] * wp.dot(ai - xyz(gather16(ap4, j)), xi - xyz(gather16(xp, j)))
     gwi = gw[i]
     acc += wp.dot(ai, gwi)
-    ki = particle_kappa(gwi, kappa, kappa_wall)
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb)
-    xp[i][3] = pw[i]
-
-
-@wp.kernel
-def pressure_update_one_gather(
-    nbr_start: wp.array(dtype=wp.int32),
-    nbr_end: wp.array(dtype=wp.int32),
-    nbr: wp.array(dtype=wp.int32),
-    pair_coef: wp.array(dtype=float),
-    xp: wp.array(dtype=wp.vec4),
-    sum_grad: wp.array(dtype=wp.vec3),
-    origin: wp.vec3,
-    m: wp.array(dtype=float),
-    rho: wp.array(dtype=float),
-    omega: wp.array(dtype=float),
-    gw: wp.array(dtype=wp.vec3),
-    ap4: wp.array(dtype=wp.vec4),
-    rho_adv: wp.array(dtype=float),
-    a_ii: wp.array(dtype=float),
-    fp: FluidParams,
-    dt: wp.array(dtype=float),
-    relaxation: float,
-    kappa: float,
-    kappa_wall: float,
-    band: float,
-    active: wp.array(dtype=wp.int32),
-    cheb: wp.array(dtype=float),
-    count: wp.array(dtype=wp.int32),
-    p: wp.array(dtype=float),
-    pw: wp.array(dtype=float),
-    err_sum: wp.array(dtype=wp.float64),
-    err_max: wp.array(dtype=float),
-    p_prev: wp.array(dtype=float),
-):
-    """pressure_update_packed's sweep with one 16-byte gather per list entry instead of two:
-
-        sum_j c_ij (a_i - a_j) . (x_i - x_j) = a_i . S_i - x_i . sum_j c_ij a_j + sum_j c_ij (a_j . x_j)
-
-    with S_i = sum_j c_ij x_ij (sum_grad, kept by iisph_setup) and the record (a_j, a_j . x_j) that
-    pressure_accel_packed writes, positions taken from ``origin`` (the domain's centre, which keeps
-    the two large terms' cancellation to |x - origin| / |x_ij|, about 100 at 1 M particles).  The
-    same system as pressure_update_packed, rounded differently."""
-    if active[0] == 0:
-        return
-    i = wp.tid()
-    if i >= count[0]:
-        return
-    xi = xyz(xp[i]) - origin
-    ai = xyz(ap4[i])
-    sa = wp.vec3(0.0)
-    sb = float(0.0)
-    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
-        c = pair_coef[k]
-        rj = gather16(ap4, nbr[k])
-        sa += c * xyz(rj)
-        sb += c * rj[3]
-    gwi = gw[i]
-    acc = wp.dot(ai, sum_grad[i]) - wp.dot(xi, sa) + sb + wp.dot(ai, gwi)
     ki = particle_kappa(gwi, kappa, kappa_wall)
     jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb)
     xp[i][3] = pw[i]

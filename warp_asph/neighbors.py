@@ -420,16 +420,18 @@ def levels_pass_kernel(
 
 
 @wp.kernel
-def level_key_kernel(x: wp.array(dtype=wp.vec3), level: wp.array(dtype=wp.int32), lo: wp.vec3, inv_cell: wp.array(dtype=float),
+def level_key_kernel(x: wp.array(dtype=wp.vec3), level: wp.array(dtype=wp.int32), lo: wp.vec3, cell: wp.array(dtype=float),
                      shape: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.int32)):  # fmt: skip
     """Sort key of each particle in the level cells (LevelGrids, dense): its level's first cell
-    (shape[4 L + 3]) plus its linear cell index in that level's grid (x fastest)."""
+    (shape[4 L + 3]) plus its linear cell index in that level's grid (x fastest).  The cell's
+    inverse is the same float32 expression as visit_rows', so a particle is keyed into the cell
+    that the queries compute for its position."""
     i = wp.tid()
     L = level[i]
     nx = shape[4 * L]
     ny = shape[4 * L + 1]
     nz = shape[4 * L + 2]
-    inv = inv_cell[L]
+    inv = 1.0 / cell[L]
     xi = x[i]
     cx = cell_of(xi[0], lo[0], inv, nx)
     cy = cell_of(xi[1], lo[1], inv, ny)
@@ -500,10 +502,11 @@ class LevelGrids:
         self.level = None
         self.n_levels = 0
         #: the level cells (DENSE_LEVELS: one sort, a dense grid per level over the domain box
-        #: ``lo``..``hi``) instead of a grouped hash grid per level
+        #: ``lo``..``hi``, laid out by ``box``) instead of a grouped hash grid per level
         self.dense = DENSE_LEVELS and lo is not None
-        self.cells_of = [DenseCells(device, lo, hi, dim) for _ in range(MAX_LEVELS)] if lo is not None else []
+        self.box = DenseCells(device, lo, hi, dim) if lo is not None else None
         self.keys = self.values = self.first = None
+        self._key = self._dense_key = None
         #: whether the last build made the level cells (dense, and no level's cells had to be
         #: coarser than its largest support: a large box around little fluid, where a level's
         #: grid would hold too many cells, builds the hash grids instead)
@@ -518,7 +521,11 @@ class LevelGrids:
             self.level = wp.zeros(x.shape[0], dtype=wp.int32, device=dev)
         self.n_levels = nl
         launch(level_kernel, dim=n, inputs=[h, 1.0 / h_min, nl], outputs=[self.level], device=dev)
+        # each level's largest support: its hash grid's cell, its level cells' query radius
         cells = [min(h_min * 2.0 ** (L + 1), h_max) for L in range(nl)]
+        if self._key is None or self._key[1] != tuple(cells):  # tiny array, rebuilt only when the levels change
+            self.cells = wp.array(cells, dtype=float, device=dev)
+            self._key = (None, tuple(cells))
         self.use_dense = self.dense and self._build_dense(x, n, cells)
         if self.use_dense:
             return
@@ -526,11 +533,10 @@ class LevelGrids:
             self.grids.append(wp.HashGrid(*self.dims, device=dev))
         for L in range(nl):
             self.grids[L].build(x[:n], cells[L], groups=self.level[:n])
-        key = (tuple(g.id for g in self.grids[:nl]), tuple(cells))
-        if getattr(self, "_key", None) != key:  # tiny arrays, rebuilt only when the levels change
-            self.ids = wp.array([g.id for g in self.grids[:nl]], dtype=wp.uint64, device=dev)
-            self.cells = wp.array(cells, dtype=float, device=dev)
-            self._key = key
+        ids = tuple(g.id for g in self.grids[:nl])
+        if self._key[0] != ids:
+            self.ids = wp.array(ids, dtype=wp.uint64, device=dev)
+            self._key = (ids, tuple(cells))
 
     def _build_dense(self, x, n: int, tops: list) -> bool:
         """The level cells: level L's grid of cells tops[L] (its largest support) over the domain
@@ -541,8 +547,8 @@ class LevelGrids:
         dev = self.device
         cap = x.shape[0]
         sizes, shape, base = [], [], 0
-        for L, top in enumerate(tops):
-            c, (nx, ny, nz) = self.cells_of[L].layout(top, max(cap // len(tops), 1))
+        for top in tops:
+            c, (nx, ny, nz) = self.box.layout(top, max(cap // len(tops), 1))
             if c > top * (1.0 + 1e-6):
                 return False
             sizes.append(c)
@@ -553,15 +559,12 @@ class LevelGrids:
             self.values = wp.empty(2 * max(cap, 1), dtype=wp.int32, device=dev)
         if self.first is None or self.first.shape[0] < base + 1:
             self.first = wp.empty(base + 1, dtype=wp.int32, device=dev)
-        key = (tuple(sizes), tuple(shape), tuple(tops))
-        if getattr(self, "_dense_key", None) != key:  # tiny arrays, rebuilt only when the levels change
+        key = (tuple(sizes), tuple(shape))
+        if self._dense_key != key:  # tiny arrays, rebuilt only when the levels change
             self.cell_sizes = wp.array(sizes, dtype=float, device=dev)
-            self.inv_cells = wp.array([1.0 / c for c in sizes], dtype=float, device=dev)
-            self.tops = wp.array(tops, dtype=float, device=dev)
             self.shape = wp.array(shape, dtype=wp.int32, device=dev)
             self._dense_key = key
-        lo = self.cells_of[0].lo
-        launch(level_key_kernel, dim=n, inputs=[x, self.level, lo, self.inv_cells, self.shape], outputs=[self.keys, self.values], device=dev)
+        launch(level_key_kernel, dim=n, inputs=[x, self.level, self.box.lo, self.cell_sizes, self.shape], outputs=[self.keys, self.values], device=dev)
         if n > 1:
             wp.utils.radix_sort_pairs(self.keys, self.values, n)
         launch(cell_first_kernel, dim=base + 1, inputs=[self.keys, n], outputs=[self.first], device=dev)
@@ -690,7 +693,7 @@ class NeighbourLists:
             self.reserve(max(n, 2 * self.capacity), max(self.pair_capacity, n * self.pairs_per_particle))
         launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
         if levels is not None and levels.use_dense:
-            kernel, head = level_cells_pass_kernel, [levels.first, levels.values, levels.cells_of[0].lo, levels.cell_sizes, levels.tops, levels.shape, levels.n_levels, self.xh]
+            kernel, head = level_cells_pass_kernel, [levels.first, levels.values, levels.box.lo, levels.cell_sizes, levels.cells, levels.shape, levels.n_levels, self.xh]
         elif levels is not None:
             kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, self.xh]
         elif isinstance(grid, DenseCells):

@@ -43,12 +43,6 @@ SOLVE_BATCH = int(os.environ.get("WARP_ASPH_SOLVE_BATCH", "4"))
 #: the list build uses the size levels' grids (neighbors.LevelGrids) where h_max / h_min exceeds this
 #: (WARP_ASPH_LEVELS_FROM; below it the one grid of cell h_max)
 LEVELS_FROM = float(os.environ.get("WARP_ASPH_LEVELS_FROM", "2.0"))
-#: WARP_ASPH_ONE_GATHER=1: the pressure sweeps' update gathers one 16-byte record per list entry, not
-#: two (iisph.pressure_update_one_gather).  H100, 1 M uniform, ABAB: 8.34 / 8.40 -> 8.08 / 8.10 ms
-#: per step (the solve 4.85 -> 4.33 ms).  Off by default: its rounding stops the solve at another
-#: iterate within the tolerance, and the 2-D tank on a mesh floor (test_mesh_boundary) then settles
-#: with a layer 5.8 % under rho g d against 2.1 % (both forms agree at tolerance 0.02 %; session 21)
-ONE_GATHER = os.environ.get("WARP_ASPH_ONE_GATHER", "0") == "1"
 #: adaptivity stages per spatial reordering (reorder_interval; WARP_ASPH_REORDER_INTERVAL=N: every N-th
 #: stage at every size, the A/B knob).  A reordering is a radix sort and 10 gather / copy launches:
 #: at small sizes its host time is what it costs, at large ones the order it keeps saves more GPU
@@ -209,12 +203,6 @@ class Solver:
         #: H100: 2-D adaptive 1:10 3.59 / 3.56 -> 2.97 / 2.98 ms per step, 3-D 1:10 7.68 -> 6.66 /
         #: 6.71 ms, docs/performance.md session 18.  Session 13's version captured a graph per step)
         self.host_solve_graph = os.environ.get("WARP_ASPH_HOST_SOLVE_GRAPH", "1") == "1"
-        #: the Jacobi update with one gathered record per list entry (iisph.pressure_update_one_gather)
-        #: instead of two (pressure_update_packed); ONE_GATHER, the A/B knob WARP_ASPH_ONE_GATHER
-        self.one_gather = ONE_GATHER
-        #: the one-gather sweep's origin of positions: the domain's centre
-        lo, hi = model.params.domain_lo, model.params.domain_hi
-        self.origin = wp.vec3(*[0.5 * (float(lo[a]) + float(hi[a])) for a in range(3)])
         #: sort the particles by grid cell at the start of every advance_to (memory locality
         #: of neighbour reads; the fluid mixes, the seed order decays)
         self.reorder = True
@@ -460,7 +448,7 @@ class Solver:
             iisph.iisph_setup,
             dim=state.n,
             inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm_adv, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode],
-            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef, state.xp, state.sum_grad],
+            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef, state.xp],
             device=m.device,
         )
 
@@ -513,7 +501,7 @@ class Solver:
         dev = self.model.device
         if self.packed_gathers:
             if sweep:
-                launch(iisph.pressure_accel_packed, dim=state.n if dim is None else dim, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw, self.origin, active, state.count],
+                launch(iisph.pressure_accel_packed, dim=state.n if dim is None else dim, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw, active, state.count],
                        outputs=[state.ap4], device=dev)
             else:
                 # the final a_p after the solve (xp's P is the final one)
@@ -541,10 +529,7 @@ class Solver:
         nl = self.nl
         sweep_args = [state.rho, state.omega, state.gw, state.ap4 if packed else state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation,
                       self.relaxation_band, self.loop_flag, self.cheb_w]
-        if packed and self.one_gather:
-            kernel, head = iisph.pressure_update_one_gather, [nl.start, nl.end, nl.index, nl.coef, state.xp, state.sum_grad, self.origin, state.m]
-            sweep_args.append(state.count)
-        elif packed:
+        if packed:
             kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, state.xp, state.m]
             sweep_args.append(state.count)
         else:
@@ -617,12 +602,11 @@ class Solver:
         """What the captured solve holds: the arrays' addresses, the launch size, and the values of
         its scalar and struct arguments (FluidParams by value: the graph keeps the captured copy)."""
         nl = self.nl
-        arrays = (nl.start, nl.end, nl.index, nl.coef, state.xp, state.ap4, state.sum_grad, state.m, state.rho, state.omega, state.gw, state.rho_adv, state.a_ii, state.p, state.pw, state.p_prev, state.p_best,
+        arrays = (nl.start, nl.end, nl.index, nl.coef, state.xp, state.ap4, state.m, state.rho, state.omega, state.gw, state.rho_adv, state.a_ii, state.p, state.pw, state.p_prev, state.p_best,
                   state.count, self.dt, self.cheb_w)
         cfg = self.model.scene.solver
         return (state.capacity, tuple(a.ptr for a in arrays), self._sweep_params_key(), self.accel_tolerance, self.relaxation_band,
-                cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, cfg.chebyshev, cfg.chebyshev_start,
-                self.one_gather, tuple(self.origin))
+                cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, cfg.chebyshev, cfg.chebyshev_start)
 
     def _sweep_params_key(self) -> tuple:
         """The FluidParams values the sweeps get (_sweep_params): every field but h_max."""

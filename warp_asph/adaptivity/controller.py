@@ -41,6 +41,13 @@ STAGE_GRAPH = os.environ.get("WARP_ASPH_STAGE_GRAPH", "1") != "0"
 BIAS_MAX = 0.3
 
 
+def _short_of_slots(state: ParticleArrays) -> bool:
+    """Fewer than SPLIT_HEADROOM x n free slots: the splits' children are read and the capacity
+    grown before them (Adaptivity.classify_and_split), so the stage runs eagerly."""
+    n = state.n
+    return n + max(1, int(SPLIT_HEADROOM * n)) > state.capacity
+
+
 def _grow_for(state: ParticleArrays, n: int, children: int) -> None:
     """Grow the capacity, to at least 1.5 x (n + children) and 2 x itself, if n + children do not fit."""
     if n + children > state.capacity:
@@ -282,7 +289,7 @@ class Adaptivity:
         n = state.n
         if self.bias_decay is not None:
             self._bias(solver, state)
-        if n + max(1, int(SPLIT_HEADROOM * n)) > state.capacity or not self.ops_over_capacity:
+        if _short_of_slots(state) or not self.ops_over_capacity:
             # too few free slots: the children asked for are read and the capacity grown before
             # the splits (a host read inside, so eager; the stage's growth below keeps this rare)
             self._operations(solver, state, dim=n)
@@ -400,7 +407,7 @@ class Adaptivity:
         # the children's slots in particle order (split_kernel): keep and scan are the
         # compaction's scratch, free until ops.compaction_index after the merges
         wp.utils.array_scan(state.keep[:dim], state.scan[:dim], inclusive=False)
-        if n + max(1, int(SPLIT_HEADROOM * n)) > state.capacity:
+        if _short_of_slots(state):
             _grow_for(state, n, int(self.children_total.numpy()[0]))
         launch(ops.split_prepare_kernel, dim=1, inputs=[self.children_total, state.count, self.split_steps], outputs=[self.split_end, self.listed], device=dev)
         launch(

@@ -499,10 +499,10 @@ def merge_redistribute_kernel(
 MERGE_ROUNDS = 3
 
 
-def merge_redistribute(state, nl, listed, ap, counters, device, rounds: int | None = None, dim: int | None = None) -> None:
+def merge_redistribute(state, nl, listed, ap, counters, device, dim: int) -> None:
     """The merges, then the redistributions (SPEC 3): the merging donors (merge_select_kernel),
     the bids for partners (merge_bid_kernel), the transfers (merge_redistribute_kernel); a
-    particle takes part in one at most.  The merges run in ``rounds`` rounds (MERGE_ROUNDS), each
+    particle takes part in one at most.  The merges run in MERGE_ROUNDS rounds, each
     over the particles no earlier round took: one round's independent set of donors is about
     one in (candidates + 1) of them, 4 merges where the compare-and-swap claims before session 20
     made 11 in test_adaptivity_switches' lattice.  3 launches per round (select, bid, transfer),
@@ -510,14 +510,10 @@ def merge_redistribute(state, nl, listed, ap, counters, device, rounds: int | No
     splits.
 
     ``listed``: the particles the lists hold, a 1-element device array (split_prepare_kernel
-    writes it; the launches go over ``dim``, at least that many, and stop there: the stage's
-    graph launches over the capacity) or an int (launched over exactly that many)."""
-    rounds = MERGE_ROUNDS if rounds is None else int(rounds)
-    if not isinstance(listed, wp.array):
-        dim = int(listed) if dim is None else int(dim)
-        listed = wp.array([int(listed)], dtype=wp.int32, device=device)
+    writes it); the launches go over ``dim``, at least that many, and stop there (the stage's
+    graph launches over the capacity)."""
     for mode in (0, 1):
-        for _ in range(rounds if mode == 0 else 1):
+        for _ in range(MERGE_ROUNDS if mode == 0 else 1):
             launch(
                 merge_select_kernel,
                 dim=dim,
