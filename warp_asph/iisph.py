@@ -39,8 +39,6 @@ eps = [fluid] viscosity (dimensionless).
 
 from __future__ import annotations
 
-from typing import Any
-
 import warp as wp
 
 from .boundary import BoundaryTables, wall_density, wall_density_dh
@@ -460,43 +458,6 @@ def particle_kappa(gwi: wp.vec3, kappa: float, kappa_wall: float) -> float:
     return k
 
 
-# The kept pair scalars c_ij = m_j (dW/dr) / r, as float32 (the default) or as float16
-# (WARP_ASPH_COEF16=1, NeighbourLists.coef): half the bytes the sweeps stream per entry with the index.
-# c_ij ~ rho_0 eta^-d sigma h^-2 (f'(q) / q) overflows a float16 (2.4e6 at h = 1 cm, 3-D), so a
-# float16 entry holds c_ij / u_i with u_i = rho_0 / h_i^2 (coef_unit: 0-3 in the stored units, 11
-# bits of mantissa); the float32 overloads take u = 1 and store c_ij itself, bit for bit the default.
-
-
-@wp.func
-def coef_unit(c: wp.array(dtype=float), rest_density: float, hi: float) -> float:
-    return 1.0
-
-
-@wp.func
-def coef_unit(c: wp.array(dtype=wp.float16), rest_density: float, hi: float) -> float:
-    return rest_density / (hi * hi)
-
-
-@wp.func
-def coef_put(c: wp.array(dtype=float), k: int, v: float, unit: float):
-    c[k] = v
-
-
-@wp.func
-def coef_put(c: wp.array(dtype=wp.float16), k: int, v: float, unit: float):
-    c[k] = wp.float16(v / unit)
-
-
-@wp.func
-def coef_get(c: wp.array(dtype=float), k: int, unit: float) -> float:
-    return c[k]
-
-
-@wp.func
-def coef_get(c: wp.array(dtype=wp.float16), k: int, unit: float) -> float:
-    return float(c[k]) * unit
-
-
 @wp.kernel
 def iisph_setup(
     nbr_start: wp.array(dtype=wp.int32),
@@ -518,9 +479,8 @@ def iisph_setup(
     a_ii: wp.array(dtype=float),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
-    pair_coef: wp.array(dtype=Any),
+    pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
-    units: wp.array(dtype=float),
 ):
     """Source term rho_adv (relaxed by kappa, module docstring), diagonal a_ii, warm start p = warm_start[0] * p_prev (SPEC 5: 1/2;
     1 in the first step, which starts from the hydrostatic pressure of hydrostatic.py),
@@ -542,7 +502,6 @@ def iisph_setup(
     sum_grad = wp.vec3(0.0)
     sum_grad2 = float(0.0)
     div = float(0.0)
-    ui = coef_unit(pair_coef, fp.rest_density, hi)
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         cf = float(0.0)
@@ -563,7 +522,7 @@ def iisph_setup(
         # kept for the sweeps (pair_mode 2: m_j (dW/dr) / r, pressure_*_coef, which rebuild the
         # gradient from x_j; 0: nothing kept, pressure_accel / pressure_update): zero for i itself
         if pair_mode == 2:
-            coef_put(pair_coef, k, cf, ui)
+            pair_coef[k] = cf
     gwi = gw[i]
     div += wp.dot(vi, gwi)
     om = omega[i]
@@ -583,7 +542,6 @@ def iisph_setup(
         # the packed sweeps' (x, P) record (pressure_accel_packed), written here instead of by a
         # pack pass of its own before the solve
         xp[i] = wp.vec4(xi[0], xi[1], xi[2], P0)
-        units[i] = ui
 
 
 @wp.kernel
@@ -772,8 +730,7 @@ def accel_from_records(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    pair_coef: wp.array(dtype=Any),
-    units: wp.array(dtype=float),
+    pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
     gw: wp.array(dtype=wp.vec3),
 ) -> wp.vec3:
@@ -784,10 +741,9 @@ def accel_from_records(
     xi = xyz(ri)
     Pi = ri[3]
     acc = -2.0 * Pi * gw[i]
-    ui = units[i]
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         rj = gather16(xp, nbr[k])
-        acc -= ((Pi + rj[3]) * coef_get(pair_coef, k, ui)) * (xi - xyz(rj))
+        acc -= ((Pi + rj[3]) * pair_coef[k]) * (xi - xyz(rj))
     return acc
 
 
@@ -796,8 +752,7 @@ def pressure_accel_packed(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    pair_coef: wp.array(dtype=Any),
-    units: wp.array(dtype=float),
+    pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
     gw: wp.array(dtype=wp.vec3),
     active: wp.array(dtype=wp.int32),
@@ -812,7 +767,7 @@ def pressure_accel_packed(
     i = wp.tid()
     if i >= count[0]:
         return
-    acc = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, units, xp, gw)
+    acc = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, gw)
     ap4[i] = wp.vec4(acc[0], acc[1], acc[2], 0.0)
 
 
@@ -821,8 +776,7 @@ def pressure_accel_final_packed(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    pair_coef: wp.array(dtype=Any),
-    units: wp.array(dtype=float),
+    pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
     gw: wp.array(dtype=wp.vec3),
     a_p: wp.array(dtype=wp.vec3),
@@ -830,7 +784,7 @@ def pressure_accel_final_packed(
     """The solve's final a_p (accel_from_records) for integrate_kernel: xp holds the final P
     (pressure_update_packed and restore_best_kernel keep it current)."""
     i = wp.tid()
-    a_p[i] = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, units, xp, gw)
+    a_p[i] = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, gw)
 
 
 @wp.kernel
@@ -838,8 +792,7 @@ def pressure_update_packed(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
     nbr: wp.array(dtype=wp.int32),
-    pair_coef: wp.array(dtype=Any),
-    units: wp.array(dtype=float),
+    pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
     m: wp.array(dtype=float),
     rho: wp.array(dtype=float),
@@ -877,10 +830,9 @@ def pressure_update_packed(
     xi = xyz(xp[i])
     ai = xyz(ap4[i])
     acc = float(0.0)
-    ui = units[i]
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
-        acc += coef_get(pair_coef, k, ui) * wp.dot(ai - xyz(gather16(ap4, j)), xi - xyz(gather16(xp, j)))
+        acc += pair_coef[k] * wp.dot(ai - xyz(gather16(ap4, j)), xi - xyz(gather16(xp, j)))
     gwi = gw[i]
     acc += wp.dot(ai, gwi)
     ki = particle_kappa(gwi, kappa, kappa_wall)
@@ -1355,11 +1307,3 @@ def end_step_kernel(
     if not wp.isfinite(a):
         go = 0
     flag[0] = go
-
-
-# both kept-scalar types compiled with the module (the kernel cache of benchmarks/aot_cache.py holds both)
-for _t in (float, wp.float16):
-    wp.overload(iisph_setup, {"pair_coef": wp.array(dtype=_t)})
-    wp.overload(pressure_accel_packed, {"pair_coef": wp.array(dtype=_t)})
-    wp.overload(pressure_accel_final_packed, {"pair_coef": wp.array(dtype=_t)})
-    wp.overload(pressure_update_packed, {"pair_coef": wp.array(dtype=_t)})

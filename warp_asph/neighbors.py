@@ -59,8 +59,6 @@ MAX_LEVELS = 12
 #: of a grouped hash grid per level (WARP_ASPH_DENSE_LEVELS=0: the hash grids, levels_pass_kernel;
 #: session 21 also measured those queried upwards only, with pushed reverse entries: slower, removed)
 DENSE_LEVELS = os.environ.get("WARP_ASPH_DENSE_LEVELS", "1") != "0"
-#: the pressure sweeps' kept pair scalars as float16 (WARP_ASPH_COEF16=1; iisph.coef_put)
-COEF_DTYPE = wp.float16 if os.environ.get("WARP_ASPH_COEF16", "0") == "1" else float
 
 #: the pair capacity grows to at most this many times the particles' rest-state allowance
 #: (NeighbourLists.capped_pairs; pairs_per_particle is already twice the rest count)
@@ -674,16 +672,12 @@ class NeighbourLists:
             self.scratch = wp.zeros(max(self.capacity * self.stride, 1), dtype=wp.int32, device=self.device)
             #: (x, h) of every particle as one 16-byte record (gather.py), packed by each build
             self.xh = wp.zeros(self.capacity, dtype=wp.vec4, device=self.device)
-            #: u_i of the float16 ``coef`` (iisph.coef_unit: the stored scalars are c_ij / u_i);
-            #: written by iisph.iisph_setup, read by the sweeps
-            self.units = wp.zeros(self.capacity, dtype=float, device=self.device)
         if pair_capacity > self.pair_capacity:
             self.pair_capacity = int(pair_capacity)
             self.index = wp.zeros(self.pair_capacity, dtype=wp.int32, device=self.device)
             #: m_j (dW/dr) / r (pair_mode 2) of each listed pair, written by iisph.iisph_setup and
             #: read by every pressure sweep (positions, masses and radii do not change within the solve)
-            #: float16 with WARP_ASPH_COEF16=1 (iisph.coef_put: 2 bytes per entry instead of 4)
-            self.coef = wp.zeros(self.pair_capacity if self.pair_mode == 2 else 1, dtype=COEF_DTYPE, device=self.device)
+            self.coef = wp.zeros(self.pair_capacity if self.pair_mode == 2 else 1, dtype=float, device=self.device)
 
     def build(self, grid, x, h, n: int, h_max: float, check: bool, levels: LevelGrids | None = None,
               headroom: float = 1.0, growth: float = 1.25) -> None:

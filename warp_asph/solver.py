@@ -448,7 +448,7 @@ class Solver:
             iisph.iisph_setup,
             dim=state.n,
             inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm_adv, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode],
-            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef, state.xp, nl.units],
+            outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef, state.xp],
             device=m.device,
         )
 
@@ -501,11 +501,11 @@ class Solver:
         dev = self.model.device
         if self.packed_gathers:
             if sweep:
-                launch(iisph.pressure_accel_packed, dim=state.n if dim is None else dim, inputs=[nl.start, nl.end, nl.index, nl.coef, nl.units, state.xp, state.gw, active, state.count],
+                launch(iisph.pressure_accel_packed, dim=state.n if dim is None else dim, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw, active, state.count],
                        outputs=[state.ap4], device=dev)
             else:
                 # the final a_p after the solve (xp's P is the final one)
-                launch(iisph.pressure_accel_final_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, nl.units, state.xp, state.gw], outputs=[state.a_p], device=dev)
+                launch(iisph.pressure_accel_final_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw], outputs=[state.a_p], device=dev)
             return
         launch(
             iisph.pressure_accel,
@@ -530,7 +530,7 @@ class Solver:
         sweep_args = [state.rho, state.omega, state.gw, state.ap4 if packed else state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation,
                       self.relaxation_band, self.loop_flag, self.cheb_w]
         if packed:
-            kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, nl.units, state.xp, state.m]
+            kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, state.xp, state.m]
             sweep_args.append(state.count)
         else:
             kernel, head = iisph.pressure_update, [nl.start, nl.end, nl.index, state.x, state.m, state.h]
@@ -602,7 +602,7 @@ class Solver:
         """What the captured solve holds: the arrays' addresses, the launch size, and the values of
         its scalar and struct arguments (FluidParams by value: the graph keeps the captured copy)."""
         nl = self.nl
-        arrays = (nl.start, nl.end, nl.index, nl.coef, nl.units, state.xp, state.ap4, state.m, state.rho, state.omega, state.gw, state.rho_adv, state.a_ii, state.p, state.pw, state.p_prev, state.p_best,
+        arrays = (nl.start, nl.end, nl.index, nl.coef, state.xp, state.ap4, state.m, state.rho, state.omega, state.gw, state.rho_adv, state.a_ii, state.p, state.pw, state.p_prev, state.p_best,
                   state.count, self.dt, self.cheb_w)
         cfg = self.model.scene.solver
         return (state.capacity, tuple(a.ptr for a in arrays), self._sweep_params_key(), self.accel_tolerance, self.relaxation_band,
@@ -724,7 +724,7 @@ class Solver:
             if dev.is_cuda and self.use_graph:
                 # dt_max is baked into the captured step (gravity_cfl makes it depend on h)
                 key = (state.n, state.x.ptr, state.capacity, float(self.model.params.h_max), self.dt_max, self.accel_tolerance, float(self._eps),
-                       self.nl.index.ptr, self.nl.coef.ptr, self.nl.units.ptr, self.nl.pair_capacity, self.nl.start.ptr, self.nl.end.ptr)
+                       self.nl.index.ptr, self.nl.coef.ptr, self.nl.pair_capacity, self.nl.start.ptr, self.nl.end.ptr)
                 if self._graph is None or self._graph_key != key:
                     self.grid.reserve(state.capacity)
                     if self.dense is not None:
