@@ -20,7 +20,6 @@ The numpy twins at the end are used by tests, tools and setup code only.
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 import warp as wp
@@ -29,8 +28,7 @@ SIGMA_2D = 40.0 / (7.0 * math.pi)
 SIGMA_3D = 8.0 / math.pi
 
 #: eta of SPEC (1), h = eta (m / rho_0)^(1/d): about 20 neighbours in 2-D, 45 in 3-D.
-#: WARP_ASPH_ETA_3D overrides the 3-D value (an A/B knob for the benchmarks: 2.0 is 34 neighbours).
-ETA = {2: 2.5, 3: float(os.environ.get("WARP_ASPH_ETA_3D", "2.2"))}
+ETA = {2: 2.5, 3: 2.2}
 
 
 @wp.func

@@ -40,13 +40,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-ETA = {2: 2.5, 3: float(os.environ.get("WARP_ASPH_ETA_3D", "2.2"))}  # as kernels.ETA
+ETA = {2: 2.5, 3: 2.2}
 SIGMA = {2: 40.0 / (7.0 * math.pi), 3: 8.0 / math.pi}
 FILE_NAME = "split_patterns.json"
 
