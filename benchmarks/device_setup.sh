@@ -2,7 +2,9 @@
 # Set up the device machine's site folder from the carried ignored folders (run from the repository root):
 #   .gpu/payload            the slim Warp (GPU; no CPU compiler)            -> $SITE/warp
 #   .whl/warp-clang.so.xz   Warp's CPU compiler, dropped from the payload   -> $SITE/warp/bin/warp-clang.so
-#   .whl/pysplishsplash-*   SPlisHSPlasH: 2.19.0 where the CPU has AVX-512 (its Python 3.12 wheel needs it), else 2.18.1
+#   .whl/pysplishsplash-*   SPlisHSPlasH 2.18.1 (SPH_VERSION=2.19.0 for that one where the CPU has AVX-512, which its
+#                           Python 3.12 wheel needs; with the comparison's scene 2.19.0 keeps dt at its 1e-4 s floor,
+#                           docs/performance.md session 22)
 # Each part is skipped when its folder was not carried or it is installed already ($SITE survives
 # between calls while the machine stays warm).  Then: export PYTHONPATH=$SITE
 set -e
@@ -24,7 +26,8 @@ if [ -f .whl/sphlibs.tar.xz ] && [ ! -d .whl/sphlibs ]; then
     tar xJf .whl/sphlibs.tar.xz -C .whl && echo "device_setup: .whl/sphlibs unpacked"
 fi
 if ls .whl/pysplishsplash-*.whl >/dev/null 2>&1 && [ ! -d "$site/pySPlisHSPlasH" ]; then
-    if grep -q avx512bw /proc/cpuinfo; then pat='2.19.0'; else pat='2.18.1'; fi
+    pat=${SPH_VERSION:-2.18.1}
+    if [ "$pat" = 2.19.0 ] && ! grep -q avx512bw /proc/cpuinfo; then pat='2.18.1'; fi
     whl=$(ls .whl/pysplishsplash-"$pat"-*.whl 2>/dev/null | head -n 1)
     [ -n "$whl" ] || whl=$(ls .whl/pysplishsplash-2.18.1-*.whl | head -n 1)
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$site" "$whl"
