@@ -39,6 +39,8 @@ eps = [fluid] viscosity (dimensionless).
 
 from __future__ import annotations
 
+import os
+
 import warp as wp
 
 from .boundary import BoundaryTables, wall_density, wall_density_dh
@@ -151,7 +153,14 @@ def pressure_term(p: float, rho: float, omega: float) -> float:
 # order of operations, so the results are the same to the bit on the CPU.
 
 
-@wp.kernel
+#: WARP_ASPH_MAXNREG=N: the hot pair loops compiled with at most N registers per thread (CUDA
+#: __maxnreg__; the A/B knob of session 22: pressure_update_packed holds 54, density_pairs_kernel
+#: 57, so 256-thread blocks run 4 per SM, half the warps an SM can hold).  0: the compiler's choice.
+MAXNREG = int(os.environ.get("WARP_ASPH_MAXNREG", "0"))
+HOT = {"cuda_max_registers": MAXNREG} if MAXNREG > 0 else {}
+
+
+@wp.kernel(**HOT)
 def density_walls_kernel(
     x: wp.array(dtype=wp.vec3),
     h: wp.array(dtype=float),
@@ -184,7 +193,7 @@ def density_walls_kernel(
     want_dh[i] = want
 
 
-@wp.kernel
+@wp.kernel(**HOT)
 def density_pairs_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
@@ -364,7 +373,7 @@ def density_size_term_kernel(
     gw[i] = fp.rest_density * gwi
 
 
-@wp.kernel
+@wp.kernel(**HOT)
 def advect_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
@@ -458,7 +467,7 @@ def particle_kappa(gwi: wp.vec3, kappa: float, kappa_wall: float) -> float:
     return k
 
 
-@wp.kernel
+@wp.kernel(**HOT)
 def iisph_setup(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
@@ -787,7 +796,7 @@ def pressure_accel_final_packed(
     a_p[i] = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, gw)
 
 
-@wp.kernel
+@wp.kernel(**HOT)
 def pressure_update_packed(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
