@@ -153,14 +153,25 @@ def pressure_term(p: float, rho: float, omega: float) -> float:
 # order of operations, so the results are the same to the bit on the CPU.
 
 
-#: WARP_ASPH_MAXNREG=N: the hot pair loops compiled with at most N registers per thread (CUDA
-#: __maxnreg__; the A/B knob of session 22: pressure_update_packed holds 54, density_pairs_kernel
-#: 57, so 256-thread blocks run 4 per SM, half the warps an SM can hold).  0: the compiler's choice.
-MAXNREG = int(os.environ.get("WARP_ASPH_MAXNREG", "0"))
-HOT = {"cuda_max_registers": MAXNREG} if MAXNREG > 0 else {}
+#: Register caps of the hot pair loops (CUDA __maxnreg__; the CPU ignores them).  Left to the
+#: compiler, density_pairs_kernel takes 57 registers, advect_kernel 50, iisph_setup 48 and
+#: pressure_update_packed 54, so an SM holds 4 blocks of 256 threads (32 of its 64 warps); these
+#: kernels wait on their neighbours' gathers, which more warps in flight hide.  Measured on the
+#: H200 at 1 M (docs/performance.md, session 22): at 40 registers density_pairs 0.428 -> 0.349 ms,
+#: advect 0.381 -> 0.309, setup 0.377 -> 0.346; the sweep's update is fastest at 48 (at 40 the
+#: solve was 1.3 % slower); density_walls_kernel (80) is slower under any cap, so it has none.
+#: WARP_ASPH_REGISTER_CAPS=0: none (the A/B knob; the results are the same to the bit).
+REGISTER_CAPS = {"density_pairs_kernel": 40, "advect_kernel": 40, "iisph_setup": 40, "pressure_update_packed": 48}
+if os.environ.get("WARP_ASPH_REGISTER_CAPS", "1") == "0":
+    REGISTER_CAPS = {}
 
 
-@wp.kernel(**HOT)
+def _caps(name: str) -> dict:
+    """wp.kernel options of kernel ``name``: its register cap, if it has one."""
+    return {"cuda_max_registers": REGISTER_CAPS[name]} if name in REGISTER_CAPS else {}
+
+
+@wp.kernel
 def density_walls_kernel(
     x: wp.array(dtype=wp.vec3),
     h: wp.array(dtype=float),
@@ -193,7 +204,7 @@ def density_walls_kernel(
     want_dh[i] = want
 
 
-@wp.kernel(**HOT)
+@wp.kernel(**_caps("density_pairs_kernel"))
 def density_pairs_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
@@ -373,7 +384,7 @@ def density_size_term_kernel(
     gw[i] = fp.rest_density * gwi
 
 
-@wp.kernel(**HOT)
+@wp.kernel(**_caps("advect_kernel"))
 def advect_kernel(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
@@ -467,7 +478,7 @@ def particle_kappa(gwi: wp.vec3, kappa: float, kappa_wall: float) -> float:
     return k
 
 
-@wp.kernel(**HOT)
+@wp.kernel(**_caps("iisph_setup"))
 def iisph_setup(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
@@ -796,7 +807,7 @@ def pressure_accel_final_packed(
     a_p[i] = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, gw)
 
 
-@wp.kernel(**HOT)
+@wp.kernel(**_caps("pressure_update_packed"))
 def pressure_update_packed(
     nbr_start: wp.array(dtype=wp.int32),
     nbr_end: wp.array(dtype=wp.int32),
