@@ -173,8 +173,9 @@ def _caps(name: str) -> dict:
 
 #: Entries of a list the sweeps gather per loop iteration (WARP_ASPH_GATHER_UNROLL: 1, 2 or 4):
 #: the loads of 2 or 4 neighbours issued before their terms are summed, in the same order, so the
-#: sums are the same to the bit; more gathers in flight per thread where a sweep waits on them.
-GATHER_UNROLL = wp.constant(int(os.environ.get("WARP_ASPH_GATHER_UNROLL", "1")))
+#: sums are the same to the bit; more gathers in flight per thread, where a sweep waits on them.
+#: H200, 1 M (docs/performance.md, session 22): the solve 4.53 ms with 1, 4.13 with 2, 4.26 with 4.
+GATHER_UNROLL = wp.constant(int(os.environ.get("WARP_ASPH_GATHER_UNROLL", "2")))
 
 
 @wp.kernel
