@@ -94,26 +94,7 @@ def visit_candidate(
     first ``stride`` neighbours in ``scratch`` (row ``row``; k counts them), the fill pass stores
     it at k (``index`` position; the next entry of the same particle is ``width`` further).
     ``xh``: the (x, h) records (NeighbourLists.xh), one 128-bit load per candidate."""
-    return visit_record(j, gather16(xh, j), xi, hi, fill, k, capacity, index, overflow, row, stride, scratch, width)
-
-
-@wp.func
-def visit_record(
-    j: int,
-    rj: wp.vec4,
-    xi: wp.vec3,
-    hi: float,
-    fill: int,
-    k: int,
-    capacity: int,
-    index: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-    row: int,
-    stride: int,
-    scratch: wp.array(dtype=wp.int32),
-    width: int,
-) -> int:
-    """visit_candidate with candidate j's (x, h) record rj already gathered."""
+    rj = gather16(xh, j)
     if wp.length(xi - xyz(rj)) < pair_support(hi, rj[3]):
         if fill == 1:
             if k < capacity:
@@ -305,19 +286,8 @@ def visit_rows(
                 base = base0 + (iz * ny + iy) * nx
                 q0 = first[base + cell_of(xi[0] - w, lo[0], inv, nx)]
                 q1 = first[base + cell_of(xi[0] + w, lo[0], inv, nx) + 1]
-                # two candidates per iteration: both records gathered before either is tested
-                # (the same entries in the same order as one at a time; docs/performance.md, session 22)
-                cand += q1 - q0
-                q = q0
-                while q + 1 < q1:
-                    j0 = ids[q]
-                    j1 = ids[q + 1]
-                    r0 = gather16(xh, j0)
-                    r1 = gather16(xh, j1)
-                    k = visit_record(j0, r0, xi, hi, fill, k, capacity, index, overflow, row, stride, scratch, width)
-                    k = visit_record(j1, r1, xi, hi, fill, k, capacity, index, overflow, row, stride, scratch, width)
-                    q += 2
-                if q < q1:
+                for q in range(q0, q1):
+                    cand += 1
                     k = visit_candidate(ids[q], xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
     return wp.vec2i(k, cand)
 
