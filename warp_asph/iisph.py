@@ -176,7 +176,6 @@ def _caps(name: str) -> dict:
 #: sums are the same to the bit; more gathers in flight per thread, where a sweep waits on them.
 #: H200, 1 M (docs/performance.md, session 22): the solve 4.53 ms with 1, 4.13 with 2, 4.26 with 4.
 GATHER_UNROLL = wp.constant(int(os.environ.get("WARP_ASPH_GATHER_UNROLL", "2")))
-WALL_BLEND = wp.constant(float(os.environ.get("WARP_ASPH_WALL_BLEND", "0")))
 
 
 @wp.kernel
@@ -768,10 +767,7 @@ def accel_from_records(
     ri = xp[i]
     xi = xyz(ri)
     Pi = ri[3]
-    gwi = gw[i]
-    acc = -2.0 * Pi * gwi
-    sc = float(0.0)
-    sp = float(0.0)
+    acc = -2.0 * Pi * gw[i]
     k = nbr_start[i]
     end = nbr_end[i]
     if GATHER_UNROLL >= 4:
@@ -781,38 +777,21 @@ def accel_from_records(
             r2 = gather16(xp, nbr[k + 2 * LIST_SLICE])
             r3 = gather16(xp, nbr[k + 3 * LIST_SLICE])
             acc -= ((Pi + r0[3]) * pair_coef[k]) * (xi - xyz(r0))
-            sc += pair_coef[k]
-            sp += pair_coef[k] * r0[3]
             acc -= ((Pi + r1[3]) * pair_coef[k + LIST_SLICE]) * (xi - xyz(r1))
-            sc += pair_coef[k + LIST_SLICE]
-            sp += pair_coef[k + LIST_SLICE] * r1[3]
             acc -= ((Pi + r2[3]) * pair_coef[k + 2 * LIST_SLICE]) * (xi - xyz(r2))
-            sc += pair_coef[k + 2 * LIST_SLICE]
-            sp += pair_coef[k + 2 * LIST_SLICE] * r2[3]
             acc -= ((Pi + r3[3]) * pair_coef[k + 3 * LIST_SLICE]) * (xi - xyz(r3))
-            sc += pair_coef[k + 3 * LIST_SLICE]
-            sp += pair_coef[k + 3 * LIST_SLICE] * r3[3]
             k += 4 * LIST_SLICE
     if GATHER_UNROLL >= 2:
         while k + LIST_SLICE < end:
             r0 = gather16(xp, nbr[k])
             r1 = gather16(xp, nbr[k + LIST_SLICE])
             acc -= ((Pi + r0[3]) * pair_coef[k]) * (xi - xyz(r0))
-            sc += pair_coef[k]
-            sp += pair_coef[k] * r0[3]
             acc -= ((Pi + r1[3]) * pair_coef[k + LIST_SLICE]) * (xi - xyz(r1))
-            sc += pair_coef[k + LIST_SLICE]
-            sp += pair_coef[k + LIST_SLICE] * r1[3]
             k += 2 * LIST_SLICE
     while k < end:
         rj = gather16(xp, nbr[k])
         acc -= ((Pi + rj[3]) * pair_coef[k]) * (xi - xyz(rj))
-        sc += pair_coef[k]
-        sp += pair_coef[k] * rj[3]
         k += LIST_SLICE
-    if WALL_BLEND > 0.0 and sc != 0.0:
-        # experiment: the mirrored wall pressure blended with the neighbours' c-weighted mean
-        acc -= (2.0 * WALL_BLEND * (sp / sc - Pi)) * gwi
     return acc
 
 
