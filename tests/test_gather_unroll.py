@@ -2,9 +2,9 @@
 as the plain loop, so every unroll factor gives the same trajectory to the bit.
 
 GATHER_UNROLL is a Warp constant, fixed when iisph is imported, so the other factors run in
-subprocesses (WARP_ASPH_GATHER_UNROLL); each compiles its own iisph module once per machine.
-The scenes are small falling columns in 2-D (about 20 neighbours) and 3-D (about 45), so every
-loop of the unrolled code runs: four entries, two, and the tail."""
+a subprocess (WARP_ASPH_GATHER_UNROLL=1), which compiles its own iisph module once per machine.
+The scenes are small falling columns in 2-D (about 20 neighbours) and 3-D (about 45), so both
+loops of the unrolled code run: two entries at a time, and the tail."""
 
 import os
 import subprocess
@@ -45,13 +45,12 @@ def _run(unroll: str | None) -> str:
     return out.stdout.strip().splitlines()[-1]
 
 
-def test_every_unroll_factor_gives_the_same_trajectory():
+def test_the_unrolled_sweeps_give_the_plain_loops_trajectory():
     from warp_asph import iisph
 
     assert iisph.GATHER_UNROLL == 2  # the default the other factors are compared against
     default = _run(None)
     # the trajectories did run their solves (not an empty comparison)
     assert all(int(f.split(":")[2]) > 20 for f in default.split()), default
-    for unroll in ("1", "4"):
-        got = _run(unroll)
-        assert got == default, f"GATHER_UNROLL={unroll}: {got} against {default}"
+    got = _run("1")
+    assert got == default, f"GATHER_UNROLL=1: {got} against {default}"

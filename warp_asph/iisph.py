@@ -171,10 +171,11 @@ def _caps(name: str) -> dict:
     return {"cuda_max_registers": REGISTER_CAPS[name]} if name in REGISTER_CAPS else {}
 
 
-#: Entries of a list the sweeps gather per loop iteration (WARP_ASPH_GATHER_UNROLL: 1, 2 or 4):
-#: the loads of 2 or 4 neighbours issued before their terms are summed, in the same order, so the
-#: sums are the same to the bit; more gathers in flight per thread, where a sweep waits on them.
-#: H200, 1 M (docs/performance.md, session 22): the solve 4.53 ms with 1, 4.13 with 2, 4.26 with 4.
+#: Entries of a list the sweeps gather per loop iteration (WARP_ASPH_GATHER_UNROLL: 1 or 2): the
+#: loads of two neighbours issued before their terms are summed, in the same order, so the sums
+#: are the same to the bit; two gathers in flight per thread, where a sweep waits on them.  H200,
+#: 1 M (docs/performance.md, session 22): the solve 4.53 ms with 1, 4.13 with 2, 4.26 with 4 (the
+#: four-entry loop, slower, is at commit 28c2877).
 GATHER_UNROLL = wp.constant(int(os.environ.get("WARP_ASPH_GATHER_UNROLL", "2")))
 
 
@@ -770,17 +771,6 @@ def accel_from_records(
     acc = -2.0 * Pi * gw[i]
     k = nbr_start[i]
     end = nbr_end[i]
-    if GATHER_UNROLL >= 4:
-        while k + 3 * LIST_SLICE < end:
-            r0 = gather16(xp, nbr[k])
-            r1 = gather16(xp, nbr[k + LIST_SLICE])
-            r2 = gather16(xp, nbr[k + 2 * LIST_SLICE])
-            r3 = gather16(xp, nbr[k + 3 * LIST_SLICE])
-            acc -= ((Pi + r0[3]) * pair_coef[k]) * (xi - xyz(r0))
-            acc -= ((Pi + r1[3]) * pair_coef[k + LIST_SLICE]) * (xi - xyz(r1))
-            acc -= ((Pi + r2[3]) * pair_coef[k + 2 * LIST_SLICE]) * (xi - xyz(r2))
-            acc -= ((Pi + r3[3]) * pair_coef[k + 3 * LIST_SLICE]) * (xi - xyz(r3))
-            k += 4 * LIST_SLICE
     if GATHER_UNROLL >= 2:
         while k + LIST_SLICE < end:
             r0 = gather16(xp, nbr[k])
@@ -880,25 +870,6 @@ def pressure_update_packed(
     acc = float(0.0)
     k = nbr_start[i]
     end = nbr_end[i]
-    if GATHER_UNROLL >= 4:
-        while k + 3 * LIST_SLICE < end:
-            j0 = nbr[k]
-            j1 = nbr[k + LIST_SLICE]
-            j2 = nbr[k + 2 * LIST_SLICE]
-            j3 = nbr[k + 3 * LIST_SLICE]
-            a0 = gather16(ap4, j0)
-            x0 = gather16(xp, j0)
-            a1 = gather16(ap4, j1)
-            x1 = gather16(xp, j1)
-            a2 = gather16(ap4, j2)
-            x2 = gather16(xp, j2)
-            a3 = gather16(ap4, j3)
-            x3 = gather16(xp, j3)
-            acc += pair_coef[k] * wp.dot(ai - xyz(a0), xi - xyz(x0))
-            acc += pair_coef[k + LIST_SLICE] * wp.dot(ai - xyz(a1), xi - xyz(x1))
-            acc += pair_coef[k + 2 * LIST_SLICE] * wp.dot(ai - xyz(a2), xi - xyz(x2))
-            acc += pair_coef[k + 3 * LIST_SLICE] * wp.dot(ai - xyz(a3), xi - xyz(x3))
-            k += 4 * LIST_SLICE
     if GATHER_UNROLL >= 2:
         while k + LIST_SLICE < end:
             j0 = nbr[k]
