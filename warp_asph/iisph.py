@@ -753,6 +753,18 @@ def pressure_update(
 
 
 @wp.func
+def accel_term(Pi: float, xi: wp.vec3, rj: wp.vec4, c: float) -> wp.vec3:
+    """One pair's share of a_p (accel_from_records): (P_i + P_j) c_ij x_ij from j's (x, P) record."""
+    return ((Pi + rj[3]) * c) * (xi - xyz(rj))
+
+
+@wp.func
+def update_term(ai: wp.vec3, xi: wp.vec3, aj: wp.vec4, rj: wp.vec4, c: float) -> float:
+    """One pair's share of pressure_update_packed's sum: c_ij (a_i - a_j) . x_ij."""
+    return c * wp.dot(ai - xyz(aj), xi - xyz(rj))
+
+
+@wp.func
 def accel_from_records(
     i: int,
     nbr_start: wp.array(dtype=wp.int32),
@@ -775,12 +787,11 @@ def accel_from_records(
         while k + LIST_SLICE < end:
             r0 = gather16(xp, nbr[k])
             r1 = gather16(xp, nbr[k + LIST_SLICE])
-            acc -= ((Pi + r0[3]) * pair_coef[k]) * (xi - xyz(r0))
-            acc -= ((Pi + r1[3]) * pair_coef[k + LIST_SLICE]) * (xi - xyz(r1))
+            acc -= accel_term(Pi, xi, r0, pair_coef[k])
+            acc -= accel_term(Pi, xi, r1, pair_coef[k + LIST_SLICE])
             k += 2 * LIST_SLICE
     while k < end:
-        rj = gather16(xp, nbr[k])
-        acc -= ((Pi + rj[3]) * pair_coef[k]) * (xi - xyz(rj))
+        acc -= accel_term(Pi, xi, gather16(xp, nbr[k]), pair_coef[k])
         k += LIST_SLICE
     return acc
 
@@ -878,12 +889,12 @@ def pressure_update_packed(
             x0 = gather16(xp, j0)
             a1 = gather16(ap4, j1)
             x1 = gather16(xp, j1)
-            acc += pair_coef[k] * wp.dot(ai - xyz(a0), xi - xyz(x0))
-            acc += pair_coef[k + LIST_SLICE] * wp.dot(ai - xyz(a1), xi - xyz(x1))
+            acc += update_term(ai, xi, a0, x0, pair_coef[k])
+            acc += update_term(ai, xi, a1, x1, pair_coef[k + LIST_SLICE])
             k += 2 * LIST_SLICE
     while k < end:
         j = nbr[k]
-        acc += pair_coef[k] * wp.dot(ai - xyz(gather16(ap4, j)), xi - xyz(gather16(xp, j)))
+        acc += update_term(ai, xi, gather16(ap4, j), gather16(xp, j), pair_coef[k])
         k += LIST_SLICE
     gwi = gw[i]
     acc += wp.dot(ai, gwi)

@@ -502,11 +502,13 @@ class LevelGrids:
         self.level = None
         self.n_levels = 0
         #: the level cells (DENSE_LEVELS: one sort, a dense grid per level over the domain box
-        #: ``lo``..``hi``, laid out by ``box``) instead of a grouped hash grid per level
+        #: ``lo``..``hi``; ``box`` lays them out and holds the sort) instead of a grouped hash grid
+        #: per level
         self.dense = DENSE_LEVELS and lo is not None
         self.box = DenseCells(device, lo, hi, dim) if lo is not None else None
-        self.keys = self.values = self.first = None
-        self._key = self._dense_key = None
+        #: what the tiny per-level arrays were made for: the levels' supports (cells), the hash
+        #: grids' ids (ids), the level cells' layout (cell_sizes, shape)
+        self._cells_key = self._ids_key = self._dense_key = None
         #: whether the last build made the level cells (dense, and no level's cells had to be
         #: coarser than its largest support: a large box around little fluid, where a level's
         #: grid would hold too many cells, builds the hash grids instead)
@@ -523,9 +525,9 @@ class LevelGrids:
         launch(level_kernel, dim=n, inputs=[h, 1.0 / h_min, nl], outputs=[self.level], device=dev)
         # each level's largest support: its hash grid's cell, its level cells' query radius
         cells = [min(h_min * 2.0 ** (L + 1), h_max) for L in range(nl)]
-        if self._key is None or self._key[1] != tuple(cells):  # tiny array, rebuilt only when the levels change
+        if self._cells_key != tuple(cells):  # tiny array, rebuilt only when the levels change
             self.cells = wp.array(cells, dtype=float, device=dev)
-            self._key = (None, tuple(cells))
+            self._cells_key = tuple(cells)
         self.use_dense = self.dense and self._build_dense(x, n, cells)
         if self.use_dense:
             return
@@ -534,9 +536,9 @@ class LevelGrids:
         for L in range(nl):
             self.grids[L].build(x[:n], cells[L], groups=self.level[:n])
         ids = tuple(g.id for g in self.grids[:nl])
-        if self._key[0] != ids:
+        if self._ids_key != ids:
             self.ids = wp.array(ids, dtype=wp.uint64, device=dev)
-            self._key = (ids, tuple(cells))
+            self._ids_key = ids
 
     def _build_dense(self, x, n: int, tops: list) -> bool:
         """The level cells: level L's grid of cells tops[L] (its largest support) over the domain
@@ -554,20 +556,15 @@ class LevelGrids:
             sizes.append(c)
             shape += [nx, ny, nz, base]
             base += nx * ny * nz
-        if self.keys is None or self.keys.shape[0] < 2 * cap:
-            self.keys = wp.empty(2 * max(cap, 1), dtype=wp.int32, device=dev)
-            self.values = wp.empty(2 * max(cap, 1), dtype=wp.int32, device=dev)
-        if self.first is None or self.first.shape[0] < base + 1:
-            self.first = wp.empty(base + 1, dtype=wp.int32, device=dev)
+        box = self.box
+        box.reserve_arrays(cap, base)
         key = (tuple(sizes), tuple(shape))
         if self._dense_key != key:  # tiny arrays, rebuilt only when the levels change
             self.cell_sizes = wp.array(sizes, dtype=float, device=dev)
             self.shape = wp.array(shape, dtype=wp.int32, device=dev)
             self._dense_key = key
-        launch(level_key_kernel, dim=n, inputs=[x, self.level, self.box.lo, self.cell_sizes, self.shape], outputs=[self.keys, self.values], device=dev)
-        if n > 1:
-            wp.utils.radix_sort_pairs(self.keys, self.values, n)
-        launch(cell_first_kernel, dim=base + 1, inputs=[self.keys, n], outputs=[self.first], device=dev)
+        launch(level_key_kernel, dim=n, inputs=[x, self.level, box.lo, self.cell_sizes, self.shape], outputs=[box.keys, box.values], device=dev)
+        box.sort(n, base)
         return True
 
 
@@ -610,22 +607,30 @@ class DenseCells:
         """Arrays for ``capacity`` particles and the grid of ``cell`` (outside any graph capture);
         returns the layout (the cell size used and the grid's shape)."""
         cell, shape = self.layout(cell, capacity)
-        cells = shape[0] * shape[1] * shape[2]
+        self.reserve_arrays(capacity, shape[0] * shape[1] * shape[2])
+        return cell, shape
+
+    def reserve_arrays(self, capacity: int, cells: int) -> None:
+        """The sort's keys and values for ``capacity`` particles (twice that: radix_sort_pairs
+        sorts in place with the second half as its scratch) and first[] for ``cells`` cells."""
         if self.keys is None or self.keys.shape[0] < 2 * capacity:
             self.keys = wp.empty(2 * max(int(capacity), 1), dtype=wp.int32, device=self.device)
             self.values = wp.empty(2 * max(int(capacity), 1), dtype=wp.int32, device=self.device)
         if self.first is None or self.first.shape[0] < cells + 1:
             self.first = wp.empty(cells + 1, dtype=wp.int32, device=self.device)
-        return cell, shape
+
+    def sort(self, n: int, cells: int) -> None:
+        """With the keys (cell index) and values (particle) of n particles written: sort them and
+        set first[c] for c = 0 .. cells (cell_first_kernel)."""
+        if n > 1:
+            wp.utils.radix_sort_pairs(self.keys, self.values, n)
+        launch(cell_first_kernel, dim=cells + 1, inputs=[self.keys, n], outputs=[self.first], device=self.device)
 
     def build(self, x, n: int, capacity: int, cell: float) -> None:
         self.cell, self.shape = self.reserve(capacity, cell)
         nx, ny, nz = self.shape
-        dev = self.device
-        launch(dense_key_kernel, dim=n, inputs=[x, self.lo, 1.0 / self.cell, nx, ny, nz], outputs=[self.keys, self.values], device=dev)
-        if n > 1:
-            wp.utils.radix_sort_pairs(self.keys, self.values, n)
-        launch(cell_first_kernel, dim=nx * ny * nz + 1, inputs=[self.keys, n], outputs=[self.first], device=dev)
+        launch(dense_key_kernel, dim=n, inputs=[x, self.lo, 1.0 / self.cell, nx, ny, nz], outputs=[self.keys, self.values], device=self.device)
+        self.sort(n, nx * ny * nz)
 
 
 class NeighbourLists:
@@ -693,7 +698,7 @@ class NeighbourLists:
             self.reserve(max(n, 2 * self.capacity), max(self.pair_capacity, n * self.pairs_per_particle))
         launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
         if levels is not None and levels.use_dense:
-            kernel, head = level_cells_pass_kernel, [levels.first, levels.values, levels.box.lo, levels.cell_sizes, levels.cells, levels.shape, levels.n_levels, self.xh]
+            kernel, head = level_cells_pass_kernel, [levels.box.first, levels.box.values, levels.box.lo, levels.cell_sizes, levels.cells, levels.shape, levels.n_levels, self.xh]
         elif levels is not None:
             kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, self.xh]
         elif isinstance(grid, DenseCells):
