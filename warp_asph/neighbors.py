@@ -75,6 +75,33 @@ if LIST_SLICE < 1:
 
 
 @wp.func
+def record_neighbour(
+    j: int,
+    fill: int,
+    k: int,
+    capacity: int,
+    index: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    row: int,
+    stride: int,
+    scratch: wp.array(dtype=wp.int32),
+    width: int,
+) -> int:
+    """Neighbour j found: the count pass keeps the first ``stride`` neighbours in ``scratch``
+    (row ``row``; k counts them), the fill pass stores it at k (``index`` position; the next
+    entry of the same particle is ``width`` further).  Returns the next k."""
+    if fill == 1:
+        if k < capacity:
+            index[k] = j
+        else:
+            wp.atomic_add(overflow, 0, 1)
+        return k + width
+    if k < stride:
+        scratch[row + k] = j
+    return k + 1
+
+
+@wp.func
 def visit_candidate(
     j: int,
     xi: wp.vec3,
@@ -90,21 +117,11 @@ def visit_candidate(
     scratch: wp.array(dtype=wp.int32),
     width: int,
 ) -> int:
-    """One hash-grid candidate: if inside the pair support, count it; the count pass keeps the
-    first ``stride`` neighbours in ``scratch`` (row ``row``; k counts them), the fill pass stores
-    it at k (``index`` position; the next entry of the same particle is ``width`` further).
+    """One hash-grid candidate: if inside the pair support, record it (record_neighbour).
     ``xh``: the (x, h) records (NeighbourLists.xh), one 128-bit load per candidate."""
     rj = gather16(xh, j)
     if wp.length(xi - xyz(rj)) < pair_support(hi, rj[3]):
-        if fill == 1:
-            if k < capacity:
-                index[k] = j
-            else:
-                wp.atomic_add(overflow, 0, 1)
-            return k + width
-        if k < stride:
-            scratch[row + k] = j
-        return k + 1
+        return record_neighbour(j, fill, k, capacity, index, overflow, row, stride, scratch, width)
     return k
 
 
@@ -253,7 +270,7 @@ def visit_rows(
     i: int,
     xi: wp.vec3,
     hi: float,
-    xh: wp.array(dtype=wp.vec4),
+    xs: wp.array(dtype=wp.vec4),
     fill: int,
     k: int,
     capacity: int,
@@ -266,8 +283,11 @@ def visit_rows(
     """The candidates of a dense grid (cells ``cell``, shape nx x ny x nz, its first cell at key
     base0) within r of xi: the rows of cells along x whose (y, z) square comes within r, each
     trimmed to the chord it needs, x +- sqrt(r^2 - d_yz^2), and read as one run of the sorted
-    particles (first[c0] .. first[c1 + 1]), each visited (visit_candidate).  Returns (k, the
-    candidates visited)."""
+    particles (first[c0] .. first[c1 + 1]).  ``xs``: the (x, h) records in the sorted order
+    (xs[q] = xh[ids[q]], sorted_records_kernel), so a run is read as consecutive records and a
+    candidate's particle index ids[q] only where it is a neighbour, instead of ids[q] and then
+    xh[ids[q]] per candidate, two dependent loads.  The same candidates, tests and lists as
+    through xh (docs/performance.md, session 23).  Returns (k, the candidates visited)."""
     row = i * stride
     cand = int(0)
     inv = 1.0 / cell
@@ -286,9 +306,11 @@ def visit_rows(
                 base = base0 + (iz * ny + iy) * nx
                 q0 = first[base + cell_of(xi[0] - w, lo[0], inv, nx)]
                 q1 = first[base + cell_of(xi[0] + w, lo[0], inv, nx) + 1]
+                cand += q1 - q0
                 for q in range(q0, q1):
-                    cand += 1
-                    k = visit_candidate(ids[q], xi, hi, xh, fill, k, capacity, index, overflow, row, stride, scratch, width)
+                    rj = gather16(xs, q)
+                    if wp.length(xi - xyz(rj)) < pair_support(hi, rj[3]):
+                        k = record_neighbour(ids[q], fill, k, capacity, index, overflow, row, stride, scratch, width)
     return wp.vec2i(k, cand)
 
 
@@ -302,6 +324,7 @@ def cells_pass_kernel(
     ny: int,
     nz: int,
     xh: wp.array(dtype=wp.vec4),
+    xs: wp.array(dtype=wp.vec4),
     h_max: float,
     fill: int,
     start: wp.array(dtype=wp.int32),
@@ -327,8 +350,15 @@ def cells_pass_kernel(
     if k < 0:
         return
     # padded by 1e-5 r: a float32 rounding of the chord must not drop a pair at the support's edge
-    kc = visit_rows(first, ids, lo, cell, nx, ny, nz, 0, 0.5 * (hi + h_max) * 1.00001, i, xi, hi, xh, fill, k, capacity, index, overflow, stride, scratch, width)
+    kc = visit_rows(first, ids, lo, cell, nx, ny, nz, 0, 0.5 * (hi + h_max) * 1.00001, i, xi, hi, xs, fill, k, capacity, index, overflow, stride, scratch, width)
     pass_end(i, fill, kc[0], kc[1], counts, candidates)
+
+
+@wp.kernel
+def sorted_records_kernel(ids: wp.array(dtype=wp.int32), xh: wp.array(dtype=wp.vec4), xs: wp.array(dtype=wp.vec4)):
+    """xs[q] = xh[ids[q]]: the (x, h) records in a dense grid's sorted order (visit_rows)."""
+    q = wp.tid()
+    xs[q] = xh[ids[q]]
 
 
 @wp.kernel
@@ -450,6 +480,7 @@ def level_cells_pass_kernel(
     shape: wp.array(dtype=wp.int32),
     n_levels: int,
     xh: wp.array(dtype=wp.vec4),
+    xs: wp.array(dtype=wp.vec4),
     fill: int,
     start: wp.array(dtype=wp.int32),
     capacity: int,
@@ -479,7 +510,7 @@ def level_cells_pass_kernel(
     for L in range(n_levels):
         # padded by 1e-5 r, as cells_pass_kernel
         kc = visit_rows(first, ids, lo, cell[L], shape[4 * L], shape[4 * L + 1], shape[4 * L + 2], shape[4 * L + 3], 0.5 * (hi + h_top[L]) * 1.00001,
-                        i, xi, hi, xh, fill, k, capacity, index, overflow, stride, scratch, width)  # fmt: skip
+                        i, xi, hi, xs, fill, k, capacity, index, overflow, stride, scratch, width)  # fmt: skip
         k = kc[0]
         cand += kc[1]
     pass_end(i, fill, k, cand, counts, candidates)
@@ -677,6 +708,8 @@ class NeighbourLists:
             self.scratch = wp.zeros(max(self.capacity * self.stride, 1), dtype=wp.int32, device=self.device)
             #: (x, h) of every particle as one 16-byte record (gather.py), packed by each build
             self.xh = wp.zeros(self.capacity, dtype=wp.vec4, device=self.device)
+            #: the same records in a dense grid's sorted order (sorted_records_kernel, visit_rows)
+            self.xs = wp.zeros(self.capacity, dtype=wp.vec4, device=self.device)
         if pair_capacity > self.pair_capacity:
             self.pair_capacity = int(pair_capacity)
             self.index = wp.zeros(self.pair_capacity, dtype=wp.int32, device=self.device)
@@ -697,13 +730,16 @@ class NeighbourLists:
         if n > self.capacity:
             self.reserve(max(n, 2 * self.capacity), max(self.pair_capacity, n * self.pairs_per_particle))
         launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
+        sorted_ids = levels.box.values if levels is not None and levels.use_dense else grid.values if isinstance(grid, DenseCells) else None
+        if sorted_ids is not None:
+            launch(sorted_records_kernel, dim=n, inputs=[sorted_ids, self.xh], outputs=[self.xs], device=dev)
         if levels is not None and levels.use_dense:
-            kernel, head = level_cells_pass_kernel, [levels.box.first, levels.box.values, levels.box.lo, levels.cell_sizes, levels.cells, levels.shape, levels.n_levels, self.xh]
+            kernel, head = level_cells_pass_kernel, [levels.box.first, levels.box.values, levels.box.lo, levels.cell_sizes, levels.cells, levels.shape, levels.n_levels, self.xh, self.xs]
         elif levels is not None:
             kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, self.xh]
         elif isinstance(grid, DenseCells):
             nx, ny, nz = grid.shape
-            kernel, head = cells_pass_kernel, [grid.first, grid.values, grid.lo, grid.cell, nx, ny, nz, self.xh, float(h_max)]
+            kernel, head = cells_pass_kernel, [grid.first, grid.values, grid.lo, grid.cell, nx, ny, nz, self.xh, self.xs, float(h_max)]
         else:
             kernel, head = grid_pass_kernel, [grid.id, self.xh, float(h_max)]
         tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch, self.slice]
