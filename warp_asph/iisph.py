@@ -266,20 +266,40 @@ def density_pairs_kernel(
     # noise drove the bottom layer along the floor at 0.5 m/s.
     gh = wp.vec3(0.0)
     tr = float(0.0)
-    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
+    # software-pipelined as iisph_setup's loop (the next entry's x, h and m in flight)
+    k = nbr_start[i]
+    end = nbr_end[i]
+    j = int(i)
+    rj = ri
+    mj = float(0.0)
+    if k < end:
         j = nbr[k]
         rj = gather16(xh, j)
+        mj = m[j]
+    while k < end:
+        kn = k + LIST_SLICE
+        jn = j
+        rn = rj
+        mn = mj
+        if kn < end:
+            jn = nbr[kn]
+            rn = gather16(xh, jn)
+            mn = m[jn]
         xij = xi - xyz(rj)
         r = wp.length(xij)
         hij = pair_support(hi, rj[3])
         if r < hij:
-            rho_i += m[j] * kernel_w(r, hij, dim)
-            drho_dh += m[j] * kernel_dw_dh(r, hij, dim)
+            rho_i += mj * kernel_w(r, hij, dim)
+            drho_dh += mj * kernel_dw_dh(r, hij, dim)
             if near_wall and j != i:
                 g = kernel_grad_w(xij, r, hij, dim)
                 vj = m[j] / rho0
                 gh += vj * (phi[j] - phi_i) * g
                 tr -= vj * wp.dot(g, xij)
+        j = jn
+        rj = rn
+        mj = mn
+        k = kn
     rho_i += rho0 * lam_i
     sg = wp.vec3(0.0)
     if near_wall and tr > 0.0:
@@ -441,20 +461,39 @@ def advect_kernel(
     Pi = pw[i]
     dv = wp.vec3(0.0)
     ap = wp.vec3(0.0)
-    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
+    # software-pipelined as iisph_setup's loop (the next entry's records in flight)
+    k = nbr_start[i]
+    end = nbr_end[i]
+    j = int(i)
+    rj = ri
+    qj = qi
+    if k < end:
         j = nbr[k]
+        rj = gather16(xh, j)
+        qj = gather16(vm, j)
+    while k < end:
+        kn = k + LIST_SLICE
+        jn = j
+        rn = rj
+        qn = qj
+        if kn < end:
+            jn = nbr[kn]
+            rn = gather16(xh, jn)
+            qn = gather16(vm, jn)
         if j != i:
-            rj = gather16(xh, j)
             xij = xi - xyz(rj)
             r = wp.length(xij)
             hij = pair_support(hi, rj[3])
             if r < hij:
-                qj = gather16(vm, j)
                 mj = qj[3]
                 dv += (2.0 * mj / (rho_i + rho[j]) * kernel_w(r, hij, fp.dim)) * (xyz(qj) - vi)
                 c = pairing_coef(r, hij, fp.dim)
                 if c > 0.0:
                     ap += (mj * (Pi + pw[j]) * c) * xij
+        j = jn
+        rj = rn
+        qj = qn
+        k = kn
     # a regularisation, not a force the flow resolves: at most PAIRING_MAX_SHIFT h_i of
     # displacement per step.  Inactive in a resolved flow (2-D dam break at 2.5 mm: at most
     # ~75 m/s^2 against a cap of ~900); it bounds the term when the pressure it reads has
@@ -530,18 +569,34 @@ def iisph_setup(
     sum_grad = wp.vec3(0.0)
     sum_grad2 = float(0.0)
     div = float(0.0)
-    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
+    # software-pipelined (GATHER_UNROLL): the next entry's two records are gathered while this
+    # one's terms are summed, in the order of the plain loop (the same sums to the bit)
+    k = nbr_start[i]
+    end = nbr_end[i]
+    j = int(i)
+    rj = ri
+    qj = qi
+    if k < end:
         j = nbr[k]
+        rj = gather16(xh, j)
+        qj = gather16(vm_adv, j)
+    while k < end:
+        kn = k + LIST_SLICE
+        jn = j
+        rn = rj
+        qn = qj
+        if kn < end:
+            jn = nbr[kn]
+            rn = gather16(xh, jn)
+            qn = gather16(vm_adv, jn)
         cf = float(0.0)
         if j != i:
-            rj = gather16(xh, j)
             xij = xi - xyz(rj)
             r = wp.length(xij)
             hij = pair_support(hi, rj[3])
             if r < hij:
                 c = kernel_grad_coef(r, hij, dim)
                 g = xij * c  # kernel_grad_w, with the scalar kept for the sweeps
-                qj = gather16(vm_adv, j)
                 mj = qj[3]
                 cf = mj * c
                 sum_grad += mj * g
@@ -551,6 +606,10 @@ def iisph_setup(
         # gradient from x_j; 0: nothing kept, pressure_accel / pressure_update): zero for i itself
         if pair_mode == 2:
             pair_coef[k] = cf
+        j = jn
+        rj = rn
+        qj = qn
+        k = kn
     gwi = gw[i]
     div += wp.dot(vi, gwi)
     om = omega[i]
