@@ -52,8 +52,16 @@ from .launch import launch
 from .gather import gather16, pack_vec3_float_kernel, xyz
 from .kernels import pair_support
 
-#: most size levels of the multi-level build (h from h_min to h_min 2^MAX_LEVELS)
-MAX_LEVELS = 12
+#: the size levels' factor in h (WARP_ASPH_LEVEL_FACTOR, default 2: level L holds h in
+#: [h_min f^L, h_min f^(L+1))), and the level cells' cell as a share of each level's largest
+#: support (WARP_ASPH_LEVEL_CELL, default 1); A/B knobs of session 23 (docs/performance.md)
+LEVEL_FACTOR = float(os.environ.get("WARP_ASPH_LEVEL_FACTOR", "2.0"))
+LEVEL_CELL = float(os.environ.get("WARP_ASPH_LEVEL_CELL", "1.0"))
+if not 1.05 <= LEVEL_FACTOR <= 4.0 or not 0.2 <= LEVEL_CELL <= 1.0:
+    raise ValueError(f"WARP_ASPH_LEVEL_FACTOR must be in [1.05, 4] and WARP_ASPH_LEVEL_CELL in [0.2, 1], got {LEVEL_FACTOR}, {LEVEL_CELL}")
+
+#: most size levels of the multi-level build (h from h_min to h_min 2^12 at the factor 2)
+MAX_LEVELS = int(math.ceil(12.0 / math.log2(LEVEL_FACTOR)))
 
 #: the size levels as one sort into a dense grid of cells per level (level_cells_pass_kernel) instead
 #: of a grouped hash grid per level (WARP_ASPH_DENSE_LEVELS=0: the hash grids, levels_pass_kernel;
@@ -404,10 +412,12 @@ def allocate_slices_kernel(
 
 
 @wp.kernel
-def level_kernel(h: wp.array(dtype=float), inv_h_min: float, n_levels: int, level: wp.array(dtype=wp.int32)):
-    """Size level of a particle: floor(log2(h / h_min)), clamped to the levels in use."""
+def level_kernel(h: wp.array(dtype=float), inv_h_min: float, inv_log2_factor: float, n_levels: int, level: wp.array(dtype=wp.int32)):
+    """Size level of a particle: floor(log_f(h / h_min)) for the level factor f (LEVEL_FACTOR),
+    clamped to the levels in use.  (A particle put one level too low by rounding has h above that
+    level's largest support by a float32 rounding at most: the queries' 1e-5 padding covers it.)"""
     i = wp.tid()
-    q = wp.log2(wp.max(h[i] * inv_h_min, 1.0))
+    q = wp.log2(wp.max(h[i] * inv_h_min, 1.0)) * inv_log2_factor
     level[i] = wp.clamp(int(wp.floor(q)), 0, n_levels - 1)
 
 
@@ -548,14 +558,15 @@ class LevelGrids:
     def build(self, x, h, n: int, h_min: float, h_max: float) -> None:
         dev = self.device
         nl = 1
-        while nl < MAX_LEVELS and h_min * 2.0**nl < h_max * (1.0 - 1e-6):
+        f = LEVEL_FACTOR
+        while nl < MAX_LEVELS and h_min * f**nl < h_max * (1.0 - 1e-6):
             nl += 1
         if self.level is None or self.level.shape[0] < x.shape[0]:
             self.level = wp.zeros(x.shape[0], dtype=wp.int32, device=dev)
         self.n_levels = nl
-        launch(level_kernel, dim=n, inputs=[h, 1.0 / h_min, nl], outputs=[self.level], device=dev)
+        launch(level_kernel, dim=n, inputs=[h, 1.0 / h_min, 1.0 / math.log2(f), nl], outputs=[self.level], device=dev)
         # each level's largest support: its hash grid's cell, its level cells' query radius
-        cells = [min(h_min * 2.0 ** (L + 1), h_max) for L in range(nl)]
+        cells = [min(h_min * f ** (L + 1), h_max) for L in range(nl)]
         if self._cells_key != tuple(cells):  # tiny array, rebuilt only when the levels change
             self.cells = wp.array(cells, dtype=float, device=dev)
             self._cells_key = tuple(cells)
@@ -581,8 +592,9 @@ class LevelGrids:
         cap = x.shape[0]
         sizes, shape, base = [], [], 0
         for top in tops:
-            c, (nx, ny, nz) = self.box.layout(top, max(cap // len(tops), 1))
-            if c > top * (1.0 + 1e-6):
+            want = LEVEL_CELL * top
+            c, (nx, ny, nz) = self.box.layout(want, max(cap // len(tops), 1))
+            if c > want * (1.0 + 1e-6):
                 return False
             sizes.append(c)
             shape += [nx, ny, nz, base]
