@@ -689,6 +689,7 @@ def jacobi_finish(
     err_max: wp.array(dtype=float),
     p_prev: wp.array(dtype=float),
     cheb: wp.array(dtype=float),
+    it: wp.array(dtype=wp.int32),
 ):
     """The Jacobi update of particle i from acc = sum_j m_j (a_i - a_j) . grad W_ij + a_i . gw_i
     (its (A p)_i = dt^2 acc / Omega_i, SPEC 8), and its two density errors (pressure_update);
@@ -715,10 +716,13 @@ def jacobi_finish(
     # (err_sum: ERROR_SLOTS slots of sum m e, then of sum m, then of sum m (r / kappa_i - e)
     # over the relaxed particles: r / kappa_i is the error at the relaxed update's fixed point,
     # and it is e where kappa_i = 1, so only relaxed particles add to it)
+    # (the mass row, sum m, is the same in every sweep of a solve: added in its first sweep only,
+    # it[0] = 0, and cleared only at the solve's start, clear_error_slots)
     slot = i % ERROR_SLOTS
     mi = wp.float64(m[i])
     wp.atomic_add(err_sum, slot, mi * wp.float64(err))
-    wp.atomic_add(err_sum, ERROR_SLOTS + slot, mi)
+    if it[0] == 0:
+        wp.atomic_add(err_sum, ERROR_SLOTS + slot, mi)
     if ki < 1.0:
         wp.atomic_add(err_sum, 2 * ERROR_SLOTS + slot, mi * wp.float64(res / ki - err))
     wp.atomic_max(err_max, slot, err)
@@ -763,6 +767,7 @@ def pressure_update(
     band: float,
     active: wp.array(dtype=wp.int32),
     cheb: wp.array(dtype=float),
+    it: wp.array(dtype=wp.int32),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
     err_sum: wp.array(dtype=wp.float64),
@@ -798,7 +803,7 @@ def pressure_update(
     gwi = gw[i]
     acc += wp.dot(ai, gwi)
     ki = particle_kappa(gwi, kappa, kappa_wall)
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb)
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb, it)
 
 
 # --- the sweeps with 16-byte records (Solver.packed_gathers) ----------------------------------
@@ -917,6 +922,7 @@ def pressure_update_packed(
     band: float,
     active: wp.array(dtype=wp.int32),
     cheb: wp.array(dtype=float),
+    it: wp.array(dtype=wp.int32),
     count: wp.array(dtype=wp.int32),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
@@ -958,7 +964,7 @@ def pressure_update_packed(
     gwi = gw[i]
     acc += wp.dot(ai, gwi)
     ki = particle_kappa(gwi, kappa, kappa_wall)
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb)
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb, it)
     xp[i][3] = pw[i]
 
 
@@ -1084,11 +1090,14 @@ def dt_control_kernel(
 
 
 @wp.func
-def clear_error_slots(lane: int, stride: int, err_sum: wp.array(dtype=wp.float64), err_max: wp.array(dtype=float)):
-    """Zero the error slots q = lane, lane + stride, ... (err_sum's three rows and err_max)."""
+def clear_error_slots(lane: int, stride: int, err_sum: wp.array(dtype=wp.float64), err_max: wp.array(dtype=float), mass_row: int):
+    """Zero the error slots q = lane, lane + stride, ... (err_sum's rows and err_max); the mass
+    row (sum m, added by a solve's first sweep only: jacobi_finish) only where ``mass_row`` is 1,
+    at the solve's start."""
     for q in range(lane, ERROR_SLOTS, stride):
         err_sum[q] = wp.float64(0.0)
-        err_sum[ERROR_SLOTS + q] = wp.float64(0.0)
+        if mass_row == 1:
+            err_sum[ERROR_SLOTS + q] = wp.float64(0.0)
         err_sum[2 * ERROR_SLOTS + q] = wp.float64(0.0)
         err_max[q] = 0.0
 
@@ -1106,7 +1115,7 @@ def pressure_loop_start_kernel(
     """The solve's loop state, and the error slots cleared (one thread per slot, ERROR_SLOTS
     threads: what two memsets did before; each sweep's convergence check clears them again)."""
     k = wp.tid()
-    clear_error_slots(k, ERROR_SLOTS, err_sum, err_max)
+    clear_error_slots(k, ERROR_SLOTS, err_sum, err_max, 1)
     if k == 0:
         it[0] = 0
         flag[0] = 1
@@ -1259,7 +1268,7 @@ def pressure_convergence_kernel(
     res = wp.tile_sum(wp.tile_load(err_sum, shape=ERROR_SLOTS, offset=2 * ERROR_SLOTS))[0]
     emax = wp.tile_max(wp.tile_load(err_max, shape=ERROR_SLOTS))[0]
     # every lane has loaded its slots (the reductions are cooperative): clear them for the next sweep
-    clear_error_slots(lane, wp.block_dim(), err_sum, err_max)
+    clear_error_slots(lane, wp.block_dim(), err_sum, err_max, 0)
     if lane == 0:
         convergence_decide(num, den, res, emax, min_iterations, max_iterations, tolerance, accel_tolerance, dt, it, avg_out, max_out, flag, best, improved, cheb_rho, cheb_start, cheb)
 
@@ -1300,7 +1309,7 @@ def pressure_convergence_serial_kernel(
         den += err_sum[ERROR_SLOTS + q]
         res += err_sum[2 * ERROR_SLOTS + q]
         emax = wp.max(emax, err_max[q])
-    clear_error_slots(0, 1, err_sum, err_max)
+    clear_error_slots(0, 1, err_sum, err_max, 0)
     convergence_decide(num, den, res, emax, min_iterations, max_iterations, tolerance, accel_tolerance, dt, it, avg_out, max_out, flag, best, improved, cheb_rho, cheb_start, cheb)
 
 
