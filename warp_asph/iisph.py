@@ -266,40 +266,20 @@ def density_pairs_kernel(
     # noise drove the bottom layer along the floor at 0.5 m/s.
     gh = wp.vec3(0.0)
     tr = float(0.0)
-    # software-pipelined as iisph_setup's loop (the next entry's x, h and m in flight)
-    k = nbr_start[i]
-    end = nbr_end[i]
-    j = int(i)
-    rj = ri
-    mj = float(0.0)
-    if k < end:
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         rj = gather16(xh, j)
-        mj = m[j]
-    while k < end:
-        kn = k + LIST_SLICE
-        jn = j
-        rn = rj
-        mn = mj
-        if kn < end:
-            jn = nbr[kn]
-            rn = gather16(xh, jn)
-            mn = m[jn]
         xij = xi - xyz(rj)
         r = wp.length(xij)
         hij = pair_support(hi, rj[3])
         if r < hij:
-            rho_i += mj * kernel_w(r, hij, dim)
-            drho_dh += mj * kernel_dw_dh(r, hij, dim)
+            rho_i += m[j] * kernel_w(r, hij, dim)
+            drho_dh += m[j] * kernel_dw_dh(r, hij, dim)
             if near_wall and j != i:
                 g = kernel_grad_w(xij, r, hij, dim)
                 vj = m[j] / rho0
                 gh += vj * (phi[j] - phi_i) * g
                 tr -= vj * wp.dot(g, xij)
-        j = jn
-        rj = rn
-        mj = mn
-        k = kn
     rho_i += rho0 * lam_i
     sg = wp.vec3(0.0)
     if near_wall and tr > 0.0:
@@ -461,39 +441,20 @@ def advect_kernel(
     Pi = pw[i]
     dv = wp.vec3(0.0)
     ap = wp.vec3(0.0)
-    # software-pipelined as iisph_setup's loop (the next entry's records in flight)
-    k = nbr_start[i]
-    end = nbr_end[i]
-    j = int(i)
-    rj = ri
-    qj = qi
-    if k < end:
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
-        rj = gather16(xh, j)
-        qj = gather16(vm, j)
-    while k < end:
-        kn = k + LIST_SLICE
-        jn = j
-        rn = rj
-        qn = qj
-        if kn < end:
-            jn = nbr[kn]
-            rn = gather16(xh, jn)
-            qn = gather16(vm, jn)
         if j != i:
+            rj = gather16(xh, j)
             xij = xi - xyz(rj)
             r = wp.length(xij)
             hij = pair_support(hi, rj[3])
             if r < hij:
+                qj = gather16(vm, j)
                 mj = qj[3]
                 dv += (2.0 * mj / (rho_i + rho[j]) * kernel_w(r, hij, fp.dim)) * (xyz(qj) - vi)
                 c = pairing_coef(r, hij, fp.dim)
                 if c > 0.0:
                     ap += (mj * (Pi + pw[j]) * c) * xij
-        j = jn
-        rj = rn
-        qj = qn
-        k = kn
     # a regularisation, not a force the flow resolves: at most PAIRING_MAX_SHIFT h_i of
     # displacement per step.  Inactive in a resolved flow (2-D dam break at 2.5 mm: at most
     # ~75 m/s^2 against a cap of ~900); it bounds the term when the pressure it reads has
@@ -569,34 +530,18 @@ def iisph_setup(
     sum_grad = wp.vec3(0.0)
     sum_grad2 = float(0.0)
     div = float(0.0)
-    # software-pipelined (GATHER_UNROLL): the next entry's two records are gathered while this
-    # one's terms are summed, in the order of the plain loop (the same sums to the bit)
-    k = nbr_start[i]
-    end = nbr_end[i]
-    j = int(i)
-    rj = ri
-    qj = qi
-    if k < end:
+    for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
-        rj = gather16(xh, j)
-        qj = gather16(vm_adv, j)
-    while k < end:
-        kn = k + LIST_SLICE
-        jn = j
-        rn = rj
-        qn = qj
-        if kn < end:
-            jn = nbr[kn]
-            rn = gather16(xh, jn)
-            qn = gather16(vm_adv, jn)
         cf = float(0.0)
         if j != i:
+            rj = gather16(xh, j)
             xij = xi - xyz(rj)
             r = wp.length(xij)
             hij = pair_support(hi, rj[3])
             if r < hij:
                 c = kernel_grad_coef(r, hij, dim)
                 g = xij * c  # kernel_grad_w, with the scalar kept for the sweeps
+                qj = gather16(vm_adv, j)
                 mj = qj[3]
                 cf = mj * c
                 sum_grad += mj * g
@@ -606,10 +551,6 @@ def iisph_setup(
         # gradient from x_j; 0: nothing kept, pressure_accel / pressure_update): zero for i itself
         if pair_mode == 2:
             pair_coef[k] = cf
-        j = jn
-        rj = rn
-        qj = qn
-        k = kn
     gwi = gw[i]
     div += wp.dot(vi, gwi)
     om = omega[i]
@@ -689,7 +630,6 @@ def jacobi_finish(
     err_max: wp.array(dtype=float),
     p_prev: wp.array(dtype=float),
     cheb: wp.array(dtype=float),
-    it: wp.array(dtype=wp.int32),
 ):
     """The Jacobi update of particle i from acc = sum_j m_j (a_i - a_j) . grad W_ij + a_i . gw_i
     (its (A p)_i = dt^2 acc / Omega_i, SPEC 8), and its two density errors (pressure_update);
@@ -716,13 +656,10 @@ def jacobi_finish(
     # (err_sum: ERROR_SLOTS slots of sum m e, then of sum m, then of sum m (r / kappa_i - e)
     # over the relaxed particles: r / kappa_i is the error at the relaxed update's fixed point,
     # and it is e where kappa_i = 1, so only relaxed particles add to it)
-    # (the mass row, sum m, is the same in every sweep of a solve: added in its first sweep only,
-    # it[0] = 0, and cleared only at the solve's start, clear_error_slots)
     slot = i % ERROR_SLOTS
     mi = wp.float64(m[i])
     wp.atomic_add(err_sum, slot, mi * wp.float64(err))
-    if it[0] == 0:
-        wp.atomic_add(err_sum, ERROR_SLOTS + slot, mi)
+    wp.atomic_add(err_sum, ERROR_SLOTS + slot, mi)
     if ki < 1.0:
         wp.atomic_add(err_sum, 2 * ERROR_SLOTS + slot, mi * wp.float64(res / ki - err))
     wp.atomic_max(err_max, slot, err)
@@ -767,7 +704,6 @@ def pressure_update(
     band: float,
     active: wp.array(dtype=wp.int32),
     cheb: wp.array(dtype=float),
-    it: wp.array(dtype=wp.int32),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
     err_sum: wp.array(dtype=wp.float64),
@@ -803,7 +739,7 @@ def pressure_update(
     gwi = gw[i]
     acc += wp.dot(ai, gwi)
     ki = particle_kappa(gwi, kappa, kappa_wall)
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb, it)
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb)
 
 
 # --- the sweeps with 16-byte records (Solver.packed_gathers) ----------------------------------
@@ -922,7 +858,6 @@ def pressure_update_packed(
     band: float,
     active: wp.array(dtype=wp.int32),
     cheb: wp.array(dtype=float),
-    it: wp.array(dtype=wp.int32),
     count: wp.array(dtype=wp.int32),
     p: wp.array(dtype=float),
     pw: wp.array(dtype=float),
@@ -964,7 +899,7 @@ def pressure_update_packed(
     gwi = gw[i]
     acc += wp.dot(ai, gwi)
     ki = particle_kappa(gwi, kappa, kappa_wall)
-    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb, it)
+    jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb)
     xp[i][3] = pw[i]
 
 
@@ -1090,14 +1025,11 @@ def dt_control_kernel(
 
 
 @wp.func
-def clear_error_slots(lane: int, stride: int, err_sum: wp.array(dtype=wp.float64), err_max: wp.array(dtype=float), mass_row: int):
-    """Zero the error slots q = lane, lane + stride, ... (err_sum's rows and err_max); the mass
-    row (sum m, added by a solve's first sweep only: jacobi_finish) only where ``mass_row`` is 1,
-    at the solve's start."""
+def clear_error_slots(lane: int, stride: int, err_sum: wp.array(dtype=wp.float64), err_max: wp.array(dtype=float)):
+    """Zero the error slots q = lane, lane + stride, ... (err_sum's three rows and err_max)."""
     for q in range(lane, ERROR_SLOTS, stride):
         err_sum[q] = wp.float64(0.0)
-        if mass_row == 1:
-            err_sum[ERROR_SLOTS + q] = wp.float64(0.0)
+        err_sum[ERROR_SLOTS + q] = wp.float64(0.0)
         err_sum[2 * ERROR_SLOTS + q] = wp.float64(0.0)
         err_max[q] = 0.0
 
@@ -1115,7 +1047,7 @@ def pressure_loop_start_kernel(
     """The solve's loop state, and the error slots cleared (one thread per slot, ERROR_SLOTS
     threads: what two memsets did before; each sweep's convergence check clears them again)."""
     k = wp.tid()
-    clear_error_slots(k, ERROR_SLOTS, err_sum, err_max, 1)
+    clear_error_slots(k, ERROR_SLOTS, err_sum, err_max)
     if k == 0:
         it[0] = 0
         flag[0] = 1
@@ -1268,7 +1200,7 @@ def pressure_convergence_kernel(
     res = wp.tile_sum(wp.tile_load(err_sum, shape=ERROR_SLOTS, offset=2 * ERROR_SLOTS))[0]
     emax = wp.tile_max(wp.tile_load(err_max, shape=ERROR_SLOTS))[0]
     # every lane has loaded its slots (the reductions are cooperative): clear them for the next sweep
-    clear_error_slots(lane, wp.block_dim(), err_sum, err_max, 0)
+    clear_error_slots(lane, wp.block_dim(), err_sum, err_max)
     if lane == 0:
         convergence_decide(num, den, res, emax, min_iterations, max_iterations, tolerance, accel_tolerance, dt, it, avg_out, max_out, flag, best, improved, cheb_rho, cheb_start, cheb)
 
@@ -1309,7 +1241,7 @@ def pressure_convergence_serial_kernel(
         den += err_sum[ERROR_SLOTS + q]
         res += err_sum[2 * ERROR_SLOTS + q]
         emax = wp.max(emax, err_max[q])
-    clear_error_slots(0, 1, err_sum, err_max, 0)
+    clear_error_slots(0, 1, err_sum, err_max)
     convergence_decide(num, den, res, emax, min_iterations, max_iterations, tolerance, accel_tolerance, dt, it, avg_out, max_out, flag, best, improved, cheb_rho, cheb_start, cheb)
 
 

@@ -528,7 +528,7 @@ class Solver:
         self._pressure_accel(state, sweep=True, dim=n)
         nl = self.nl
         sweep_args = [state.rho, state.omega, state.gw, state.ap4 if packed else state.a_p, state.rho_adv, state.a_ii, fp, self.dt, cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation,
-                      self.relaxation_band, self.loop_flag, self.cheb_w, self.it]
+                      self.relaxation_band, self.loop_flag, self.cheb_w]
         if packed:
             kernel, head = iisph.pressure_update_packed, [nl.start, nl.end, nl.index, nl.coef, state.xp, state.m]
             sweep_args.append(state.count)
