@@ -292,7 +292,7 @@ def visit_rows(
     base0) within r of xi: the rows of cells along x whose (y, z) square comes within r, each
     trimmed to the chord it needs, x +- sqrt(r^2 - d_yz^2), and read as one run of the sorted
     particles (first[c0] .. first[c1 + 1]).  ``xs``: the (x, h) records in the sorted order
-    (xs[q] = xh[ids[q]], sorted_records_kernel), so a run is read as consecutive records and a
+    (xs[q] = xh[ids[q]], pack_sorted_records_kernel), so a run is read as consecutive records and a
     candidate's particle index ids[q] only where it is a neighbour, instead of ids[q] and then
     xh[ids[q]] per candidate, two dependent loads.  The same candidates, tests and lists as
     through xh (docs/performance.md, session 23).  Returns (k, the candidates visited)."""
@@ -363,10 +363,18 @@ def cells_pass_kernel(
 
 
 @wp.kernel
-def sorted_records_kernel(ids: wp.array(dtype=wp.int32), xh: wp.array(dtype=wp.vec4), xs: wp.array(dtype=wp.vec4)):
-    """xs[q] = xh[ids[q]]: the (x, h) records in a dense grid's sorted order (visit_rows)."""
+def pack_sorted_records_kernel(ids: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3), h: wp.array(dtype=float),
+                               xh: wp.array(dtype=wp.vec4), xs: wp.array(dtype=wp.vec4)):  # fmt: skip
+    """The (x, h) records of a dense grid's build in one pass: xh[j] = (x_j, h_j) as
+    pack_vec3_float_kernel packs them, and the same record at its sorted position, xs[q] for
+    j = ids[q] (visit_rows).  ids is the sort's permutation of the n particles, so every xh[j] is
+    written once."""
     q = wp.tid()
-    xs[q] = xh[ids[q]]
+    j = ids[q]
+    xj = x[j]
+    r = wp.vec4(xj[0], xj[1], xj[2], h[j])
+    xh[j] = r
+    xs[q] = r
 
 
 @wp.kernel
@@ -720,7 +728,7 @@ class NeighbourLists:
             self.scratch = wp.zeros(max(self.capacity * self.stride, 1), dtype=wp.int32, device=self.device)
             #: (x, h) of every particle as one 16-byte record (gather.py), packed by each build
             self.xh = wp.zeros(self.capacity, dtype=wp.vec4, device=self.device)
-            #: the same records in a dense grid's sorted order (sorted_records_kernel, visit_rows)
+            #: the same records in a dense grid's sorted order (pack_sorted_records_kernel, visit_rows)
             self.xs = wp.zeros(self.capacity, dtype=wp.vec4, device=self.device)
         if pair_capacity > self.pair_capacity:
             self.pair_capacity = int(pair_capacity)
@@ -741,19 +749,23 @@ class NeighbourLists:
         dev = self.device
         if n > self.capacity:
             self.reserve(max(n, 2 * self.capacity), max(self.pair_capacity, n * self.pairs_per_particle))
-        launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
-        sorted_ids = levels.box.values if levels is not None and levels.use_dense else grid.values if isinstance(grid, DenseCells) else None
-        if sorted_ids is not None:
-            launch(sorted_records_kernel, dim=n, inputs=[sorted_ids, self.xh], outputs=[self.xs], device=dev)
+        # sorted: the dense grids' sort permutation (their records are packed in both orders)
+        sorted_ids = None
         if levels is not None and levels.use_dense:
-            kernel, head = level_cells_pass_kernel, [levels.box.first, levels.box.values, levels.box.lo, levels.cell_sizes, levels.cells, levels.shape, levels.n_levels, self.xh, self.xs]
+            sorted_ids = levels.box.values
+            kernel, head = level_cells_pass_kernel, [levels.box.first, sorted_ids, levels.box.lo, levels.cell_sizes, levels.cells, levels.shape, levels.n_levels, self.xh, self.xs]
         elif levels is not None:
             kernel, head = levels_pass_kernel, [levels.ids, levels.cells, levels.n_levels, self.xh]
         elif isinstance(grid, DenseCells):
+            sorted_ids = grid.values
             nx, ny, nz = grid.shape
-            kernel, head = cells_pass_kernel, [grid.first, grid.values, grid.lo, grid.cell, nx, ny, nz, self.xh, self.xs, float(h_max)]
+            kernel, head = cells_pass_kernel, [grid.first, sorted_ids, grid.lo, grid.cell, nx, ny, nz, self.xh, self.xs, float(h_max)]
         else:
             kernel, head = grid_pass_kernel, [grid.id, self.xh, float(h_max)]
+        if sorted_ids is None:
+            launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
+        else:
+            launch(pack_sorted_records_kernel, dim=n, inputs=[sorted_ids, x, h], outputs=[self.xh, self.xs], device=dev)
         tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch, self.slice]
         launch(kernel, dim=n, inputs=head + [0, self.start, self.pair_capacity] + tail, device=dev)
         # blocks by atomic allocation, not a prefix scan: the scan's scratch memory is not

@@ -20,7 +20,7 @@ from .launch import launch
 from . import iisph
 from .boundary import enforce_walls, make_tables
 from .gather import pack_vec3_float_kernel
-from .neighbors import DenseCells, LevelGrids, NeighbourLists, dense_key_kernel
+from .neighbors import LEVEL_FACTOR, DenseCells, LevelGrids, NeighbourLists, dense_key_kernel
 from .mesh_boundary import MeshObstacles, density_mesh_walls_kernel, enforce_mesh_walls
 from .particles import ParticleArrays
 from .scene import Scene
@@ -41,8 +41,9 @@ LIST_GROWTH = float(os.environ.get("WARP_ASPH_LIST_GROWTH", "2.0"))  # 1.5: sess
 #: before every sweep, as wp.capture_while)
 SOLVE_BATCH = int(os.environ.get("WARP_ASPH_SOLVE_BATCH", "4"))
 #: the list build uses the size levels' grids (neighbors.LevelGrids) where h_max / h_min exceeds this
-#: (WARP_ASPH_LEVELS_FROM; below it the one grid of cell h_max)
-LEVELS_FROM = float(os.environ.get("WARP_ASPH_LEVELS_FROM", "2.0"))
+#: (WARP_ASPH_LEVELS_FROM; below it the one grid of cell h_max): by default the levels' own factor
+#: (neighbors.LEVEL_FACTOR, 2), where the sizes first span more than one level
+LEVELS_FROM = float(os.environ.get("WARP_ASPH_LEVELS_FROM", str(LEVEL_FACTOR)))
 #: adaptivity stages per spatial reordering (reorder_interval; WARP_ASPH_REORDER_INTERVAL=N: every N-th
 #: stage at every size, the A/B knob).  A reordering is a radix sort and 10 gather / copy launches:
 #: at small sizes its host time is what it costs, at large ones the order it keeps saves more GPU
