@@ -105,19 +105,15 @@ def test_hydrostatic_tank(settled):
         assert np.all((sn["position"] >= lo) & (sn["position"] <= hi))
 
 
-def test_hydrostatic_near_surface_layers(settled, request):
+def test_hydrostatic_near_surface_layers(settled):
     """The issue asks for 5 % below the first layer; checked here for the layers between h and 2 h.
 
-    3-D: expected to fail, not strictly: the layer at 1.1 h is 4.7-5.7 % under rho g d on
-    the 0.5 s average (0.90-0.97 over the snapshots), on the 5 % line itself: which side it
-    lands on depends on float32 rounding (the pair-gradient sweeps, the same system summed
-    with another rounding, settle the start lattice into another packing: 0.947-0.953 over
-    four 0.5 s windows against 0.943-0.947; docs/validation.md).  SPH's kernel truncated at the free surface.
+    3-D: the layer at 1.1 h was 4.7-5.7 % under rho g d with the warm start 0.5 (0.90-0.97 over
+    the snapshots), on the 5 % line itself, and expected to fail; with the 3-D default warm
+    start 0.7 (scene.WARM_START_DEFAULT, session 24) it is 2.6 % under (0.974; docs/validation.md).
     2-D holds (its low layers, 8 % and 4 % under, lie above h: reported by test_hydrostatic_tank).
     """
     dim, scene, sim, H, steps, snaps = settled
-    if dim == 3:
-        request.node.add_marker(pytest.mark.xfail(strict=False, reason="3-D layer at 1.1 h is 4.7-5.7 % under rho g d, on the 5 % line; docs/validation.md"))
     h = sim.state.numpy("h").max()
     rows = _layer_ratios(scene, sim, H, snaps)
     near = [(d, r) for d, r, _, _ in rows if h < d <= 2 * h]
@@ -188,3 +184,23 @@ def test_deep_coarse_tank_at_rest_with_wall_relaxation():
     assert p99 < 0.01 * c and mean < 0.003 * c and vmax < 0.1 * c
     # the exit test admits the relaxed layer's fixed-point error: about 1 % over the tolerance at most
     assert max(errs) <= scene.solver.tolerance * 1.02
+
+
+@pytest.mark.xfail(strict=True, reason="at the default XSPH 0.01 and 5 ms steps the 3-D test tank gains energy instead of settling (docs/validation.md, session 24); XSPH 0.05 or dt_max 1 ms settles it")
+def test_low_viscosity_3d_tank_at_rest():
+    """The 3-D test tank at the scene default viscosity (XSPH 0.01) instead of 0.25.
+
+    Measured (CPU, session 24): its kinetic energy grows from 0.04 J at 0.25 s to 0.34 J at 2 s
+    while its potential energy rises too (energy is put in, not released by the start lattice
+    settling): p99 speed 0.5 sqrt(g H), the fastest particles on the floor.  With dt_max = 1 ms
+    it settles (0.014 J at 2 s), with 2.5 ms it stays at 0.14 J; with XSPH 0.05 it settles
+    (0.008 J), with tolerance 0.01 %, density_relaxation 0.3 or wall_density_relaxation 0.5 it
+    does not."""
+    doc, H, _ = _tank(3)
+    doc["fluid"]["viscosity"] = 0.01
+    sim = Simulation(parse_scene(doc), device=DEVICE)
+    sim.advance(2.0)
+    v = np.linalg.norm(sim.particles()["velocity"], axis=1)
+    c = np.sqrt(G * H)
+    print(f"XSPH 0.01 at 2 s: p99 {np.percentile(v, 99):.4f} m/s, mean {v.mean():.4f} m/s (c = {c:.3f} m/s)")
+    assert np.percentile(v, 99) < 0.01 * c and v.mean() < 0.003 * c

@@ -31,6 +31,11 @@ class SceneError(ValueError):
         self.problem = problem
 
 
+#: [solver] warm_start when the scene leaves it out, per dimension (SolverConfig.warm_start);
+#: WARP_ASPH_WARM_3D overrides the 3-D value for A/B runs (benchmarks, device calls)
+WARM_START_DEFAULT = {2: 0.5, 3: float(os.environ.get("WARP_ASPH_WARM_3D", "0.7"))}
+
+
 @dataclass
 class Box:
     min: tuple[float, ...]
@@ -184,8 +189,13 @@ class SolverConfig:
     ahead, 49 % at the finest spacing (H200 suite, docs/performance.md, session 20)"""
     warm_start: float = 0.5
     """initial pressure of a step as a fraction of the previous step's (SPEC 5, Ihmsen et al.).
-    1.0 takes 31 % fewer iterations on the dam break but the hydrostatic tanks no longer
-    come to rest (docs/performance.md)"""
+    Default 0.5 in 2-D (the SPEC's 1/2) and 0.7 in 3-D (WARM_START_DEFAULT; this dataclass field
+    is the 2-D value).  Measured (CPU, docs/validation.md "Warm start in 3-D", session 24): in
+    3-D 0.7 takes 22 % fewer sweeps on the 20 k dam break (6.19 -> 4.83 per step, the front within
+    0.3 %) and 30-36 % fewer in tanks 8-30 particles deep, which settle as with 0.5; 0.8 leaves
+    the 3-D test tank moving (p99 0.14 sqrt(g H)).  In 2-D already 0.6 leaves the test tank
+    moving (p99 0.015 sqrt(g H) against 0.002).  1.0 takes 31 % fewer iterations on the 2-D dam
+    break but the hydrostatic tanks no longer come to rest (docs/performance.md)"""
     density_relaxation: float = 1.0
     """kappa: share of the current density error the pressure removes within one step
     (source term rho_i - (1 - kappa) clamp(rho_i - rho_0, +-5 tolerances) + dt div v, after
@@ -572,7 +582,7 @@ def parse_scene(doc: dict, path: Path | None = None) -> Scene:
         max_iterations=_number(sv, "max_iterations", "solver", 100, positive=True, integer=True),
         min_iterations=_number(sv, "min_iterations", "solver", 2, positive=True, integer=True),
         relaxation=_number(sv, "relaxation", "solver", 0.5, positive=True),
-        warm_start=_number(sv, "warm_start", "solver", 0.5, nonneg=True),
+        warm_start=_number(sv, "warm_start", "solver", WARM_START_DEFAULT[dim], nonneg=True),
         density_relaxation=_number(sv, "density_relaxation", "solver", SolverConfig.density_relaxation, positive=True),
         wall_density_relaxation=_number(sv, "wall_density_relaxation", "solver", SolverConfig.wall_density_relaxation, positive=True),
         cfl=_number(sv, "cfl", "solver", SolverConfig.cfl, positive=True),
