@@ -31,11 +31,6 @@ class SceneError(ValueError):
         self.problem = problem
 
 
-#: [solver] warm_start when the scene leaves it out, per dimension (SolverConfig.warm_start);
-#: WARP_ASPH_WARM_3D overrides the 3-D value for A/B runs (benchmarks, device calls)
-WARM_START_DEFAULT = {2: 0.5, 3: float(os.environ.get("WARP_ASPH_WARM_3D", "0.7"))}
-
-
 @dataclass
 class Box:
     min: tuple[float, ...]
@@ -259,6 +254,11 @@ class SolverConfig:
     """use Omega of SPEC (7); false (default) sets Omega = 1.  With h from the mass alone
     (SPEC 1 with rho_0) dh/drho = 0, and the measured hydrostatic pressure is closer to
     rho_0 g d without it (docs/validation.md: 2-D 0.95-0.98 with, 0.99-1.02 without)."""
+
+
+#: [solver] warm_start when the scene leaves it out, per dimension: the field's own default in 2-D,
+#: 0.7 in 3-D (SolverConfig.warm_start); WARP_ASPH_WARM_3D overrides the 3-D value for A/B runs
+WARM_START_DEFAULT = {2: SolverConfig.warm_start, 3: float(os.environ.get("WARP_ASPH_WARM_3D", "0.7"))}
 
 
 @dataclass
