@@ -230,6 +230,27 @@ def test_diverged_pressure_solve_stops_the_run(tmp_path, capsys):
     assert summary["status"] == "failed" and "diverged" in summary["error"]
 
 
+@pytest.mark.filterwarnings("ignore:neighbour lists overflowed")
+def test_stalled_solve_at_dt_min_stops_the_run(tmp_path, capsys):
+    """The same diverging tank in 0.02 s frames: the step halves after each unconverged solve and
+    reaches dt_min (1e-6 s) within the first frame, which it would then have crawled through
+    for 20,000 steps.  After solver.STALL_STEPS such steps at dt_min the loop stops and the run
+    fails naming the stall (before session 25 it went on: the 2-D test tank at tolerance 0.001 %
+    froze at dt_min within 30 steps)."""
+    scene = _deep_tank(tmp_path, 1.0, 50)
+    t0 = time.perf_counter()
+    rc = main(["run", str(scene), "--device", "cpu", "--quiet"])
+    assert rc == 3
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("Warp")]
+    assert len(err) == 1, err
+    assert "pressure solve diverged and stalled" in err[0] and "dt_min" in err[0] and "frame 1," in err[0] and "solver.tolerance" in err[0], err[0]
+    assert time.perf_counter() - t0 < 120.0
+    out = tmp_path / "deep"
+    assert [r["frame"] for r in metrics(out)] == [0]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and "stalled" in summary["error"]
+
+
 def test_relaxation_08_deep_tank_holds(tmp_path):
     """The scene whose solve diverged at relaxation 0.8 before session 11 (average density error 7,720 %
     in its third step): with the best iterate kept and the divergence stop, every frame ends within

@@ -1343,15 +1343,23 @@ def end_step_kernel(
     avg: wp.array(dtype=float),
     mx: wp.array(dtype=float),
     record_capacity: int,
+    max_iterations: int,
+    dt_stall: float,
+    stall_steps: int,
     t: wp.array(dtype=wp.float64),
     rec_count: wp.array(dtype=wp.int32),
     rec_dt: wp.array(dtype=float),
     rec_it: wp.array(dtype=wp.int32),
     rec_avg: wp.array(dtype=float),
     rec_max: wp.array(dtype=float),
+    stalled: wp.array(dtype=wp.int32),
     flag: wp.array(dtype=wp.int32),
 ):
-    """t += dt (exactly t_end on the last step), record the step's statistics, continue while t < t_end."""
+    """t += dt (exactly t_end on the last step), record the step's statistics, continue while t < t_end.
+
+    stalled counts the consecutive steps at dt_min (dt <= dt_stall) whose solve stopped at
+    max_iterations; at stall_steps the loop stops (solver.STALL_STEPS: the step cannot shorten
+    further, so the run would crawl on at dt_min)."""
     tn = t[0] + wp.float64(dt[0])
     if last[0] == 1:
         tn = t_end[0]
@@ -1368,5 +1376,11 @@ def end_step_kernel(
         go = 1
     a = avg[0]
     if not wp.isfinite(a):
+        go = 0
+    c = int(0)
+    if it[0] >= max_iterations and dt[0] <= dt_stall:
+        c = stalled[0] + 1
+    stalled[0] = c
+    if c >= stall_steps:
         go = 0
     flag[0] = go

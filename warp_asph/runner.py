@@ -42,6 +42,7 @@ import numpy as np
 from .checkpoint import CHECKPOINT_NAME, Checkpoint, checked_scene_doc, read_checkpoint, write_checkpoint
 from .scene import Scene
 from .simulation import Simulation
+from .solver import STALL_STEPS, stalled
 from .usd import LARGE_SINGLE_LAYER_BYTES, FrameWriter, NullWriter, estimated_single_layer_bytes, make_writer
 
 #: exit code of a run stopped by Ctrl-C (128 + SIGINT, the shell's convention)
@@ -302,16 +303,25 @@ def check_state(sim: Simulation, parts: dict, frame: int, steps=()) -> None:
             f"the pressure solve diverged: average density error {100 * worst:.3g} % in a step "
             f"(tolerance {100 * tol:.3g} %) at {where}; a smaller solver.cfl or solver.relaxation may hold"
         )
+    cap = sim.scene.solver.max_iterations
+    if stalled(steps, sim.scene.solver):
+        # the loop stopped before the frame's end (solver.STALL_STEPS): the step is at dt_min
+        # and still no solve converges, so nothing but a changed scene lets the run go on
+        raise SimulationFailure(
+            f"the pressure solve diverged and stalled: the last {STALL_STEPS} steps before {where} were at dt_min "
+            f"{sim.scene.solver.dt_min:g} s and each stopped at max_iterations {cap}; "
+            f"a larger solver.tolerance, or a smaller solver.cfl or solver.relaxation, may hold"
+        )
     # a solve that diverges hands back its best iterate and halves the next step
     # (iisph.pressure_convergence_kernel), so a run that cannot converge does not blow up: it
     # crawls at dt_min with every solve at max_iterations (relaxation 1.0 on a deep tank:
-    # 20,000 steps per 0.02 s frame).  A frame of only such steps stops it.
-    cap = sim.scene.solver.max_iterations
+    # 20,000 steps per 0.02 s frame).  A frame of only such steps stops it, and so does a stall
+    # at dt_min (above; the device loop stops there).
     if len(steps) >= UNCONVERGED_STEPS and all(s.iterations >= cap for s in steps):
         raise SimulationFailure(
             f"the pressure solve diverged: none of the {len(steps)} steps before {where} converged "
             f"(each stopped at max_iterations {cap}); "
-            f"a smaller solver.cfl or solver.relaxation may hold"
+            f"a larger solver.tolerance, or a smaller solver.cfl or solver.relaxation, may hold"
         )
     bad = ~(np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1))
     if np.any(bad):

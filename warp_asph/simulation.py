@@ -18,7 +18,7 @@ from .scene import Scene, shape_velocity
 from .emitters import Sources
 from .hydrostatic import hydrostatic_pressure
 from .mesh_boundary import inside_mesh, remove_inside
-from .solver import Model, Solver, StepStats, lattice_spacing_over_h
+from .solver import Model, Solver, StepStats, lattice_spacing_over_h, stalled
 
 #: initial particle capacity of an adaptive scene, as a multiple of its seeded particles
 ADAPTIVE_CAPACITY = 2
@@ -343,7 +343,9 @@ class Simulation:
         return stats
 
     def advance(self, seconds: float) -> list[StepStats]:
-        """Advance by ``seconds`` of simulated time, landing exactly on the end.
+        """Advance by ``seconds`` of simulated time, landing exactly on the end; it stops before the
+        end on a non-finite density error or a stall at dt_min (solver.STALL_STEPS), which
+        runner.check_state reports.
 
         Without host-side stages (no adaptivity, emitters or outflows) the steps run as one device loop
         (Solver.advance_to: a CUDA graph on the GPU, no host synchronisation per step).
@@ -360,8 +362,8 @@ class Simulation:
         while self.time < t_end - eps:
             st = self.step(dt_limit=t_end - self.time)
             out.append(st)
-            if not math.isfinite(st.avg_density_error):
-                break
+            if not math.isfinite(st.avg_density_error) or stalled(out, self.scene.solver):
+                break  # runner.check_state names it
         if abs(self.time - t_end) < eps:
             self.time = t_end
         return out

@@ -31,6 +31,12 @@ WALL_MARGIN = 0.2
 
 #: steps recorded per advance_to call (the loop returns to the host when full and is relaunched)
 RECORD_CAPACITY = 4096
+#: a run whose pressure solve stopped at max_iterations in this many consecutive steps, each at
+#: dt_min, has stalled: the step control cannot shorten the step further (it halves it after such
+#: a solve, iisph.dt_control_kernel), so the loop stops there (iisph.end_step_kernel) instead of
+#: crawling on.  Measured (session 25): the 2-D test tank at tolerance 0.001 % reached dt_min
+#: within 30 steps and would then have taken 20,000 steps of 2,000 sweeps per 0.02 s frame.
+STALL_STEPS = 10
 
 
 #: advance_to sizes the neighbour lists for the frame: at least LIST_HEADROOM x the pairs at its
@@ -57,6 +63,20 @@ if REORDER_INTERVAL is not None and REORDER_INTERVAL < 1:
 #: below this many particles the stage reorders every REORDER_INTERVAL_SMALL-th stage, from it on every stage
 REORDER_EVERY_STAGE_FROM = 100_000
 REORDER_INTERVAL_SMALL = 8
+
+
+def stall_dt(dt_min: float) -> float:
+    """The step length at or below which a step counts as at dt_min (float32 steps, STALL_STEPS)."""
+    return dt_min * (1.0 + 1.0e-4)
+
+
+def stalled(steps, cfg) -> bool:
+    """True when the last STALL_STEPS steps all stopped at max_iterations at dt_min (the host's
+    form of iisph.end_step_kernel's stop; Simulation.advance and runner.check_state)."""
+    if len(steps) < STALL_STEPS:
+        return False
+    lim = stall_dt(cfg.dt_min)
+    return all(s.iterations >= cfg.max_iterations and s.dt <= lim for s in steps[-STALL_STEPS:])
 
 
 def reorder_interval(n: int) -> int:
@@ -187,6 +207,8 @@ class Solver:
         #: warm_start (iisph.dt_control_kernel sets it after each solve)
         self.warm = wp.array([1.0], dtype=float, device=dev)
         self.step_flag = wp.zeros(1, dtype=wp.int32, device=dev)
+        #: consecutive steps at dt_min whose solve stopped at max_iterations (STALL_STEPS)
+        self.stalled = wp.zeros(1, dtype=wp.int32, device=dev)
         self.rec_count = wp.zeros(1, dtype=wp.int32, device=dev)
         self.rec_dt = wp.zeros(RECORD_CAPACITY, dtype=float, device=dev)
         self.rec_it = wp.zeros(RECORD_CAPACITY, dtype=wp.int32, device=dev)
@@ -686,8 +708,9 @@ class Solver:
         launch(
             iisph.end_step_kernel,
             dim=1,
-            inputs=[self.dt, self.dt_last, self.t_end, self._eps, self.it, self.err_avg, self.err_last_max, RECORD_CAPACITY],
-            outputs=[self.t, self.rec_count, self.rec_dt, self.rec_it, self.rec_avg, self.rec_max, self.step_flag],
+            inputs=[self.dt, self.dt_last, self.t_end, self._eps, self.it, self.err_avg, self.err_last_max, RECORD_CAPACITY,
+                    cfg.max_iterations, stall_dt(cfg.dt_min), STALL_STEPS],
+            outputs=[self.t, self.rec_count, self.rec_dt, self.rec_it, self.rec_avg, self.rec_max, self.stalled, self.step_flag],
             device=dev,
         )
 
@@ -760,6 +783,8 @@ class Solver:
                 warnings.warn(f"neighbour lists overflowed by {cut} pairs before t = {time:.6g} s; capacity doubled", RuntimeWarning)
             if k == 0 or (k and not np.isfinite(avgs[-1])):
                 break
+            if stalled(out, self.model.scene.solver):
+                break  # end_step_kernel stopped the loop (STALL_STEPS): runner.check_state reports it
         return time, out
 
     def reorder_particles(self, state: ParticleArrays) -> None:
