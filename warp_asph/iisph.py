@@ -74,6 +74,14 @@ DIVERGENCE_MIN_ITERATIONS = wp.constant(10)
 #: the pairing repulsion of advect_kernel moves a particle by at most this share of its
 #: support radius per step
 PAIRING_MAX_SHIFT = wp.constant(0.05)
+#: the walls' share of the density rate, WALL_RATE x v_i . gw_i (SPEC 6; 1 = the rate of the
+#: wall integral rho_0 lambda(x_i) itself).  The wall force is -2 P_i gw_i (the mirrored
+#: pressure), so with 1 the pressure step is an oblique projection: the force is not the adjoint
+#: of the divergence the solve zeroes, and it can put kinetic energy in (docs/validation.md, "The
+#: walls' two factors", session 25: 2 makes the pair adjoint and brings the 2-D deep tank and the
+#: low-viscosity tanks to rest, but moves the 2-D dam-break front to +5.4 % and trips five other
+#: tests; not the default).  WARP_ASPH_WALL_RATE sets it for A/B runs.
+WALL_RATE = wp.constant(float(os.environ.get("WARP_ASPH_WALL_RATE", "1.0")))
 
 
 @wp.struct
@@ -552,7 +560,7 @@ def iisph_setup(
         if pair_mode == 2:
             pair_coef[k] = cf
     gwi = gw[i]
-    div += wp.dot(vi, gwi)
+    div += WALL_RATE * wp.dot(vi, gwi)
     om = omega[i]
     rho_i = rho[i]
     dti = dt[0]
@@ -561,7 +569,7 @@ def iisph_setup(
     rho_adv[i] = rho_i - (1.0 - ki) * wp.clamp(rho_i - rho0, -band, band) + dti * div / om
     c = 1.0 / (rho_i * rho_i * om)
     d_i = -c * (sum_grad + 2.0 * gwi)
-    a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + gwi) - c * qi[3] * sum_grad2)
+    a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + WALL_RATE * gwi) - c * qi[3] * sum_grad2)
     p0 = warm_start[0] * p[i]
     p[i] = p0
     P0 = pressure_term(p0, rho_i, om)
@@ -737,7 +745,7 @@ def pressure_update(
             if r < hij:
                 acc += m[j] * wp.dot(ai - a_p[j], kernel_grad_w(xij, r, hij, fp.dim))
     gwi = gw[i]
-    acc += wp.dot(ai, gwi)
+    acc += WALL_RATE * wp.dot(ai, gwi)
     ki = particle_kappa(gwi, kappa, kappa_wall)
     jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb)
 
@@ -897,7 +905,7 @@ def pressure_update_packed(
         acc += update_term(ai, xi, gather16(ap4, j), gather16(xp, j), pair_coef[k])
         k += LIST_SLICE
     gwi = gw[i]
-    acc += wp.dot(ai, gwi)
+    acc += WALL_RATE * wp.dot(ai, gwi)
     ki = particle_kappa(gwi, kappa, kappa_wall)
     jacobi_finish(i, acc, m, rho, omega, rho_adv, a_ii, fp, dt, relaxation, ki, band, p, pw, err_sum, err_max, p_prev, cheb)
     xp[i][3] = pw[i]
