@@ -162,7 +162,9 @@ def test_deep_coarse_tank_at_rest():
 
 @pytest.mark.xfail(strict=True, reason="the default one-step density correction keeps a deep tank jittering; docs/validation.md (wall_density_relaxation = 0.5 settles it)")
 def test_deep_coarse_tank_at_rest_with_default_solver():
-    """The same tank with the default density_relaxation = 1: the floor layer jitters (p99 0.36-0.49 m/s at 1 s in two runs)."""
+    """The same tank with the default density_relaxation = 1: the floor layer jitters (p99 0.36-0.49 m/s at 1 s in two runs).
+    With the adjoint wall pair (WARP_ASPH_WALL_RATE=2, or 1.5) it is at rest, p99 0.012-0.014 m/s
+    (session 25, docs/validation.md "The walls' two factors"; not the default)."""
     scene = _deep_tank()
     sim = Simulation(scene, device=DEVICE)
     sim.advance(1.0)
@@ -195,7 +197,10 @@ def test_low_viscosity_3d_tank_at_rest():
     settling): p99 speed 0.5 sqrt(g H), the fastest particles on the floor.  With dt_max = 1 ms
     it settles (0.014 J at 2 s), with 2.5 ms it stays at 0.14 J; with XSPH 0.05 it settles
     (0.008 J), with tolerance 0.01 %, density_relaxation 0.3 or wall_density_relaxation 0.5 it
-    does not."""
+    does not.  The cause (session 25, docs/validation.md "The walls' two factors"): the wall force
+    -2 P_i gw_i is not the adjoint of the wall's density rate v_i . gw_i, so the pressure step
+    can add energy; with the adjoint pair (WARP_ASPH_WALL_RATE=2) the energy falls (0.023 ->
+    0.014 J over 0.25-2 s) but p99 is still 0.10 sqrt(g H) at 2 s."""
     doc, H, _ = _tank(3)
     doc["fluid"]["viscosity"] = 0.01
     sim = Simulation(parse_scene(doc), device=DEVICE)
