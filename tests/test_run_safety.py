@@ -251,6 +251,17 @@ def test_stalled_solve_at_dt_min_stops_the_run(tmp_path, capsys):
     assert summary["status"] == "failed" and "stalled" in summary["error"]
 
 
+@pytest.mark.filterwarnings("ignore:neighbour lists overflowed")
+def test_stalled_advance_warns_api_callers(tmp_path):
+    """Simulation.advance stops early on the stall and says so (the CLI turns it into a failed run)."""
+    from warp_asph import Simulation, load_scene
+
+    sim = Simulation(load_scene(_deep_tank(tmp_path, 1.0, 50)), device="cpu")
+    with pytest.warns(RuntimeWarning, match="pressure solve stalled"):
+        steps = sim.advance(0.02)
+    assert sim.time < 0.02 and all(s.iterations >= sim.scene.solver.max_iterations for s in steps[-10:])
+
+
 def test_relaxation_08_deep_tank_holds(tmp_path):
     """The scene whose solve diverged at relaxation 0.8 before session 11 (average density error 7,720 %
     in its third step): with the best iterate kept and the divergence stop, every frame ends within

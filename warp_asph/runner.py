@@ -35,13 +35,14 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from .checkpoint import CHECKPOINT_NAME, Checkpoint, checked_scene_doc, read_checkpoint, write_checkpoint
 from .scene import Scene
-from .simulation import Simulation
+from .simulation import Simulation, StallWarning
 from .solver import STALL_STEPS, stalled
 from .usd import LARGE_SINGLE_LAYER_BYTES, FrameWriter, NullWriter, estimated_single_layer_bytes, make_writer
 
@@ -479,7 +480,10 @@ def _frame_loop(scene, sim, out, *, n_frames, end_time, scene_doc, rows, start_f
                     break
                 t0 = time.perf_counter()
                 target = min(frame / fps, end_time)
-                steps = sim.advance(target - sim.time)
+                with warnings.catch_warnings():
+                    # check_state below fails the run with its one line instead
+                    warnings.simplefilter("ignore", StallWarning)
+                    steps = sim.advance(target - sim.time)
                 parts = sim.particles()
                 try:
                     check_state(sim, parts, frame, steps)

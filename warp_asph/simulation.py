@@ -24,6 +24,10 @@ from .solver import Model, Solver, StepStats, lattice_spacing_over_h, stalled
 ADAPTIVE_CAPACITY = 2
 
 
+class StallWarning(RuntimeWarning):
+    """Simulation.advance stopped before its end: the pressure solve stalled at dt_min (solver.STALL_STEPS)."""
+
+
 @functools.lru_cache(maxsize=None)
 def lattice_density_factor(dim: int, eta: float) -> float:
     """S such that a particle on a regular lattice of spacing dx and mass rho_0 dx^d / S has density rho_0.
@@ -357,6 +361,7 @@ class Simulation:
             self.time = t_end if abs(t - t_end) < eps else t
             self.step_count += len(out)
             self.history.extend(out)
+            self._warn_if_stalled(out, t_end)
             return out
         out = []
         while self.time < t_end - eps:
@@ -366,7 +371,20 @@ class Simulation:
                 break  # runner.check_state names it
         if abs(self.time - t_end) < eps:
             self.time = t_end
+        self._warn_if_stalled(out, t_end)
         return out
+
+    def _warn_if_stalled(self, out: list[StepStats], t_end: float) -> None:
+        """A RuntimeWarning for API callers when advance stopped early on a stall (the CLI fails the run)."""
+        if self.time < t_end and stalled(out, self.scene.solver):
+            import warnings
+
+            cfg = self.scene.solver
+            warnings.warn(StallWarning(
+                f"advance stopped at t = {self.time:.6g} s of {t_end:.6g} s: the pressure solve stalled "
+                f"(the last steps at dt_min {cfg.dt_min:g} s, each at max_iterations {cfg.max_iterations})"),
+                stacklevel=3,
+            )
 
     # ------------------------------------------------------------------
     def particles(self) -> dict[str, np.ndarray]:
