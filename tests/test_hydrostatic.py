@@ -188,6 +188,31 @@ def test_deep_coarse_tank_at_rest_with_wall_relaxation():
     assert max(errs) <= scene.solver.tolerance * 1.02
 
 
+@pytest.mark.xfail(strict=True, reason="the wall force and the wall's density rate are not adjoint (docs/validation.md, \"The walls' two factors\"): at XSPH 0.01 and 5 ms steps the 3-D test tank gains energy")
+def test_low_viscosity_3d_tank_loses_energy():
+    """The defect itself: the 3-D test tank at XSPH 0.01 must lose energy once its start lattice has
+    begun to settle, as with 1 ms steps.  Measured by this test (CPU, session 25), kinetic energy at
+    0.25 s and 2 s: 0.040 -> 0.324 J, PE +0.095 J, at 5 ms steps (the default: fails); 0.023 ->
+    0.013 J, PE -0.092 J, with the adjoint wall pair (WARP_ASPH_WALL_RATE=2: passes).  With
+    dt_max 1 ms (a driver, not this test) 0.110 -> 0.015 J."""
+    doc, H, _ = _tank(3)
+    doc["fluid"]["viscosity"] = 0.01
+    sim = Simulation(parse_scene(doc), device=DEVICE)
+
+    def energy():
+        p = sim.particles()
+        m = p["mass"].astype(np.float64)
+        return float((0.5 * m * (p["velocity"].astype(np.float64) ** 2).sum(1)).sum()), float((m * G * p["position"][:, 1]).sum())
+
+    _, pe0 = energy()
+    sim.advance(0.25)
+    ke1, _ = energy()
+    sim.advance(1.75)
+    ke2, pe2 = energy()
+    print(f"XSPH 0.01: KE {ke1:.4f} J at 0.25 s, {ke2:.4f} J at 2 s; PE {pe2 - pe0:+.4f} J against t = 0")
+    assert ke2 < ke1 and pe2 - pe0 < 0.0
+
+
 @pytest.mark.xfail(strict=True, reason="at the default XSPH 0.01 and 5 ms steps the 3-D test tank gains energy instead of settling (docs/validation.md, session 24); XSPH 0.05 or dt_max 1 ms settles it")
 def test_low_viscosity_3d_tank_at_rest():
     """The 3-D test tank at the scene default viscosity (XSPH 0.01) instead of 0.25.
