@@ -13,8 +13,8 @@ velocity that moves the particles (x += dt v_new):
     dKE + dPE = sum_(k != gravity) W_k - 1/2 sum_i m_i |v_new,i - v_old,i|^2
 
 (the last term: v . dv = d(v^2/2) + |dv|^2 / 2, the symplectic Euler kick's own loss).  The
-accelerations: the pressure's fluid pairs (SPEC 8's sum over j), its wall term -2 P_i gw_i
-(SPEC 6, the mirrored pressure; iisph.py), the explicit wall support a_wall = -lambda_i g, XSPH
+accelerations: the pressure's fluid pairs (SPEC 8's sum over j), its wall term -WALL_PRESSURE P_i gw_i
+(SPEC 6, the mirrored pressure, 2; iisph.py), the explicit wall support a_wall = -lambda_i g, XSPH
 with the pairing term, and the geometric wall clamp (boundary.enforce_walls).  A conservative
 scheme at rest has the pressure terms' sum near zero; docs/validation.md ("The tank's energy
 budget", session 25) has what it shows.  Reads every array to the host each step: CPU-sized tanks.
@@ -55,6 +55,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
 
     from warp_asph import Simulation
+    from warp_asph.iisph import WALL_PRESSURE
     from warp_asph.scene import parse_scene
 
     doc = tank(args.dim, args.viscosity)
@@ -86,7 +87,7 @@ def main(argv=None) -> None:
         dt = s.dt
         sweeps.append(s.iterations)
         m, va, ap_, gw, P, v1, lam = (host(a) for a in (st.m, st.v_adv, st.a_p, st.gw, st.pw, st.v, st.lam))
-        a_wall_p = -2.0 * P[:, None] * gw  # SPEC 6's mirrored pressure, as iisph.pressure_accel
+        a_wall_p = -float(WALL_PRESSURE) * P[:, None] * gw  # SPEC 6's mirrored pressure, as iisph.pressure_accel
         support = -lam[:, None] * g[None, :]  # iisph.advect_kernel's a_wall
         other = (va - v0) / dt - g[None, :] - support  # XSPH and the pairing term
 

@@ -188,13 +188,10 @@ def test_deep_coarse_tank_at_rest_with_wall_relaxation():
     assert max(errs) <= scene.solver.tolerance * 1.02
 
 
-@pytest.mark.xfail(strict=True, reason="the wall force and the wall's density rate are not adjoint (docs/validation.md, \"The walls' two factors\"): at XSPH 0.01 and 5 ms steps the 3-D test tank gains energy")
-def test_low_viscosity_3d_tank_loses_energy():
-    """The defect itself: the 3-D test tank at XSPH 0.01 must lose energy once its start lattice has
-    begun to settle, as with 1 ms steps.  Measured by this test (CPU, session 25), kinetic energy at
-    0.25 s and 2 s: 0.040 -> 0.324 J, PE +0.095 J, at 5 ms steps (the default: fails); 0.023 ->
-    0.013 J, PE -0.092 J, with the adjoint wall pair (WARP_ASPH_WALL_RATE=2: passes).  With
-    dt_max 1 ms (a driver, not this test) 0.110 -> 0.015 J."""
+@pytest.fixture(scope="module")
+def low_viscosity_3d():
+    """The 3-D test tank at the scene default viscosity (XSPH 0.01) instead of 0.25, run once for the
+    two tests below: (KE at 0.25 s, KE at 2 s, PE at 2 s against t = 0, speeds at 2 s, H)."""
     doc, H, _ = _tank(3)
     doc["fluid"]["viscosity"] = 0.01
     sim = Simulation(parse_scene(doc), device=DEVICE)
@@ -209,12 +206,24 @@ def test_low_viscosity_3d_tank_loses_energy():
     ke1, _ = energy()
     sim.advance(1.75)
     ke2, pe2 = energy()
-    print(f"XSPH 0.01: KE {ke1:.4f} J at 0.25 s, {ke2:.4f} J at 2 s; PE {pe2 - pe0:+.4f} J against t = 0")
-    assert ke2 < ke1 and pe2 - pe0 < 0.0
+    v = np.linalg.norm(sim.particles()["velocity"], axis=1)
+    return ke1, ke2, pe2 - pe0, v, H
+
+
+@pytest.mark.xfail(strict=True, reason="the wall force and the wall's density rate are not adjoint (docs/validation.md, \"The walls' two factors\"): at XSPH 0.01 and 5 ms steps the 3-D test tank gains energy")
+def test_low_viscosity_3d_tank_loses_energy(low_viscosity_3d):
+    """The defect itself: the 3-D test tank at XSPH 0.01 must lose energy once its start lattice has
+    begun to settle, as with 1 ms steps.  Measured by this test (CPU, session 25), kinetic energy at
+    0.25 s and 2 s: 0.040 -> 0.324 J, PE +0.095 J, at 5 ms steps (the default: fails); 0.023 ->
+    0.013 J, PE -0.092 J, with the adjoint wall pair (WARP_ASPH_WALL_RATE=2: passes).  With
+    dt_max 1 ms (a driver, not this test) 0.110 -> 0.015 J."""
+    ke1, ke2, dpe, _, _ = low_viscosity_3d
+    print(f"XSPH 0.01: KE {ke1:.4f} J at 0.25 s, {ke2:.4f} J at 2 s; PE {dpe:+.4f} J against t = 0")
+    assert ke2 < ke1 and dpe < 0.0
 
 
 @pytest.mark.xfail(strict=True, reason="at the default XSPH 0.01 and 5 ms steps the 3-D test tank gains energy instead of settling (docs/validation.md, session 24); XSPH 0.05 or dt_max 1 ms settles it")
-def test_low_viscosity_3d_tank_at_rest():
+def test_low_viscosity_3d_tank_at_rest(low_viscosity_3d):
     """The 3-D test tank at the scene default viscosity (XSPH 0.01) instead of 0.25.
 
     Measured (CPU, session 24): its kinetic energy grows from 0.04 J at 0.25 s to 0.34 J at 2 s
@@ -226,11 +235,7 @@ def test_low_viscosity_3d_tank_at_rest():
     -2 P_i gw_i is not the adjoint of the wall's density rate v_i . gw_i, so the pressure step
     can add energy; with the adjoint pair (WARP_ASPH_WALL_RATE=2) the energy falls (0.023 ->
     0.014 J over 0.25-2 s) but p99 is still 0.10 sqrt(g H) at 2 s."""
-    doc, H, _ = _tank(3)
-    doc["fluid"]["viscosity"] = 0.01
-    sim = Simulation(parse_scene(doc), device=DEVICE)
-    sim.advance(2.0)
-    v = np.linalg.norm(sim.particles()["velocity"], axis=1)
+    _, _, _, v, H = low_viscosity_3d
     c = np.sqrt(G * H)
     print(f"XSPH 0.01 at 2 s: p99 {np.percentile(v, 99):.4f} m/s, mean {v.mean():.4f} m/s (c = {c:.3f} m/s)")
     assert np.percentile(v, 99) < 0.01 * c and v.mean() < 0.003 * c

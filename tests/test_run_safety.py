@@ -262,6 +262,26 @@ def test_stalled_advance_warns_api_callers(tmp_path):
     assert sim.time < 0.02 and all(s.iterations >= sim.scene.solver.max_iterations for s in steps[-10:])
 
 
+def test_stall_count_carries_over_calls(tmp_path):
+    """The stall run is counted over every step, not per call: a stall that straddles two frames
+    (or two advance calls) is seen whole, and one converged step ends it."""
+    from warp_asph import Simulation, load_scene
+    from warp_asph.solver import STALL_STEPS, StepStats
+
+    sim = Simulation(load_scene(_deep_tank(tmp_path, 0.5, 50)), device="cpu")
+    cfg = sim.scene.solver
+    capped = StepStats(cfg.dt_min, cfg.max_iterations, 0.01, 0.1)
+    solver = sim.solver
+    solver._count_stalls([capped] * (STALL_STEPS - 4))
+    assert not solver.stalled
+    solver._count_stalls([capped] * 4)
+    assert solver.stalled
+    solver._count_stalls([StepStats(cfg.dt_min, 3, 0.0005, 0.01)])
+    assert not solver.stalled
+    solver._count_stalls([StepStats(2 * cfg.dt_min, cfg.max_iterations, 0.01, 0.1)] * STALL_STEPS)
+    assert not solver.stalled  # steps the control can still halve are not a stall
+
+
 def test_relaxation_08_deep_tank_holds(tmp_path):
     """The scene whose solve diverged at relaxation 0.8 before session 11 (average density error 7,720 %
     in its third step): with the best iterate kept and the divergence stop, every frame ends within

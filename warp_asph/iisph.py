@@ -74,13 +74,16 @@ DIVERGENCE_MIN_ITERATIONS = wp.constant(10)
 #: the pairing repulsion of advect_kernel moves a particle by at most this share of its
 #: support radius per step
 PAIRING_MAX_SHIFT = wp.constant(0.05)
+#: the wall's pressure force -WALL_PRESSURE P_i gw_i: the particle's own pressure mirrored onto the
+#: wall (SPEC 6), once as P_i and once as the mirrored neighbour's P_j = P_i
+WALL_PRESSURE = wp.constant(2.0)
 #: the walls' share of the density rate, WALL_RATE x v_i . gw_i (SPEC 6; 1 = the rate of the
-#: wall integral rho_0 lambda(x_i) itself).  The wall force is -2 P_i gw_i (the mirrored
-#: pressure), so with 1 the pressure step is an oblique projection: the force is not the adjoint
-#: of the divergence the solve zeroes, and it can put kinetic energy in (docs/validation.md, "The
-#: walls' two factors", session 25: 2 makes the pair adjoint and brings the 2-D deep tank and the
-#: low-viscosity tanks to rest, but moves the 2-D dam-break front to +5.4 % and trips five other
-#: tests; not the default).  WARP_ASPH_WALL_RATE sets it for A/B runs.
+#: wall integral rho_0 lambda(x_i) itself).  Against the force's WALL_PRESSURE = 2 the pressure
+#: step is then an oblique projection: the force is not the adjoint of the divergence the solve
+#: zeroes, and it can put kinetic energy in (docs/validation.md, "The walls' two factors",
+#: session 25).  2 makes the pair adjoint and brings the 2-D deep tank to rest and the
+#: low-viscosity tanks to losing energy, but moves the 2-D dam-break front to +5.4 % and stalls
+#: the relaxation-0.8 deep tank: not the default.  WARP_ASPH_WALL_RATE sets it for A/B runs.
 WALL_RATE = wp.constant(float(os.environ.get("WARP_ASPH_WALL_RATE", "1.0")))
 
 
@@ -568,7 +571,7 @@ def iisph_setup(
     ki = particle_kappa(gwi, kappa, kappa_wall)
     rho_adv[i] = rho_i - (1.0 - ki) * wp.clamp(rho_i - rho0, -band, band) + dti * div / om
     c = 1.0 / (rho_i * rho_i * om)
-    d_i = -c * (sum_grad + 2.0 * gwi)
+    d_i = -c * (sum_grad + WALL_PRESSURE * gwi)
     a_ii[i] = dti * dti / om * (wp.dot(d_i, sum_grad + WALL_RATE * gwi) - c * qi[3] * sum_grad2)
     p0 = warm_start[0] * p[i]
     p[i] = p0
@@ -606,7 +609,7 @@ def pressure_accel(
     xi = x[i]
     hi = h[i]
     Pi = pw[i]
-    acc = -2.0 * Pi * gw[i]
+    acc = -WALL_PRESSURE * Pi * gw[i]
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         if j != i:
@@ -788,7 +791,7 @@ def accel_from_records(
     ri = xp[i]
     xi = xyz(ri)
     Pi = ri[3]
-    acc = -2.0 * Pi * gw[i]
+    acc = -WALL_PRESSURE * Pi * gw[i]
     k = nbr_start[i]
     end = nbr_end[i]
     if GATHER_UNROLL >= 2:

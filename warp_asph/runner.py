@@ -43,7 +43,7 @@ import numpy as np
 from .checkpoint import CHECKPOINT_NAME, Checkpoint, checked_scene_doc, read_checkpoint, write_checkpoint
 from .scene import Scene
 from .simulation import Simulation, StallWarning
-from .solver import STALL_STEPS, stalled
+from .solver import STALL_STEPS
 from .usd import LARGE_SINGLE_LAYER_BYTES, FrameWriter, NullWriter, estimated_single_layer_bytes, make_writer
 
 #: exit code of a run stopped by Ctrl-C (128 + SIGINT, the shell's convention)
@@ -305,7 +305,7 @@ def check_state(sim: Simulation, parts: dict, frame: int, steps=()) -> None:
             f"(tolerance {100 * tol:.3g} %) at {where}; a smaller solver.cfl or solver.relaxation may hold"
         )
     cap = sim.scene.solver.max_iterations
-    if stalled(steps, sim.scene.solver):
+    if sim.solver.stalled:
         # the loop stopped before the frame's end (solver.STALL_STEPS): the step is at dt_min
         # and still no solve converges, so nothing but a changed scene lets the run go on
         raise SimulationFailure(

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 
 import numpy as np
 import warp as wp
@@ -18,7 +19,7 @@ from .scene import Scene, shape_velocity
 from .emitters import Sources
 from .hydrostatic import hydrostatic_pressure
 from .mesh_boundary import inside_mesh, remove_inside
-from .solver import Model, Solver, StepStats, lattice_spacing_over_h, stalled
+from .solver import Model, Solver, StepStats, lattice_spacing_over_h
 
 #: initial particle capacity of an adaptive scene, as a multiple of its seeded particles
 ADAPTIVE_CAPACITY = 2
@@ -361,24 +362,22 @@ class Simulation:
             self.time = t_end if abs(t - t_end) < eps else t
             self.step_count += len(out)
             self.history.extend(out)
-            self._warn_if_stalled(out, t_end)
+            self._warn_if_stalled(t_end)
             return out
         out = []
         while self.time < t_end - eps:
             st = self.step(dt_limit=t_end - self.time)
             out.append(st)
-            if not math.isfinite(st.avg_density_error) or stalled(out, self.scene.solver):
+            if not math.isfinite(st.avg_density_error) or self.solver.stalled:
                 break  # runner.check_state names it
         if abs(self.time - t_end) < eps:
             self.time = t_end
-        self._warn_if_stalled(out, t_end)
+        self._warn_if_stalled(t_end)
         return out
 
-    def _warn_if_stalled(self, out: list[StepStats], t_end: float) -> None:
-        """A RuntimeWarning for API callers when advance stopped early on a stall (the CLI fails the run)."""
-        if self.time < t_end and stalled(out, self.scene.solver):
-            import warnings
-
+    def _warn_if_stalled(self, t_end: float) -> None:
+        """A StallWarning for API callers when advance stopped early on a stall (the CLI fails the run)."""
+        if self.time < t_end and self.solver.stalled:
             cfg = self.scene.solver
             warnings.warn(StallWarning(
                 f"advance stopped at t = {self.time:.6g} s of {t_end:.6g} s: the pressure solve stalled "

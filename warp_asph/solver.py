@@ -70,15 +70,6 @@ def stall_dt(dt_min: float) -> float:
     return dt_min * (1.0 + 1.0e-4)
 
 
-def stalled(steps, cfg) -> bool:
-    """True when the last STALL_STEPS steps all stopped at max_iterations at dt_min (the host's
-    form of iisph.end_step_kernel's stop; Simulation.advance and runner.check_state)."""
-    if len(steps) < STALL_STEPS:
-        return False
-    lim = stall_dt(cfg.dt_min)
-    return all(s.iterations >= cfg.max_iterations and s.dt <= lim for s in steps[-STALL_STEPS:])
-
-
 def reorder_interval(n: int) -> int:
     """Adaptivity stages per spatial reordering at n particles (REORDER_INTERVAL when set)."""
     if REORDER_INTERVAL is not None:
@@ -207,8 +198,11 @@ class Solver:
         #: warm_start (iisph.dt_control_kernel sets it after each solve)
         self.warm = wp.array([1.0], dtype=float, device=dev)
         self.step_flag = wp.zeros(1, dtype=wp.int32, device=dev)
-        #: consecutive steps at dt_min whose solve stopped at max_iterations (STALL_STEPS)
-        self.stalled = wp.zeros(1, dtype=wp.int32, device=dev)
+        #: consecutive steps at dt_min whose solve stopped at max_iterations (STALL_STEPS): the
+        #: device loop's count (iisph.end_step_kernel) and its host copy, kept over every step of
+        #: either loop (Solver.stalled), so a stall that straddles frames or calls is seen whole
+        self.stall_count = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.stall_run = 0
         self.rec_count = wp.zeros(1, dtype=wp.int32, device=dev)
         self.rec_dt = wp.zeros(RECORD_CAPACITY, dtype=float, device=dev)
         self.rec_it = wp.zeros(RECORD_CAPACITY, dtype=wp.int32, device=dev)
@@ -508,6 +502,7 @@ class Solver:
             # the solve's statistics, one read at the end of the step
             s = self.step_stats.numpy()
         stats = StepStats(float(s[3]), int(s[0]), float(s[1]), float(s[2]))
+        self._count_stalls((stats,))
         if c is not None:
             stats.splits, stats.merges, stats.redistributions = c.splits, c.merges, c.redistributions
         return stats
@@ -694,6 +689,19 @@ class Solver:
         """True while no stage needs the host between steps (no adaptivity: its capacity and counts are host-side)."""
         return self.adaptivity is None
 
+    def _count_stalls(self, steps) -> None:
+        """Carry stall_run over these steps, in order (the host form of iisph.end_step_kernel's count)."""
+        cfg = self.model.scene.solver
+        lim = stall_dt(cfg.dt_min)
+        for st in steps:
+            self.stall_run = self.stall_run + 1 if st.iterations >= cfg.max_iterations and st.dt <= lim else 0
+
+    @property
+    def stalled(self) -> bool:
+        """True once STALL_STEPS consecutive steps at dt_min stopped at max_iterations: the step
+        control cannot shorten the step further, so the run cannot go on (runner.check_state)."""
+        return self.stall_run >= STALL_STEPS
+
     def _device_step(self, state: ParticleArrays) -> None:
         """One step with dt, time and statistics on the device (SPEC 7 order)."""
         m = self.model
@@ -710,7 +718,7 @@ class Solver:
             dim=1,
             inputs=[self.dt, self.dt_last, self.t_end, self._eps, self.it, self.err_avg, self.err_last_max, RECORD_CAPACITY,
                     cfg.max_iterations, stall_dt(cfg.dt_min), STALL_STEPS],
-            outputs=[self.t, self.rec_count, self.rec_dt, self.rec_it, self.rec_avg, self.rec_max, self.stalled, self.step_flag],
+            outputs=[self.t, self.rec_count, self.rec_dt, self.rec_it, self.rec_avg, self.rec_max, self.stall_count, self.step_flag],
             device=dev,
         )
 
@@ -740,6 +748,7 @@ class Solver:
             self.nl.reserve(self.nl.capacity, self.nl.capped_pairs(int(LIST_GROWTH * need) + 1, state.n))
         out: list[StepStats] = []
         self.grid_valid = False
+        self.stall_count.assign(np.array([self.stall_run], dtype=np.int32))  # host steps may have counted
         while time < t_end - float(self._eps):
             self.t.assign(np.array([time], dtype=np.float64))
             self.t_end.assign(np.array([t_end], dtype=np.float64))
@@ -783,7 +792,8 @@ class Solver:
                 warnings.warn(f"neighbour lists overflowed by {cut} pairs before t = {time:.6g} s; capacity doubled", RuntimeWarning)
             if k == 0 or (k and not np.isfinite(avgs[-1])):
                 break
-            if stalled(out, self.model.scene.solver):
+            self._count_stalls(out[len(out) - k:])
+            if self.stalled:
                 break  # end_step_kernel stopped the loop (STALL_STEPS): runner.check_state reports it
         return time, out
 

@@ -56,7 +56,6 @@ def run_dam_break_front(scene, device=None, t_end_T: float = 2.6, shift: float =
     Returns (front_errors(...), sim, mean particle count over the frames).
     """
     from .simulation import Simulation
-    from .solver import stalled
 
     a = scene.fluid.blocks[0].max[0] - scene.fluid.blocks[0].min[0]
     g = -scene.simulation.gravity[1]
@@ -68,7 +67,7 @@ def run_dam_break_front(scene, device=None, t_end_T: float = 2.6, shift: float =
     while sim.time < t_end - 1e-9:
         steps = sim.advance(frame)
         p = sim.particles()
-        if (steps and not np.isfinite(steps[-1].avg_density_error)) or not np.all(np.isfinite(p["position"])) or stalled(steps, scene.solver):
+        if (steps and not np.isfinite(steps[-1].avg_density_error)) or not np.all(np.isfinite(p["position"])) or sim.solver.stalled:
             break
         ts.append(sim.time)
         fs.append(surge_front(p["position"][:, 0], 2 * p["radius"]))
