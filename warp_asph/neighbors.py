@@ -55,8 +55,8 @@ from .kernels import pair_support
 #: the size levels' factor in h (WARP_ASPH_LEVEL_FACTOR, default 2: level L holds h in
 #: [h_min f^L, h_min f^(L+1))), and the level cells' cell as a share of each level's largest
 #: support (WARP_ASPH_LEVEL_CELL, default 1); A/B knobs of session 23 (docs/performance.md)
-LEVEL_FACTOR = float(os.environ.get("WARP_ASPH_LEVEL_FACTOR", "2.0"))
-LEVEL_CELL = float(os.environ.get("WARP_ASPH_LEVEL_CELL", "1.0"))
+LEVEL_FACTOR = float(os.environ.get("WARP_ASPH_LEVEL_FACTOR", "1.414"))
+LEVEL_CELL = float(os.environ.get("WARP_ASPH_LEVEL_CELL", "0.34"))
 if not 1.05 <= LEVEL_FACTOR <= 4.0 or not 0.2 <= LEVEL_CELL <= 1.0:
     raise ValueError(f"WARP_ASPH_LEVEL_FACTOR must be in [1.05, 4] and WARP_ASPH_LEVEL_CELL in [0.2, 1], got {LEVEL_FACTOR}, {LEVEL_CELL}")
 
@@ -602,7 +602,7 @@ class LevelGrids:
         for top in tops:
             want = LEVEL_CELL * top
             c, (nx, ny, nz) = self.box.layout(want, max(cap // len(tops), 1))
-            if c > want * (1.0 + 1e-6):
+            if c > top * (1.0 + 1e-6):
                 return False
             sizes.append(c)
             shape += [nx, ny, nz, base]
@@ -648,11 +648,22 @@ class DenseCells:
         """The cell size (``cell``, doubled while the box would hold too many) and the grid's shape."""
         limit = self.CELLS_PER_PARTICLE * max(int(capacity), 1) + self.CELLS_FIXED
         cell = max(float(cell), 1e-12)
+        # too many cells: start from the cell at which the box holds about the limit, then grow in
+        # 2 % steps (doubling overshot: a level cell of 0.34 supports became 1.36, over the
+        # level's support, and the build fell back to the hash grids)
+        volume = 1.0
+        for a in range(self.dim):
+            volume *= max(self.extent[a], 1e-12)
+        first = True
         while True:
             shape = [max(1, int(math.ceil(e / cell))) if (a < self.dim) else 1 for a, e in enumerate(self.extent)]
             if shape[0] * shape[1] * shape[2] <= limit:
                 return cell, (shape[0], shape[1], shape[2])
-            cell *= 2.0
+            if first:
+                cell = max(cell, (volume / limit) ** (1.0 / self.dim))
+                first = False
+            else:
+                cell *= 1.02
 
     def reserve(self, capacity: int, cell: float) -> tuple[float, tuple[int, int, int]]:
         """Arrays for ``capacity`` particles and the grid of ``cell`` (outside any graph capture);
