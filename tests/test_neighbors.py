@@ -252,3 +252,34 @@ def test_large_box_takes_the_level_hash_grids():
     s2.neighbours(st2)
     assert s2.levels.use_dense
     assert lists == pairs(_lists(small, s2, st2, 1), st2.n)
+
+
+def test_adaptive_1to1000_build_tests_at_most_3_candidates_per_neighbour(root):
+    """Issue 4: at ratio 1:1000 fine particles beside coarse ones scan at most 3 candidates per
+    neighbour found.  The 3-D example at 1:1000 (h_max / h_min 1.83 at its start) builds from the
+    size levels' cells (factor 1.414, cells 0.34 of each level's support): 2.70 measured on the
+    CPU, against 11.5 from one hash grid of cell h_max and 3.9 from levels of factor 2 with cells
+    of a whole support.  The count is the build's own (neighbors.NeighbourLists.totals), the same
+    on any device."""
+    from warp_asph import Simulation, load_scene
+
+    sim = Simulation(load_scene(root / "examples" / "dam_break_3d_adaptive.toml"), device=DEVICE)
+    solver, st = sim.solver, sim.state
+    solver.neighbours(st)
+    assert solver.levels.n_levels >= 2 and solver.levels.use_dense
+    cpn = solver.nl.candidates_per_neighbour(st.n)
+    print(f"3-D 1:1000 example: {st.n} particles, {solver.levels.n_levels} levels, {cpn:.2f} candidates per neighbour")
+    assert cpn <= 3.0
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_mixed_sizes_build_tests_at_most_3_candidates_per_neighbour(dim):
+    """Random particles of sizes over 1:100 in mass (h ratio 9.9 in 2-D, 4.6 in 3-D), the level
+    cells: 1.61 / 1.74 candidates per neighbour measured (3.38 / 3.90 with levels of factor 2
+    and cells of a whole support)."""
+    model, solver, st, rng = _random_state(dim, 700, seed=20 + dim, box=1.5)
+    h = st.numpy("h")
+    model.set_h_max(float(h.max()), float(h.min()))
+    solver.neighbours(st)
+    assert solver.levels.use_dense
+    assert solver.nl.candidates_per_neighbour(st.n) <= 3.0

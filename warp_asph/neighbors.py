@@ -52,9 +52,12 @@ from .launch import launch
 from .gather import gather16, pack_vec3_float_kernel, xyz
 from .kernels import pair_support
 
-#: the size levels' factor in h (WARP_ASPH_LEVEL_FACTOR, default 2: level L holds h in
+#: the size levels' factor in h (WARP_ASPH_LEVEL_FACTOR, default 1.414: level L holds h in
 #: [h_min f^L, h_min f^(L+1))), and the level cells' cell as a share of each level's largest
-#: support (WARP_ASPH_LEVEL_CELL, default 1); A/B knobs of session 23 (docs/performance.md)
+#: support (WARP_ASPH_LEVEL_CELL, default 0.34).  Issue 4 asks for at most 3 candidates per
+#: neighbour at 1:1000: the 3-D 1:1000 example's build tests 2.57 with these, 11.4 with one hash
+#: grid of cell h_max (its h_max / h_min is 1.87, below the former factor 2), 6.4 with cells of a
+#: whole support (docs/performance.md, sessions 23 and 26)
 LEVEL_FACTOR = float(os.environ.get("WARP_ASPH_LEVEL_FACTOR", "1.414"))
 LEVEL_CELL = float(os.environ.get("WARP_ASPH_LEVEL_CELL", "0.34"))
 if not 1.05 <= LEVEL_FACTOR <= 4.0 or not 0.2 <= LEVEL_CELL <= 1.0:
