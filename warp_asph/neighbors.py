@@ -594,11 +594,11 @@ class LevelGrids:
             self._ids_key = ids
 
     def _build_dense(self, x, n: int, tops: list) -> bool:
-        """The level cells: level L's grid of cells tops[L] (its largest support) over the domain
-        box, every level's cells in one range of keys, the particles sorted once by key
-        (level_key_kernel), and first[c] per cell.  False (nothing built) where a level's grid would
-        need coarser cells (DenseCells.layout's limit, a large box around little fluid): there its
-        queries would scan more candidates than the hash grids'."""
+        """The level cells: level L's grid of cells LEVEL_CELL x tops[L] (tops[L]: its largest
+        support) over the domain box, every level's cells in one range of keys, the particles sorted
+        once by key (level_key_kernel), and first[c] per cell.  False (nothing built) where a level's
+        grid would need cells coarser than its largest support (DenseCells.layout's limit, a large
+        box around little fluid): there its queries would scan more candidates than the hash grids'."""
         dev = self.device
         cap = x.shape[0]
         sizes, shape, base = [], [], 0
@@ -648,7 +648,8 @@ class DenseCells:
         self.cell = 0.0
 
     def layout(self, cell: float, capacity: int) -> tuple[float, tuple[int, int, int]]:
-        """The cell size (``cell``, doubled while the box would hold too many) and the grid's shape."""
+        """The cell size (``cell``, or the smallest larger one, in 2 % steps, at which the box holds
+        at most the limit's cells) and the grid's shape."""
         limit = self.CELLS_PER_PARTICLE * max(int(capacity), 1) + self.CELLS_FIXED
         cell = max(float(cell), 1e-12)
         # too many cells: start from the cell at which the box holds about the limit, then grow in
