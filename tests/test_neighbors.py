@@ -82,6 +82,11 @@ def test_lists_equal_brute_force_and_are_symmetric(dim, levels, width):
     assert nl.slice == width
     cpn = nl.candidates_per_neighbour(n)
     print(f"{dim}-D, {'level grids' if levels else 'one grid'}, W = {width}: {cpn:.2f} candidates per neighbour, padding {nl.padding(n):.3f}")
+    if levels is True:
+        # sizes over 1:100 in mass (h ratio 9.9 in 2-D, 4.6 in 3-D): at most 3 candidates per
+        # neighbour from the level cells (issue 4; measured 1.61 / 1.74, against 3.38 / 3.90 with
+        # levels of factor 2 and cells of a whole support)
+        assert cpn <= 3.0
     x = st.numpy("x").astype(np.float64)
     h = st.numpy("h").astype(np.float64)
     start, end, positions, counts = _layout(nl, n)
@@ -271,15 +276,3 @@ def test_adaptive_1to1000_build_tests_at_most_3_candidates_per_neighbour(root):
     print(f"3-D 1:1000 example: {st.n} particles, {solver.levels.n_levels} levels, {cpn:.2f} candidates per neighbour")
     assert cpn <= 3.0
 
-
-@pytest.mark.parametrize("dim", [2, 3])
-def test_mixed_sizes_build_tests_at_most_3_candidates_per_neighbour(dim):
-    """Random particles of sizes over 1:100 in mass (h ratio 9.9 in 2-D, 4.6 in 3-D), the level
-    cells: 1.61 / 1.74 candidates per neighbour measured (3.38 / 3.90 with levels of factor 2
-    and cells of a whole support)."""
-    model, solver, st, rng = _random_state(dim, 700, seed=20 + dim, box=1.5)
-    h = st.numpy("h")
-    model.set_h_max(float(h.max()), float(h.min()))
-    solver.neighbours(st)
-    assert solver.levels.use_dense
-    assert solver.nl.candidates_per_neighbour(st.n) <= 3.0

@@ -652,22 +652,16 @@ class DenseCells:
         at most the limit's cells) and the grid's shape."""
         limit = self.CELLS_PER_PARTICLE * max(int(capacity), 1) + self.CELLS_FIXED
         cell = max(float(cell), 1e-12)
-        # too many cells: start from the cell at which the box holds about the limit, then grow in
-        # 2 % steps (doubling overshot: a level cell of 0.34 supports became 1.36, over the
-        # level's support, and the build fell back to the hash grids)
-        volume = 1.0
-        for a in range(self.dim):
-            volume *= max(self.extent[a], 1e-12)
-        first = True
+        volume = math.prod(max(self.extent[a], 1e-12) for a in range(self.dim))
+        # too many cells: from the cell at which the box holds about the limit, up in 2 % steps
+        # (doubling overshot: a level cell of 0.34 supports became 1.36, over the level's
+        # support, and the build fell back to the hash grids)
+        grow = max(cell, (volume / limit) ** (1.0 / self.dim))
         while True:
             shape = [max(1, int(math.ceil(e / cell))) if (a < self.dim) else 1 for a, e in enumerate(self.extent)]
             if shape[0] * shape[1] * shape[2] <= limit:
                 return cell, (shape[0], shape[1], shape[2])
-            if first:
-                cell = max(cell, (volume / limit) ** (1.0 / self.dim))
-                first = False
-            else:
-                cell *= 1.02
+            cell, grow = grow, grow * 1.02
 
     def reserve(self, capacity: int, cell: float) -> tuple[float, tuple[int, int, int]]:
         """Arrays for ``capacity`` particles and the grid of ``cell`` (outside any graph capture);
