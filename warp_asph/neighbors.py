@@ -250,21 +250,40 @@ def dense_key_kernel(x: wp.array(dtype=wp.vec3), lo: wp.vec3, inv_cell: float, n
     values[i] = i
 
 
-@wp.kernel
-def cell_first_kernel(keys: wp.array(dtype=wp.int32), n: int, first: wp.array(dtype=wp.int32)):
-    """first[c]: the first sorted position whose cell is >= c, for c = 0 .. cells (a binary search
-    of the sorted keys; every cell's particles are then first[c] .. first[c + 1] - 1, and a row
-    of consecutive cells c0 .. c1 is first[c0] .. first[c1 + 1] - 1, empty cells included)."""
-    c = wp.tid()
-    a = int(0)
-    b = n
+#: cells per entry of the coarse table of cell_first_coarse_kernel: first[c] for every 256th cell
+CELL_FIRST_STRIDE = wp.constant(256)
+
+
+@wp.func
+def lower_bound(keys: wp.array(dtype=wp.int32), a: int, b: int, c: int) -> int:
+    """The first position in a .. b - 1 of the sorted keys whose key is >= c (b if none)."""
     while a < b:
         mid = (a + b) // 2
         if keys[mid] < c:
             a = mid + 1
         else:
             b = mid
-    first[c] = a
+    return a
+
+
+@wp.kernel
+def cell_first_coarse_kernel(keys: wp.array(dtype=wp.int32), n: int, coarse: wp.array(dtype=wp.int32)):
+    """coarse[t] = first[CELL_FIRST_STRIDE t] (cell_first_kernel): a binary search of all n sorted keys
+    for every 256th cell only."""
+    t = wp.tid()
+    coarse[t] = lower_bound(keys, 0, n, t * CELL_FIRST_STRIDE)
+
+
+@wp.kernel
+def cell_first_kernel(keys: wp.array(dtype=wp.int32), coarse: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32)):
+    """first[c]: the first sorted position whose cell is >= c, for c = 0 .. cells (every cell's
+    particles are then first[c] .. first[c + 1] - 1, and a row of consecutive cells c0 .. c1 is
+    first[c0] .. first[c1 + 1] - 1, empty cells included).  first is monotone, so first[c] lies
+    between the coarse table's entries on either side of c: the binary search covers the particles
+    of 256 cells, not all n (it took 0.20 ms per 3-D 1:1000 step over every cell, H200, session 26)."""
+    c = wp.tid()
+    t = c // CELL_FIRST_STRIDE
+    first[c] = lower_bound(keys, coarse[t], coarse[t + 1], c)
 
 
 @wp.func
@@ -644,6 +663,8 @@ class DenseCells:
         self.keys = None
         self.values = None
         self.first = None
+        #: cell_first_coarse_kernel's table (first[] at every CELL_FIRST_STRIDE-th cell)
+        self.coarse = None
         self.shape = (1, 1, 1)
         self.cell = 0.0
 
@@ -678,13 +699,22 @@ class DenseCells:
             self.values = wp.empty(2 * max(int(capacity), 1), dtype=wp.int32, device=self.device)
         if self.first is None or self.first.shape[0] < cells + 1:
             self.first = wp.empty(cells + 1, dtype=wp.int32, device=self.device)
+        if self.coarse is None or self.coarse.shape[0] < self._coarse_size(cells):
+            self.coarse = wp.empty(self._coarse_size(cells), dtype=wp.int32, device=self.device)
+
+    @staticmethod
+    def _coarse_size(cells: int) -> int:
+        """Entries of the coarse table for first[0 .. cells]: one per CELL_FIRST_STRIDE cells, and the
+        one after the last cell's (cell_first_kernel reads coarse[t + 1])."""
+        return cells // int(CELL_FIRST_STRIDE) + 2
 
     def sort(self, n: int, cells: int) -> None:
         """With the keys (cell index) and values (particle) of n particles written: sort them and
-        set first[c] for c = 0 .. cells (cell_first_kernel)."""
+        set first[c] for c = 0 .. cells (cell_first_coarse_kernel, then cell_first_kernel)."""
         if n > 1:
             wp.utils.radix_sort_pairs(self.keys, self.values, n)
-        launch(cell_first_kernel, dim=cells + 1, inputs=[self.keys, n], outputs=[self.first], device=self.device)
+        launch(cell_first_coarse_kernel, dim=self._coarse_size(cells), inputs=[self.keys, n], outputs=[self.coarse], device=self.device)
+        launch(cell_first_kernel, dim=cells + 1, inputs=[self.keys, self.coarse], outputs=[self.first], device=self.device)
 
     def build(self, x, n: int, capacity: int, cell: float) -> None:
         self.cell, self.shape = self.reserve(capacity, cell)
