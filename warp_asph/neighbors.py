@@ -712,7 +712,9 @@ class DenseCells:
         """With the keys (cell index) and values (particle) of n particles written: sort them and
         set first[c] for c = 0 .. cells (cell_first_coarse_kernel, then cell_first_kernel)."""
         if n > 1:
-            wp.utils.radix_sort_pairs(self.keys, self.values, n)
+            # keys are cell indices 0 .. cells - 1: sorting their low bits only takes fewer of the
+            # sort's passes (8 bits each) than the full 32
+            wp.utils.radix_sort_pairs(self.keys, self.values, n, 0, max(int(cells).bit_length(), 1))
         launch(cell_first_coarse_kernel, dim=self._coarse_size(cells), inputs=[self.keys, n], outputs=[self.coarse], device=self.device)
         launch(cell_first_kernel, dim=cells + 1, inputs=[self.keys, self.coarse], outputs=[self.first], device=self.device)
 

@@ -823,5 +823,6 @@ class Solver:
             outputs=[self._sort_keys, self._sort_values],
             device=dev,
         )
-        wp.utils.radix_sort_pairs(self._sort_keys, self._sort_values, n)
+        # keys below prod(dims): only their low bits need sorting (DenseCells.sort)
+        wp.utils.radix_sort_pairs(self._sort_keys, self._sort_values, n, 0, max(int(np.prod(dims)).bit_length(), 1))
         state.permute(self._sort_values)
