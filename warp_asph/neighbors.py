@@ -441,14 +441,20 @@ def allocate_slices_kernel(
         end[i] = b + width * c
 
 
-@wp.kernel
-def level_kernel(h: wp.array(dtype=float), inv_h_min: float, inv_log2_factor: float, n_levels: int, level: wp.array(dtype=wp.int32)):
+@wp.func
+def size_level(h: float, inv_h_min: float, inv_log2_factor: float, n_levels: int) -> int:
     """Size level of a particle: floor(log_f(h / h_min)) for the level factor f (LEVEL_FACTOR),
     clamped to the levels in use.  (A particle put one level too low by rounding has h above that
     level's largest support by a float32 rounding at most: the queries' 1e-5 padding covers it.)"""
+    q = wp.log2(wp.max(h * inv_h_min, 1.0)) * inv_log2_factor
+    return wp.clamp(int(wp.floor(q)), 0, n_levels - 1)
+
+
+@wp.kernel
+def level_kernel(h: wp.array(dtype=float), inv_h_min: float, inv_log2_factor: float, n_levels: int, level: wp.array(dtype=wp.int32)):
+    """Every particle's size level (size_level), the hash grids' groups (LevelGrids without the level cells)."""
     i = wp.tid()
-    q = wp.log2(wp.max(h[i] * inv_h_min, 1.0)) * inv_log2_factor
-    level[i] = wp.clamp(int(wp.floor(q)), 0, n_levels - 1)
+    level[i] = size_level(h[i], inv_h_min, inv_log2_factor, n_levels)
 
 
 @wp.kernel
@@ -490,14 +496,14 @@ def levels_pass_kernel(
 
 
 @wp.kernel
-def level_key_kernel(x: wp.array(dtype=wp.vec3), level: wp.array(dtype=wp.int32), lo: wp.vec3, cell: wp.array(dtype=float),
-                     shape: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.int32)):  # fmt: skip
-    """Sort key of each particle in the level cells (LevelGrids, dense): its level's first cell
-    (shape[4 L + 3]) plus its linear cell index in that level's grid (x fastest).  The cell's
-    inverse is the same float32 expression as visit_rows', so a particle is keyed into the cell
-    that the queries compute for its position."""
+def level_key_kernel(x: wp.array(dtype=wp.vec3), h: wp.array(dtype=float), inv_h_min: float, inv_log2_factor: float, n_levels: int, lo: wp.vec3,
+                     cell: wp.array(dtype=float), shape: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.int32)):  # fmt: skip
+    """Sort key of each particle in the level cells (LevelGrids, dense): its level's (size_level)
+    first cell (shape[4 L + 3]) plus its linear cell index in that level's grid (x fastest).  The
+    cell's inverse is the same float32 expression as visit_rows', so a particle is keyed into the
+    cell that the queries compute for its position."""
     i = wp.tid()
-    L = level[i]
+    L = size_level(h[i], inv_h_min, inv_log2_factor, n_levels)
     nx = shape[4 * L]
     ny = shape[4 * L + 1]
     nz = shape[4 * L + 2]
@@ -591,18 +597,20 @@ class LevelGrids:
         f = LEVEL_FACTOR
         while nl < MAX_LEVELS and h_min * f**nl < h_max * (1.0 - 1e-6):
             nl += 1
-        if self.level is None or self.level.shape[0] < x.shape[0]:
-            self.level = wp.zeros(x.shape[0], dtype=wp.int32, device=dev)
         self.n_levels = nl
-        launch(level_kernel, dim=n, inputs=[h, 1.0 / h_min, 1.0 / math.log2(f), nl], outputs=[self.level], device=dev)
+        # the levels' arguments of size_level (level_key_kernel computes a particle's level itself)
+        level_args = [h, 1.0 / h_min, 1.0 / math.log2(f), nl]
         # each level's largest support: its hash grid's cell, its level cells' query radius
         cells = [min(h_min * f ** (L + 1), h_max) for L in range(nl)]
         if self._cells_key != tuple(cells):  # tiny array, rebuilt only when the levels change
             self.cells = wp.array(cells, dtype=float, device=dev)
             self._cells_key = tuple(cells)
-        self.use_dense = self.dense and self._build_dense(x, n, cells)
+        self.use_dense = self.dense and self._build_dense(x, n, cells, level_args)
         if self.use_dense:
             return
+        if self.level is None or self.level.shape[0] < x.shape[0]:
+            self.level = wp.zeros(x.shape[0], dtype=wp.int32, device=dev)
+        launch(level_kernel, dim=n, inputs=level_args, outputs=[self.level], device=dev)
         while len(self.grids) < nl:
             self.grids.append(wp.HashGrid(*self.dims, device=dev))
         for L in range(nl):
@@ -612,7 +620,7 @@ class LevelGrids:
             self.ids = wp.array(ids, dtype=wp.uint64, device=dev)
             self._ids_key = ids
 
-    def _build_dense(self, x, n: int, tops: list) -> bool:
+    def _build_dense(self, x, n: int, tops: list, level_args: list) -> bool:
         """The level cells: level L's grid of cells LEVEL_CELL x tops[L] (tops[L]: its largest
         support) over the domain box, every level's cells in one range of keys, the particles sorted
         once by key (level_key_kernel), and first[c] per cell.  False (nothing built) where a level's
@@ -636,7 +644,7 @@ class LevelGrids:
             self.cell_sizes = wp.array(sizes, dtype=float, device=dev)
             self.shape = wp.array(shape, dtype=wp.int32, device=dev)
             self._dense_key = key
-        launch(level_key_kernel, dim=n, inputs=[x, self.level, box.lo, self.cell_sizes, self.shape], outputs=[box.keys, box.values], device=dev)
+        launch(level_key_kernel, dim=n, inputs=[x] + level_args + [box.lo, self.cell_sizes, self.shape], outputs=[box.keys, box.values], device=dev)
         box.sort(n, base)
         return True
 
