@@ -238,6 +238,38 @@ def test_dense_cells_find_every_neighbour(dim, box, cell):
         assert cpn < 0.8 * hash_cpn
 
 
+@pytest.mark.parametrize("cells,n,spread", [(1000, 300, "uniform"), (70_000, 5_000, "clustered"), (255, 1, "uniform"), (256, 0, "uniform"), (513, 40, "ends")])
+def test_cell_first_is_the_lower_bound_of_every_cell(cells, n, spread):
+    """DenseCells.sort's first[c] (the coarse table of every 256th cell, then a search within it)
+    equals numpy's searchsorted(keys, c, "left") for every c = 0 .. cells, and the values follow
+    their keys, for cell counts below, at and off multiples of the table's stride, with keys
+    clustered in a few runs with long empty gaps between, only at the first and last cells, one
+    particle and none."""
+    from warp_asph.neighbors import DenseCells
+
+    rng = np.random.default_rng(cells + n)
+    if spread == "uniform":
+        keys = rng.integers(0, cells, size=n)
+    elif spread == "clustered":
+        centres = rng.integers(0, cells, size=6)
+        keys = np.clip(rng.choice(centres, size=n) + rng.integers(-40, 40, size=n), 0, cells - 1)
+    else:
+        keys = rng.choice([0, cells - 1], size=n)
+    dense = DenseCells(DEVICE, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0], 3)
+    dense.reserve_arrays(max(n, 1), cells)
+    k2 = np.zeros(dense.keys.shape[0], dtype=np.int32)
+    k2[:n] = keys
+    dense.keys.assign(k2)
+    dense.values.assign(np.arange(dense.values.shape[0], dtype=np.int32))
+    dense.sort(n, cells)
+    got_keys = dense.keys.numpy()[:n]
+    got_values = dense.values.numpy()[:n]
+    assert np.array_equal(got_keys, np.sort(keys, kind="stable"))
+    assert np.array_equal(keys[got_values], got_keys)
+    expect = np.searchsorted(got_keys, np.arange(cells + 1), side="left")
+    assert np.array_equal(dense.first.numpy()[: cells + 1], expect)
+
+
 def test_large_box_takes_the_level_hash_grids():
     """A 3-D domain box 20 m a side around 1 m of fluid: the level cells of the finest supports would
     exceed DenseCells' limit, so the build takes the level hash grids (whose cost follows the

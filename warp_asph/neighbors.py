@@ -563,7 +563,7 @@ def level_cells_pass_kernel(
 
 
 class LevelGrids:
-    """The size levels (factor 2 in h) of the list build: one dense grid of cells per level over the
+    """The size levels (factor LEVEL_FACTOR in h) of the list build: one dense grid of cells per level over the
     domain box, every particle sorted once into its level's cells (DENSE_LEVELS, the default), or
     one hash grid per level over every particle, grouped by level (WARP_ASPH_DENSE_LEVELS=0).
 
