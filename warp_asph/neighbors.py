@@ -649,6 +649,14 @@ class LevelGrids:
         return True
 
 
+def sort_by_cell(keys, values, n: int, cells: int) -> None:
+    """Sort n (cell index, particle) pairs by cell, in place (radix_sort_pairs; keys and values hold
+    2 n).  The keys are 0 .. cells - 1, so only their low bits are sorted: 3 of the sort's 8-bit
+    passes instead of 4 for up to 2^24 cells.  DenseCells, the level cells and the reordering."""
+    if n > 1:
+        wp.utils.radix_sort_pairs(keys, values, n, 0, max(int(cells).bit_length(), 1))
+
+
 class DenseCells:
     """A dense grid of cells over the domain box for the list build (cells_pass_kernel): the
     particles sorted by linear cell index (x fastest) and, per cell, the first sorted position at
@@ -680,17 +688,17 @@ class DenseCells:
         """The cell size (``cell``, or the smallest larger one, in 2 % steps, at which the box holds
         at most the limit's cells) and the grid's shape."""
         limit = self.CELLS_PER_PARTICLE * max(int(capacity), 1) + self.CELLS_FIXED
-        cell = max(float(cell), 1e-12)
         volume = math.prod(max(self.extent[a], 1e-12) for a in range(self.dim))
-        # too many cells: from the cell at which the box holds about the limit, up in 2 % steps
-        # (doubling overshot: a level cell of 0.34 supports became 1.36, over the level's
-        # support, and the build fell back to the hash grids)
-        grow = max(cell, (volume / limit) ** (1.0 / self.dim))
+        # a cell below (volume / limit)^(1/d) gives more than the limit's cells whatever the
+        # rounding, so the search starts there and grows in 2 % steps (doubling overshot: a level
+        # cell of 0.34 supports became 1.36, over the level's support, and the build fell back to
+        # the hash grids)
+        cell = max(float(cell), 1e-12, (volume / limit) ** (1.0 / self.dim))
         while True:
             shape = [max(1, int(math.ceil(e / cell))) if (a < self.dim) else 1 for a, e in enumerate(self.extent)]
             if shape[0] * shape[1] * shape[2] <= limit:
                 return cell, (shape[0], shape[1], shape[2])
-            cell, grow = grow, grow * 1.02
+            cell *= 1.02
 
     def reserve(self, capacity: int, cell: float) -> tuple[float, tuple[int, int, int]]:
         """Arrays for ``capacity`` particles and the grid of ``cell`` (outside any graph capture);
@@ -719,10 +727,7 @@ class DenseCells:
     def sort(self, n: int, cells: int) -> None:
         """With the keys (cell index) and values (particle) of n particles written: sort them and
         set first[c] for c = 0 .. cells (cell_first_coarse_kernel, then cell_first_kernel)."""
-        if n > 1:
-            # keys are cell indices 0 .. cells - 1: sorting their low bits only takes fewer of the
-            # sort's passes (8 bits each) than the full 32
-            wp.utils.radix_sort_pairs(self.keys, self.values, n, 0, max(int(cells).bit_length(), 1))
+        sort_by_cell(self.keys, self.values, n, cells)
         launch(cell_first_coarse_kernel, dim=self._coarse_size(cells), inputs=[self.keys, n], outputs=[self.coarse], device=self.device)
         launch(cell_first_kernel, dim=cells + 1, inputs=[self.keys, self.coarse], outputs=[self.first], device=self.device)
 

@@ -20,7 +20,7 @@ from .launch import launch
 from . import iisph
 from .boundary import enforce_walls, make_tables
 from .gather import pack_vec3_float_kernel
-from .neighbors import LEVEL_FACTOR, DenseCells, LevelGrids, NeighbourLists, dense_key_kernel
+from .neighbors import LEVEL_FACTOR, DenseCells, LevelGrids, NeighbourLists, dense_key_kernel, sort_by_cell
 from .mesh_boundary import MeshObstacles, density_mesh_walls_kernel, enforce_mesh_walls
 from .particles import ParticleArrays
 from .scene import Scene
@@ -823,6 +823,5 @@ class Solver:
             outputs=[self._sort_keys, self._sort_values],
             device=dev,
         )
-        # keys below prod(dims): only their low bits need sorting (DenseCells.sort)
-        wp.utils.radix_sort_pairs(self._sort_keys, self._sort_values, n, 0, max(int(np.prod(dims)).bit_length(), 1))
+        sort_by_cell(self._sort_keys, self._sort_values, n, int(np.prod(dims)))
         state.permute(self._sort_values)
