@@ -47,11 +47,12 @@ def main() -> int:
     v = [wp.zeros(n, dtype=wp.vec3, device=dev) for _ in range(8)]
     g = wp.zeros(n, dtype=wp.int32, device=dev)
     perm = wp.array(np.arange(n, dtype=np.int32), device=dev)
+    count = wp.full(1, n, dtype=wp.int32, device=dev)
     cases = {
         "1 argument": lambda: wp.launch(_one, dim=n, inputs=[a[0]], device=dev),
         "10 arguments": lambda: wp.launch(_ten, dim=n, inputs=[a[0], a[1], a[2], a[3], v[0], v[1], g, 1.0, 2], outputs=[a[4]], device=dev),
-        "generic _gather4 (10 arguments)": lambda: wp.launch(P._gather4, dim=n, inputs=[perm, 4] + v[:4], outputs=v[4:], device=dev),
-        "its vec3 overload (10 arguments)": lambda: wp.launch(P._GATHER4[wp.vec3], dim=n, inputs=[perm, 4] + v[:4], outputs=v[4:], device=dev),
+        "generic _gather4 (11 arguments)": lambda: wp.launch(P._gather4, dim=n, inputs=[perm, 4, count] + v[:4], outputs=v[4:], device=dev),
+        "its vec3 overload (11 arguments)": lambda: wp.launch(P._GATHER4[wp.vec3], dim=n, inputs=[perm, 4, count] + v[:4], outputs=v[4:], device=dev),
         "10 arguments through warp_asph.launch (replayed)": lambda: launch(_ten, dim=n, inputs=[a[0], a[1], a[2], a[3], v[0], v[1], g, 1.0, 2], outputs=[a[4]], device=dev),
     }
     out = {"device": str(wp.get_device(dev))}

@@ -70,9 +70,9 @@ def measure(sc, device, warmup: int, steps: int, advance: float) -> dict:
         sim.solver.density(s)
 
     def enforce():
-        wp.launch(enforce_walls, dim=s.n, inputs=[s.x_old, s.m, fp.rest_density, WALL_MARGIN, m.dim, fp.domain_lo, fp.domain_hi, m.obstacles_lo, m.obstacles_hi], outputs=[s.x, s.v], device=m.device)
+        wp.launch(enforce_walls, dim=s.n, inputs=[s.x_old, s.m, fp.rest_density, WALL_MARGIN, m.dim, fp.domain_lo, fp.domain_hi, m.obstacles_lo, m.obstacles_hi, s.count], outputs=[s.x, s.v], device=m.device)
         if m.mesh_obstacles.active:
-            wp.launch(enforce_mesh_walls, dim=s.n, inputs=[s.x_old, s.m, s.h, fp.rest_density, WALL_MARGIN, m.dim, fp.domain_lo, fp.domain_hi, m.mesh_obstacles.params], outputs=[s.x, s.v], device=m.device)
+            wp.launch(enforce_mesh_walls, dim=s.n, inputs=[s.x_old, s.m, s.h, fp.rest_density, WALL_MARGIN, m.dim, fp.domain_lo, fp.domain_hi, m.mesh_obstacles.params, s.count], outputs=[s.x, s.v], device=m.device)
 
     def timed(fn, k=10):
         fn()

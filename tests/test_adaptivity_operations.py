@@ -78,7 +78,7 @@ def test_mass_momentum_centre_conserved_through_thousands_of_operations(dim):
         st.v_adv.assign(st.v.numpy())  # integrate_kernel writes v = v_adv + dt a_p: keep the velocities
         st.a_p.zero_()
         for _ in range(5):
-            wp.launch(iisph.integrate_kernel, dim=st.n, inputs=[st.v_adv, st.a_p, dt, st.v_o], outputs=[st.beta, st.x, st.v, st.x_old], device=DEVICE)
+            wp.launch(iisph.integrate_kernel, dim=st.n, inputs=[st.v_adv, st.a_p, dt, st.v_o, st.count], outputs=[st.beta, st.x, st.v, st.x_old], device=DEVICE)
         c = ad.distribute(solver, st)
         ops_count += c.splits + c.merges + c.redistributions
     M1, P1, C1 = _totals(st)
@@ -251,7 +251,7 @@ def test_blending_schedule():
     b0 = st.numpy("beta").copy()
     m0 = st.numpy("m").copy()
     for k in range(1, 6):
-        wp.launch(iisph.integrate_kernel, dim=st.n, inputs=[st.v_adv, st.a_p, dt, st.v_o], outputs=[st.beta, st.x, st.v, st.x_old], device=DEVICE)
+        wp.launch(iisph.integrate_kernel, dim=st.n, inputs=[st.v_adv, st.a_p, dt, st.v_o, st.count], outputs=[st.beta, st.x, st.v, st.x_old], device=DEVICE)
         assert np.allclose(st.numpy("beta"), np.maximum(b0 - 0.1 * k, 0), atol=1e-6)
         assert np.array_equal(st.numpy("m"), m0)  # blending moves no mass
     # particles still blending take no part in the distribution: one pass after the split/merge

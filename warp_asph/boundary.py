@@ -451,6 +451,7 @@ def enforce_walls(
     domain_hi: wp.vec3,
     obstacles_lo: wp.array(dtype=wp.vec3),
     obstacles_hi: wp.array(dtype=wp.vec3),
+    count: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
 ):
@@ -460,6 +461,8 @@ def enforce_walls(
     particles off the wall so that the wall integral stays well defined.  Normal velocity into a wall is removed.
     """
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     xi = x[i]
     vi = v[i]
     e = margin_fraction * wp.pow(m[i] / rest_density, 1.0 / float(dim))

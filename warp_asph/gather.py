@@ -37,8 +37,11 @@ def xyz(v: wp.vec4):
 
 
 @wp.kernel
-def pack_vec3_float_kernel(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=float), out: wp.array(dtype=wp.vec4)):
-    """out = (a, b): a record of a position and one scalar (x and h, x and P)."""
+def pack_vec3_float_kernel(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=float), count: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec4)):
+    """out = (a, b): a record of a position and one scalar (x and h, x and P), for i < count[0]
+    (launched over n, or over the capacity in a captured adaptive step)."""
     i = wp.tid()
+    if i >= count[0]:
+        return
     ai = a[i]
     out[i] = wp.vec4(ai[0], ai[1], ai[2], b[i])

@@ -199,6 +199,7 @@ def density_walls_kernel(
     obstacles_lo: wp.array(dtype=wp.vec3),
     obstacles_hi: wp.array(dtype=wp.vec3),
     tab: BoundaryTables,
+    count: wp.array(dtype=wp.int32),
     lam: wp.array(dtype=float),
     grad_lam: wp.array(dtype=wp.vec3),
     wall_dh: wp.array(dtype=float),
@@ -207,6 +208,8 @@ def density_walls_kernel(
     """The box walls' share of particle i's kernel (SPEC 6): lambda_i, grad lambda_i, and for Omega
     (SPEC 7) d lambda_i / dh (0 where Omega does not use it)."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     xi = x[i]
     hi = h[i]
     dim = fp.dim
@@ -241,6 +244,7 @@ def density_pairs_kernel(
     fp: FluidParams,
     bias_set: int,
     max_bias: float,
+    count: wp.array(dtype=wp.int32),
     rho: wp.array(dtype=float),
     omega: wp.array(dtype=float),
     size_grad: wp.array(dtype=wp.vec3),
@@ -256,6 +260,8 @@ def density_pairs_kernel(
     (clamped at +-max_bias), so that this density equals it; rho_bias is written.
     ``xh``: the (x, h) records of the lists' build (neighbors.NeighbourLists.xh, gather.py)."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     ri = xh[i]
     xi = xyz(ri)
     hi = ri[3]
@@ -370,11 +376,14 @@ def adaptivity_bias_pre_kernel(
     lam: wp.array(dtype=float),
     fp: FluidParams,
     decay: float,
+    count: wp.array(dtype=wp.int32),
     rho_bias: wp.array(dtype=float),
     rho: wp.array(dtype=float),
 ):
     """Before the adaptivity operations: the offset decays (one step), rho_i = kernel sum - offset."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     b = decay * rho_bias[i]
     rho_bias[i] = b
     rho[i] = raw_density(i, nbr_start, nbr_end, nbr, x, m, h, lam, fp) - b
@@ -391,11 +400,14 @@ def density_size_term_kernel(
     obstacles_hi: wp.array(dtype=wp.vec3),
     tab: BoundaryTables,
     mw: MeshWalls,
+    count: wp.array(dtype=wp.int32),
     gw: wp.array(dtype=wp.vec3),
 ):
     """gw_i = rho_0 (grad lambda_i + the walls' size-gradient term, wall_size_gradient_term); the
     term only where density_pairs_kernel left a nonzero size gradient (near a wall, SPEC 2's field)."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     gwi = grad_lam[i]
     sg = size_grad[i]
     if wp.length_sq(sg) > 0.0:
@@ -415,6 +427,7 @@ def advect_kernel(
     lam: wp.array(dtype=float),
     fp: FluidParams,
     dt: wp.array(dtype=float),
+    count: wp.array(dtype=wp.int32),
     v_adv: wp.array(dtype=wp.vec3),
     vm_adv: wp.array(dtype=wp.vec4),
 ):
@@ -443,6 +456,8 @@ def advect_kernel(
     it, gather.py); writes v_adv and its (v_adv, m) record for iisph_setup (vm_adv).
     """
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     ri = xh[i]
     xi = xyz(ri)
     hi = ri[3]
@@ -514,6 +529,7 @@ def iisph_setup(
     kappa_wall: float,
     band: float,
     pair_mode: int,
+    count: wp.array(dtype=wp.int32),
     rho_adv: wp.array(dtype=float),
     a_ii: wp.array(dtype=float),
     p: wp.array(dtype=float),
@@ -532,6 +548,8 @@ def iisph_setup(
     Gathers the (x, h) and (v_adv, m) records (xh of the lists' build, vm_adv of advect_kernel).
     """
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     ri = xh[i]
     xi = xyz(ri)
     hi = ri[3]
@@ -839,11 +857,14 @@ def pressure_accel_final_packed(
     pair_coef: wp.array(dtype=float),
     xp: wp.array(dtype=wp.vec4),
     gw: wp.array(dtype=wp.vec3),
+    count: wp.array(dtype=wp.int32),
     a_p: wp.array(dtype=wp.vec3),
 ):
     """The solve's final a_p (accel_from_records) for integrate_kernel: xp holds the final P
     (pressure_update_packed and restore_best_kernel keep it current)."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     a_p[i] = accel_from_records(i, nbr_start, nbr_end, nbr, pair_coef, xp, gw)
 
 
@@ -920,6 +941,7 @@ def integrate_kernel(
     a_p: wp.array(dtype=wp.vec3),
     dt: wp.array(dtype=float),
     v_o: wp.array(dtype=wp.vec3),
+    count: wp.array(dtype=wp.int32),
     beta: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
@@ -930,6 +952,8 @@ def integrate_kernel(
     beta then drops by 0.1 (SPEC 4).
     """
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     vi = v_adv[i] + dt[0] * a_p[i]
     b = beta[i]
     if b > 0.0:
@@ -949,6 +973,7 @@ def cfl_kernel(
     h: wp.array(dtype=float),
     cfl: float,
     v_floor: float,
+    count: wp.array(dtype=wp.int32),
     dt_out: wp.array(dtype=float),
 ):
     """dt = cfl * min_i h_i / max(|v_i|, v_floor) (SPEC 5); fine particles set the step.
@@ -957,6 +982,8 @@ def cfl_kernel(
     one float atomic_min address for every particle took 0.12 ms per step at 100 k particles as
     at 1 M on the H200 (the atomics serialise; docs/performance.md, session 12)."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     s = wp.max(wp.length(v[i]), v_floor)
     d = cfl * h[i] / s
     k = i % ERROR_SLOTS
@@ -1318,13 +1345,9 @@ def fit_dt_kernel(
     last[0] = lst
 
 
-@wp.kernel
-def fit_dt_limit_kernel(dt_limit: wp.float64, close: wp.float64, dt: wp.array(dtype=float), out: wp.array(dtype=wp.float64)):
-    """The host step's CFL step dt[0] (clamp_dt_kernel) fitted to the time left to the frame end,
-    dt_limit, on the device: the rule of Solver.compute_dt (a remainder under two steps is split in
-    two halves, not clipped), in float64 as the host computed it.  out[3] = the step in float64 (the
-    host advances its clock by it: exactly dt_limit on a frame's last step), read with the step's
-    statistics (step_stats_kernel) instead of a read of its own before the step."""
+@wp.func
+def fit_dt_limit(dt_limit: wp.float64, close: wp.float64, dt: wp.array(dtype=float), out: wp.array(dtype=wp.float64)):
+    """fit_dt_limit_kernel's rule."""
     d = wp.float64(dt[0])
     if dt_limit <= d * close:
         d = dt_limit
@@ -1333,6 +1356,23 @@ def fit_dt_limit_kernel(dt_limit: wp.float64, close: wp.float64, dt: wp.array(dt
         d = wp.float64(0.5) * dt_limit
         dt[0] = float(d)
     out[3] = d
+
+
+@wp.kernel
+def fit_dt_limit_kernel(dt_limit: wp.float64, close: wp.float64, dt: wp.array(dtype=float), out: wp.array(dtype=wp.float64)):
+    """The host step's CFL step dt[0] (clamp_dt_kernel) fitted to the time left to the frame end,
+    dt_limit, on the device: the rule of Solver.compute_dt (a remainder under two steps is split in
+    two halves, not clipped), in float64 as the host computed it.  out[3] = the step in float64 (the
+    host advances its clock by it: exactly dt_limit on a frame's last step), read with the step's
+    statistics (step_stats_kernel) instead of a read of its own before the step."""
+    fit_dt_limit(dt_limit, close, dt, out)
+
+
+@wp.kernel
+def fit_dt_limit_array_kernel(dt_limit: wp.array(dtype=wp.float64), close: wp.float64, dt: wp.array(dtype=float), out: wp.array(dtype=wp.float64)):
+    """fit_dt_limit_kernel with the time left to the frame end in a device array (dt_limit[0]):
+    the captured adaptive step (Solver.step_graph), whose host writes the array before each replay."""
+    fit_dt_limit(dt_limit[0], close, dt, out)
 
 
 @wp.kernel

@@ -588,6 +588,7 @@ def density_mesh_walls_kernel(
     want_dh: wp.array(dtype=wp.int32),
     dim: int,
     mw: MeshWalls,
+    count: wp.array(dtype=wp.int32),
     lam: wp.array(dtype=float),
     grad_lam: wp.array(dtype=wp.vec3),
     wall_dh: wp.array(dtype=float),
@@ -598,6 +599,8 @@ def density_mesh_walls_kernel(
     kernel, the closest-point query raised it from 72 to 120 registers (docs/performance.md,
     session 12).  want_dh[i] = 1 where the box kernel computed d lambda / dh."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     xi = x[i]
     hi = h[i]
     c = mesh_closest(xi, hi, dim, mw)
@@ -629,6 +632,7 @@ def enforce_mesh_walls(
     domain_lo: wp.vec3,
     domain_hi: wp.vec3,
     mw: MeshWalls,
+    count: wp.array(dtype=wp.int32),
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
 ):
@@ -637,6 +641,8 @@ def enforce_mesh_walls(
     The margin is enforce_walls' (margin_fraction of the particle's spacing).
     """
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     x0 = x_old[i]
     xt = x[i]
     vi = v[i]

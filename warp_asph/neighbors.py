@@ -193,10 +193,13 @@ def grid_pass_kernel(
     stride: int,
     scratch: wp.array(dtype=wp.int32),
     width: int,
+    count: wp.array(dtype=wp.int32),
 ):
     """One grid of cell h_max, query radius (h_i + h_max) / 2.  fill = 0: count (keeping lists of
     up to ``stride`` neighbours in ``scratch``); 1: store (copying the kept ones)."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # a slot past the device-side count (a launch over the capacity)
     ri = xh[i]
     xi = xyz(ri)
     hi = ri[3]
@@ -235,19 +238,23 @@ def distance_to_cell(v: float, lo: float, cell: float, c: int, cells: int) -> fl
 
 
 @wp.kernel
-def dense_key_kernel(x: wp.array(dtype=wp.vec3), lo: wp.vec3, inv_cell: float, nx: int, ny: int, nz: int,
+def dense_key_kernel(x: wp.array(dtype=wp.vec3), lo: wp.vec3, inv_cell: float, nx: int, ny: int, nz: int, count: wp.array(dtype=wp.int32),
                      keys: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.int32)):  # fmt: skip
     """Linear cell index (x fastest) of each particle: the dense grid's sort (DenseCells) and the
     spatial reordering's (Solver.reorder_particles).  (Session 17 measured Morton order of the same
     cells for the reordering on the H200: the same time per sweep at 1 M, so it was taken out
-    again; docs/performance.md.)"""
+    again; docs/performance.md.)  Slots from count[0] on (a launch over the capacity) get the key
+    nx ny nz, one past the last cell, so that they sort after every particle (CELL_PAST)."""
     i = wp.tid()
+    values[i] = i
+    if i >= count[0]:
+        keys[i] = nx * ny * nz
+        return
     xi = x[i]
     cx = cell_of(xi[0], lo[0], inv_cell, nx)
     cy = cell_of(xi[1], lo[1], inv_cell, ny)
     cz = cell_of(xi[2], lo[2], inv_cell, nz)
     keys[i] = (cz * ny + cy) * nx + cx
-    values[i] = i
 
 
 #: cells per entry of the coarse table of cell_first_coarse_kernel: first[c] for every 256th cell
@@ -366,6 +373,7 @@ def cells_pass_kernel(
     stride: int,
     scratch: wp.array(dtype=wp.int32),
     width: int,
+    count: wp.array(dtype=wp.int32),
 ):
     """As grid_pass_kernel, from the dense grid (DenseCells): the query sphere of radius
     r = (h_i + h_max) / 2 visits the rows of cells along x whose (y, z) square comes within r,
@@ -373,6 +381,8 @@ def cells_pass_kernel(
     sorted particles (first[c0] .. first[c1 + 1]).  The same neighbours as the hash grid's
     27 cells (exactly: only candidates farther than r are left out), in fewer candidates."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # a slot past the device-side count (a launch over the capacity)
     ri = xh[i]
     xi = xyz(ri)
     hi = ri[3]
@@ -385,13 +395,15 @@ def cells_pass_kernel(
 
 
 @wp.kernel
-def pack_sorted_records_kernel(ids: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3), h: wp.array(dtype=float),
+def pack_sorted_records_kernel(ids: wp.array(dtype=wp.int32), x: wp.array(dtype=wp.vec3), h: wp.array(dtype=float), count: wp.array(dtype=wp.int32),
                                xh: wp.array(dtype=wp.vec4), xs: wp.array(dtype=wp.vec4)):  # fmt: skip
     """The (x, h) records of a dense grid's build in one pass: xh[j] = (x_j, h_j) as
     pack_vec3_float_kernel packs them, and the same record at its sorted position, xs[q] for
     j = ids[q] (visit_rows).  ids is the sort's permutation of the n particles, so every xh[j] is
-    written once."""
+    written once.  Positions from count[0] on hold the slots past the count (sorted last): nothing."""
     q = wp.tid()
+    if q >= count[0]:
+        return
     j = ids[q]
     xj = x[j]
     r = wp.vec4(xj[0], xj[1], xj[2], h[j])
@@ -403,6 +415,7 @@ def pack_sorted_records_kernel(ids: wp.array(dtype=wp.int32), x: wp.array(dtype=
 def allocate_slices_kernel(
     counts: wp.array(dtype=wp.int32),
     n: int,
+    count: wp.array(dtype=wp.int32),
     width: int,
     capacity: int,
     start: wp.array(dtype=wp.int32),
@@ -419,10 +432,15 @@ def allocate_slices_kernel(
     explosion left 396,000 particles clamped into the box's corners with 8,000-142,000
     neighbours each, and the int32 total wrapped negative: the fill then wrote below the
     array, CUDA error 700, docs/performance.md session 11).  Every start and end stays
-    <= capacity, and the solver stops such a run on its divergence checks instead."""
+    <= capacity, and the solver stops such a run on its divergence checks instead.
+
+    The particles are the first min(n, count[0]): launched over the capacity (a captured
+    adaptive step), the slices past the device-side count allocate nothing."""
     s = wp.tid()
     i0 = s * width
-    i1 = wp.min(i0 + width, n)
+    i1 = wp.min(i0 + width, wp.min(n, count[0]))
+    if i1 <= i0:
+        return
     c_max = int(0)
     for i in range(i0, i1):
         c_max = wp.max(c_max, counts[i])
@@ -473,11 +491,14 @@ def levels_pass_kernel(
     stride: int,
     scratch: wp.array(dtype=wp.int32),
     width: int,
+    count: wp.array(dtype=wp.int32),
 ):
     """As grid_pass_kernel, level by level: level L holds the particles with
     h in [h_min 2^L, h_min 2^(L+1)) in a grid of that cell size, queried (group L) with
     the largest pair support against it, (h_i + cell_L) / 2."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # a slot past the device-side count (a launch over the capacity)
     ri = xh[i]
     xi = xyz(ri)
     hi = ri[3]
@@ -497,12 +518,18 @@ def levels_pass_kernel(
 
 @wp.kernel
 def level_key_kernel(x: wp.array(dtype=wp.vec3), h: wp.array(dtype=float), inv_h_min: float, inv_log2_factor: float, n_levels: int, lo: wp.vec3,
-                     cell: wp.array(dtype=float), shape: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.int32)):  # fmt: skip
+                     cell: wp.array(dtype=float), shape: wp.array(dtype=wp.int32), cells: int, count: wp.array(dtype=wp.int32),
+                     keys: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.int32)):  # fmt: skip
     """Sort key of each particle in the level cells (LevelGrids, dense): its level's (size_level)
     first cell (shape[4 L + 3]) plus its linear cell index in that level's grid (x fastest).  The
     cell's inverse is the same float32 expression as visit_rows', so a particle is keyed into the
-    cell that the queries compute for its position."""
+    cell that the queries compute for its position.  Slots from count[0] on (a launch over the
+    capacity) get the key ``cells``, one past every level's cells: they sort last."""
     i = wp.tid()
+    values[i] = i
+    if i >= count[0]:
+        keys[i] = cells
+        return
     L = size_level(h[i], inv_h_min, inv_log2_factor, n_levels)
     nx = shape[4 * L]
     ny = shape[4 * L + 1]
@@ -513,7 +540,6 @@ def level_key_kernel(x: wp.array(dtype=wp.vec3), h: wp.array(dtype=float), inv_h
     cy = cell_of(xi[1], lo[1], inv, ny)
     cz = cell_of(xi[2], lo[2], inv, nz)
     keys[i] = shape[4 * L + 3] + (cz * ny + cy) * nx + cx
-    values[i] = i
 
 
 @wp.kernel
@@ -537,6 +563,7 @@ def level_cells_pass_kernel(
     stride: int,
     scratch: wp.array(dtype=wp.int32),
     width: int,
+    count: wp.array(dtype=wp.int32),
 ):
     """As levels_pass_kernel, from the level cells (LevelGrids, dense): level L's particles sorted
     by a dense grid of its own over the domain box, queried as cells_pass_kernel queries the one
@@ -546,6 +573,8 @@ def level_cells_pass_kernel(
     each cell's group found by two binary searches of 64-bit keys (4.8 of 8.4 ms of device time per
     3-D 1:100 step on the H100, session 21), here a level's cells hold only its particles."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # a slot past the device-side count (a launch over the capacity)
     ri = xh[i]
     xi = xyz(ri)
     hi = ri[3]
@@ -560,6 +589,19 @@ def level_cells_pass_kernel(
         k = kc[0]
         cand += kc[1]
     pass_end(i, fill, k, cand, counts, candidates)
+
+
+_UNBOUNDED: dict = {}
+
+
+def unbounded(device) -> wp.array:
+    """A device-side count no launch reaches (2^31 - 1): the bound of the count-bounded kernels
+    where the caller has no particle count of its own (a launch over n then covers exactly n)."""
+    key = str(wp.get_device(device))
+    a = _UNBOUNDED.get(key)
+    if a is None:
+        a = _UNBOUNDED[key] = wp.full(1, 2**31 - 1, dtype=wp.int32, device=device)
+    return a
 
 
 class LevelGrids:
@@ -591,22 +633,19 @@ class LevelGrids:
         #: grid would hold too many cells, builds the hash grids instead)
         self.use_dense = False
 
-    def build(self, x, h, n: int, h_min: float, h_max: float) -> None:
+    def build(self, x, h, n: int, h_min: float, h_max: float, count=None) -> None:
+        """The levels of the first n particles; ``count``: their device-side count where n is the
+        capacity (a captured adaptive step; the level cells only: the hash grids take n)."""
         dev = self.device
-        nl = 1
-        f = LEVEL_FACTOR
-        while nl < MAX_LEVELS and h_min * f**nl < h_max * (1.0 - 1e-6):
-            nl += 1
-        self.n_levels = nl
+        self.use_dense = self.prepare(x.shape[0], h_min, h_max)
+        nl, cells = self.n_levels, self._cells_key
         # the levels' arguments of size_level (level_key_kernel computes a particle's level itself)
-        level_args = [h, 1.0 / h_min, 1.0 / math.log2(f), nl]
-        # each level's largest support: its hash grid's cell, its level cells' query radius
-        cells = [min(h_min * f ** (L + 1), h_max) for L in range(nl)]
-        if self._cells_key != tuple(cells):  # tiny array, rebuilt only when the levels change
-            self.cells = wp.array(cells, dtype=float, device=dev)
-            self._cells_key = tuple(cells)
-        self.use_dense = self.dense and self._build_dense(x, n, cells, level_args)
+        level_args = [h, 1.0 / h_min, 1.0 / math.log2(LEVEL_FACTOR), nl]
         if self.use_dense:
+            box = self.box
+            count = unbounded(dev) if count is None else count
+            launch(level_key_kernel, dim=n, inputs=[x] + level_args + [box.lo, self.cell_sizes, self.shape, self._cells_total, count], outputs=[box.keys, box.values], device=dev)
+            box.sort(n, self._cells_total)
             return
         if self.level is None or self.level.shape[0] < x.shape[0]:
             self.level = wp.zeros(x.shape[0], dtype=wp.int32, device=dev)
@@ -620,32 +659,58 @@ class LevelGrids:
             self.ids = wp.array(ids, dtype=wp.uint64, device=dev)
             self._ids_key = ids
 
-    def _build_dense(self, x, n: int, tops: list, level_args: list) -> bool:
-        """The level cells: level L's grid of cells LEVEL_CELL x tops[L] (tops[L]: its largest
-        support) over the domain box, every level's cells in one range of keys, the particles sorted
-        once by key (level_key_kernel), and first[c] per cell.  False (nothing built) where a level's
-        grid would need cells coarser than its largest support (DenseCells.layout's limit, a large
-        box around little fluid): there its queries would scan more candidates than the hash grids'."""
-        dev = self.device
-        cap = x.shape[0]
+    @staticmethod
+    def level_tops(h_min: float, h_max: float) -> list:
+        """Each level's largest support (its hash grid's cell, its level cells' query radius):
+        h_min f^(L + 1), the last one h_max, for as many levels as reach h_max (at most MAX_LEVELS)."""
+        nl = 1
+        f = LEVEL_FACTOR
+        while nl < MAX_LEVELS and h_min * f**nl < h_max * (1.0 - 1e-6):
+            nl += 1
+        return [min(h_min * f ** (L + 1), h_max) for L in range(nl)]
+
+    def _dense_layout(self, cap: int, tops: list):
+        """The level cells' layout: level L's grid of cells LEVEL_CELL x tops[L] over the domain
+        box, every level's cells in one range of keys: (cell sizes, shapes with each level's first
+        key, all cells), or None where a level's grid would need cells coarser than its largest
+        support (DenseCells.layout's limit, a large box around little fluid): there its queries
+        would scan more candidates than the hash grids'."""
         sizes, shape, base = [], [], 0
         for top in tops:
-            want = LEVEL_CELL * top
-            c, (nx, ny, nz) = self.box.layout(want, max(cap // len(tops), 1))
+            c, (nx, ny, nz) = self.box.layout(LEVEL_CELL * top, max(cap // len(tops), 1))
             if c > top * (1.0 + 1e-6):
-                return False
+                return None
             sizes.append(c)
             shape += [nx, ny, nz, base]
             base += nx * ny * nz
-        box = self.box
-        box.reserve_arrays(cap, base)
+        return sizes, shape, base
+
+    def fits_dense(self, cap: int, h_min: float, h_max: float) -> bool:
+        """Whether a build of this size range for ``cap`` slots takes the level cells (host only)."""
+        return self.dense and self._dense_layout(cap, self.level_tops(h_min, h_max)) is not None
+
+    def prepare(self, cap: int, h_min: float, h_max: float) -> bool:
+        """The levels of a size range and their tiny arrays (the tops, and for the level cells the
+        cell sizes and shapes, rebuilt only when the levels change) and the level cells' sort arrays
+        for ``cap`` slots; True where the level cells are used.  Outside a graph capture (it
+        allocates where the levels change), so that a captured build finds them made."""
+        dev = self.device
+        cells = self.level_tops(h_min, h_max)
+        self.n_levels = len(cells)
+        if self._cells_key != tuple(cells):  # tiny array, rebuilt only when the levels change
+            self.cells = wp.array(cells, dtype=float, device=dev)
+            self._cells_key = tuple(cells)
+        lay = self._dense_layout(cap, cells) if self.dense else None
+        if lay is None:
+            return False
+        sizes, shape, base = lay
+        self.box.reserve_arrays(cap, base)
         key = (tuple(sizes), tuple(shape))
         if self._dense_key != key:  # tiny arrays, rebuilt only when the levels change
             self.cell_sizes = wp.array(sizes, dtype=float, device=dev)
             self.shape = wp.array(shape, dtype=wp.int32, device=dev)
             self._dense_key = key
-        launch(level_key_kernel, dim=n, inputs=[x] + level_args + [box.lo, self.cell_sizes, self.shape], outputs=[box.keys, box.values], device=dev)
-        box.sort(n, base)
+        self._cells_total = base
         return True
 
 
@@ -726,15 +791,18 @@ class DenseCells:
 
     def sort(self, n: int, cells: int) -> None:
         """With the keys (cell index) and values (particle) of n particles written: sort them and
-        set first[c] for c = 0 .. cells (cell_first_coarse_kernel, then cell_first_kernel)."""
+        set first[c] for c = 0 .. cells (cell_first_coarse_kernel, then cell_first_kernel).  Keys
+        of slots past a device-side count are ``cells`` (dense_key_kernel, level_key_kernel): they
+        sort last, and first[cells] is that count."""
         sort_by_cell(self.keys, self.values, n, cells)
         launch(cell_first_coarse_kernel, dim=self._coarse_size(cells), inputs=[self.keys, n], outputs=[self.coarse], device=self.device)
         launch(cell_first_kernel, dim=cells + 1, inputs=[self.keys, self.coarse], outputs=[self.first], device=self.device)
 
-    def build(self, x, n: int, capacity: int, cell: float) -> None:
+    def build(self, x, n: int, capacity: int, cell: float, count=None) -> None:
         self.cell, self.shape = self.reserve(capacity, cell)
         nx, ny, nz = self.shape
-        launch(dense_key_kernel, dim=n, inputs=[x, self.lo, 1.0 / self.cell, nx, ny, nz], outputs=[self.keys, self.values], device=self.device)
+        count = unbounded(self.device) if count is None else count
+        launch(dense_key_kernel, dim=n, inputs=[x, self.lo, 1.0 / self.cell, nx, ny, nz, count], outputs=[self.keys, self.values], device=self.device)
         self.sort(n, nx * ny * nz)
 
 
@@ -792,15 +860,29 @@ class NeighbourLists:
             self.coef = wp.zeros(self.pair_capacity if self.pair_mode == 2 else 1, dtype=float, device=self.device)
 
     def build(self, grid, x, h, n: int, h_max: float, check: bool, levels: LevelGrids | None = None,
-              headroom: float = 1.0, growth: float = 1.25) -> None:
+              headroom: float = 1.0, growth: float = 1.25, count=None) -> None:
         """Count, allocate slice blocks, fill.  ``check``: read the total on the host and grow first (host step).
 
         ``levels``: query the level grids instead of the one grid of cell h_max.
         ``headroom``, ``growth``: a checked build grows the pair capacity to ``growth`` x the
         total when ``headroom`` x the total exceeds it (headroom > 1: room for unchecked builds
         after it, Adaptivity.apply); ``last_total`` keeps the total it read.
+        ``count``: the particles' device-side count where n is the capacity (a captured adaptive
+        step: every kernel stops at it; the grids must have been built so too).
+
+        In three parts, so that a captured step can read the total between them: count_pass
+        (records, count pass, allocation), check_total (the read), fill_pass.
         """
+        self.count_pass(grid, x, h, n, h_max, levels, count)
+        if check:
+            self.check_total(headroom, growth)
+        self.fill_pass()
+
+    def count_pass(self, grid, x, h, n: int, h_max: float, levels: LevelGrids | None = None, count=None) -> None:
+        """build's first part: the (x, h) records, the count pass and the slices' allocation
+        (no host read: a captured adaptive step holds it)."""
         dev = self.device
+        count = unbounded(dev) if count is None else count
         if n > self.capacity:
             self.reserve(max(n, 2 * self.capacity), max(self.pair_capacity, n * self.pairs_per_particle))
         # sorted: the dense grids' sort permutation (their records are packed in both orders)
@@ -817,23 +899,33 @@ class NeighbourLists:
         else:
             kernel, head = grid_pass_kernel, [grid.id, self.xh, float(h_max)]
         if sorted_ids is None:
-            launch(pack_vec3_float_kernel, dim=n, inputs=[x, h], outputs=[self.xh], device=dev)
+            launch(pack_vec3_float_kernel, dim=n, inputs=[x, h, count], outputs=[self.xh], device=dev)
         else:
-            launch(pack_sorted_records_kernel, dim=n, inputs=[sorted_ids, x, h], outputs=[self.xh, self.xs], device=dev)
-        tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch, self.slice]
+            launch(pack_sorted_records_kernel, dim=n, inputs=[sorted_ids, x, h, count], outputs=[self.xh, self.xs], device=dev)
+        tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch, self.slice, count]
         launch(kernel, dim=n, inputs=head + [0, self.start, self.pair_capacity] + tail, device=dev)
         # blocks by atomic allocation, not a prefix scan: the scan's scratch memory is not
         # graph-safe (an illegal access on replay at 1 M particles, H100); the blocks'
         # order then varies on the GPU, each particle's own list does not
-        self._allocate(n)
-        if check:
-            total = int(self.total.numpy()[0])
-            self.last_total = total
-            if headroom * total > self.pair_capacity:
-                self.reserve(self.capacity, self.capped_pairs(int(growth * total) + 1, n))
-                tail[2] = self.index
-                self._allocate(n)  # again, clamped to the grown capacity
-        launch(kernel, dim=n, inputs=head + [1, self.start, self.pair_capacity] + tail, device=dev)
+        self._allocate(n, count)
+        #: what fill_pass launches (the pass kernel, its grid arguments, the launch size, the count)
+        self._pending = (kernel, head, n, count)
+
+    def check_total(self, headroom: float = 1.0, growth: float = 1.25) -> None:
+        """build's host read between the passes: the total allocated; the pair capacity grown
+        to ``growth`` x it (and the slices allocated again) where ``headroom`` x it does not fit."""
+        kernel, head, n, count = self._pending
+        total = int(self.total.numpy()[0])
+        self.last_total = total
+        if headroom * total > self.pair_capacity:
+            self.reserve(self.capacity, self.capped_pairs(int(growth * total) + 1, n))
+            self._allocate(n, count)  # again, clamped to the grown capacity
+
+    def fill_pass(self) -> None:
+        """build's last part: the fill pass into the slices count_pass allocated."""
+        kernel, head, n, count = self._pending
+        tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch, self.slice, count]
+        launch(kernel, dim=n, inputs=head + [1, self.start, self.pair_capacity] + tail, device=self.device)
 
     def capped_pairs(self, want: int, n: int) -> int:
         """A pair capacity of ``want`` entries, at most MAX_PAIR_FACTOR x n x pairs_per_particle and
@@ -842,10 +934,11 @@ class NeighbourLists:
         cut entries) and the solver's divergence checks stop the run."""
         return int(min(want, MAX_PAIR_FACTOR * max(n, 1) * self.pairs_per_particle, 2**31 - 1))
 
-    def _allocate(self, n: int) -> None:
+    def _allocate(self, n: int, count=None) -> None:
         self.total.zero_()
         slices = (n + self.slice - 1) // self.slice
-        launch(allocate_slices_kernel, dim=slices, inputs=[self.counts, n, self.slice, self.pair_capacity], outputs=[self.start, self.end, self.total], device=self.device)
+        count = unbounded(self.device) if count is None else count
+        launch(allocate_slices_kernel, dim=slices, inputs=[self.counts, n, count, self.slice, self.pair_capacity], outputs=[self.start, self.end, self.total], device=self.device)
 
     def totals(self, n: int) -> tuple[int, int]:
         """(candidates tested, neighbours found) by the last build (diagnostic; host reads).

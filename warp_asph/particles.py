@@ -156,6 +156,22 @@ class ParticleArrays:
         """
         n_old = self.n
         n = n_old if n_new is None else int(n_new)
+        self.count.fill_(n)
+        self._permute(perm, n, max(n_old, n))
+        self.n = n
+
+    def permute_over_capacity(self, perm: wp.array, count: wp.array) -> None:
+        """permute for a count on the device only (a captured adaptive step): x_new[k] = x_old[perm[k]]
+        for k < count[0], every slot from there to the capacity zeroed; ``count`` is the new count
+        (state.count itself after ops.compaction_index).  The host's n is not changed: it is set
+        where the count is read (Adaptivity.distribute)."""
+        if count is not self.count:
+            wp.copy(self.count, count, count=1)
+        self._permute(perm, self.capacity, self.capacity)
+
+    def _permute(self, perm: wp.array, n_gather: int, n_copy: int) -> None:
+        """permute's launches: the gather over n_gather slots and the copy back over n_copy, both
+        bounded by the device-side count (the new one)."""
         groups: dict = {}
         for f in FIELDS:
             if f.persistent:
@@ -169,10 +185,18 @@ class ParticleArrays:
                 # unused slots repeat the first array: the kernels never write them (``used``)
                 srcs += [srcs[0]] * (GATHER_WIDTH - used)
                 tmps += [tmps[0]] * (GATHER_WIDTH - used)
-                launch(_GATHER4[dtype], dim=n, inputs=[perm, used] + srcs, outputs=tmps, device=self.device)
-                launch(_COPY4[dtype], dim=max(n_old, n), inputs=[used, n] + tmps, outputs=srcs, device=self.device)
-        self.n = n
-        self.count.fill_(n)
+                launch(_GATHER4[dtype], dim=n_gather, inputs=[perm, used, self.count] + srcs, outputs=tmps, device=self.device)
+                launch(_COPY4[dtype], dim=n_copy, inputs=[used, self.count] + tmps, outputs=srcs, device=self.device)
+
+    def reserve_scratch(self) -> None:
+        """permute's scratch arrays for the capacity (outside a graph capture, which may not allocate)."""
+        per_dtype: dict = {}
+        for f in FIELDS:
+            if f.persistent:
+                per_dtype[f.dtype] = per_dtype.get(f.dtype, 0) + 1
+        for dtype, k in per_dtype.items():
+            for q in range(min(k, GATHER_WIDTH)):
+                self._scratch_of(dtype, q)
 
     def _scratch_of(self, dtype, q: int) -> wp.array:
         """permute's scratch array of one dtype and slot of a launch group, reused by every group."""
@@ -204,19 +228,21 @@ def _move4(i: int, j: int, used: int, s0: wp.array(dtype=Any), s1: wp.array(dtyp
 
 
 @wp.kernel
-def _gather4(perm: wp.array(dtype=wp.int32), used: int, s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any), s3: wp.array(dtype=Any),
-             d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):  # fmt: skip
-    """d_q[i] = s_q[perm[i]] (a generic kernel: one overload per dtype, declared below)."""
+def _gather4(perm: wp.array(dtype=wp.int32), used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any),
+             s3: wp.array(dtype=Any), d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):  # fmt: skip
+    """d_q[i] = s_q[perm[i]] for i < count[0] (a generic kernel: one overload per dtype, declared below)."""
     i = wp.tid()
+    if i >= count[0]:
+        return
     _move4(i, perm[i], used, s0, s1, s2, s3, d0, d1, d2, d3)
 
 
 @wp.kernel
-def _copy4(used: int, n_keep: int, s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any), s3: wp.array(dtype=Any),
+def _copy4(used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any), s3: wp.array(dtype=Any),
            d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):  # fmt: skip
-    """d_q[i] = s_q[i] for i < n_keep, zero beyond (a compaction's vacated slots)."""
+    """d_q[i] = s_q[i] for i < count[0] (the new count), zero beyond (a compaction's vacated slots)."""
     i = wp.tid()
-    if i < n_keep:
+    if i < count[0]:
         _move4(i, i, used, s0, s1, s2, s3, d0, d1, d2, d3)
         return
     d0[i] = type(d0[i])(0)
@@ -236,8 +262,8 @@ def _copy4(used: int, n_keep: int, s0: wp.array(dtype=Any), s1: wp.array(dtype=A
 _GATHER4: dict = {}
 _COPY4: dict = {}
 for _T in (wp.vec3, float, wp.int32):
-    _GATHER4[_T] = wp.overload(_gather4, [wp.array(dtype=wp.int32), int] + [wp.array(dtype=_T)] * 8)
-    _COPY4[_T] = wp.overload(_copy4, [int, int] + [wp.array(dtype=_T)] * 8)
+    _GATHER4[_T] = wp.overload(_gather4, [wp.array(dtype=wp.int32), int, wp.array(dtype=wp.int32)] + [wp.array(dtype=_T)] * 8)
+    _COPY4[_T] = wp.overload(_copy4, [int, wp.array(dtype=wp.int32)] + [wp.array(dtype=_T)] * 8)
 del _T
 
 

@@ -8,6 +8,7 @@ split / merge / redistribute, compaction) hook in after integration.
 
 from __future__ import annotations
 
+import math
 import os
 
 from dataclasses import dataclass
@@ -91,6 +92,14 @@ DENSE_CELLS = os.environ.get("WARP_ASPH_DENSE_CELLS", "0") == "1"
 DENSE_CELL = float(os.environ.get("WARP_ASPH_DENSE_CELL", "0.5"))
 if not 0.2 <= DENSE_CELL <= 1.0:
     raise ValueError(f"WARP_ASPH_DENSE_CELL must be in [0.2, 1], got {DENSE_CELL}")
+
+#: the adaptive step as CUDA graphs around its one summary read (Solver.step_graph; an A/B knob,
+#: off until measured on a GPU): WARP_ASPH_STEP_GRAPH=1.  Its launches run over the capacity with
+#: the device-side count, and its level cells are anchored (Solver.size_range)
+STEP_GRAPH = os.environ.get("WARP_ASPH_STEP_GRAPH", "0") == "1"
+#: the list build's size levels on the lattice h_fine f^k in any adaptive run (Solver.size_range;
+#: always so with STEP_GRAPH)
+ANCHOR_LEVELS = STEP_GRAPH or os.environ.get("WARP_ASPH_ANCHOR_LEVELS", "0") == "1"
 
 
 def vec3(v, dim: int) -> wp.vec3:
@@ -272,8 +281,38 @@ class Solver:
         self.adaptivity = None
         #: the hash grid matches the current positions (the adaptivity stage leaves it so)
         self.grid_valid = False
+        #: every per-particle kernel of the step launched over the capacity, stopping at the
+        #: device-side count (the captured adaptive step, step_graph; on the CPU its test);
+        #: set for the span of one step's launches only
+        self.over_capacity = False
+        #: the FluidParams of an over-capacity step (_sweep_params: h_max zeroed, no kernel reads
+        #: it, so that a captured step does not hold a value that changes with every stage)
+        self._step_fp = None
+        #: run the adaptive step's launches as its graphs do (over the capacity) without capturing
+        #: them: the CPU test of the graphs' launches (tests/test_step_graph.py)
+        self.step_over_capacity = False
+        #: the adaptive step as CUDA graphs around its summary read (STEP_GRAPH; CUDA only)
+        self.step_graph = STEP_GRAPH
+        #: the adaptive step's captured graphs (run_graph: name -> (key, graph)) and their captures
+        self._step_graphs: dict = {}
+        self.step_graph_captures = 0
+        #: the time left to the frame end [s], written before each captured step (fit_dt_limit_array_kernel)
+        self._dt_limit = wp.zeros(1, dtype=wp.float64, device=dev)
+        #: the list build's size range on the lattice h_ref f^k (size_range; the captured adaptive
+        #: step's; WARP_ASPH_ANCHOR_LEVELS=1 for any adaptive run, the A/B of its cells)
+        self.anchor_levels = ANCHOR_LEVELS
 
     # ------------------------------------------------------------------
+    def _span(self, state: ParticleArrays) -> int:
+        """The launch size of a per-particle kernel of the step: n, or the capacity while
+        over_capacity (the kernels stop at state.count, the device-side count)."""
+        return state.capacity if self.over_capacity else state.n
+
+    def _params(self):
+        """The FluidParams the step's kernels get: the model's, or in an over-capacity step the
+        copy without h_max (_sweep_params)."""
+        return self._step_fp if self.over_capacity else self.model.params
+
     @property
     def packed_gathers(self) -> bool:
         """The sweeps gather x_j, P_j and a_j as 16-byte records, one 128-bit load each
@@ -337,7 +376,7 @@ class Solver:
         cfg = self.model.scene.solver
         dev = self.model.device
         launch(iisph.dt_slots_start_kernel, dim=self.dt_slots.shape[0], outputs=[self.dt_slots], device=dev)
-        launch(iisph.cfl_kernel, dim=state.n, inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor], outputs=[self.dt_slots], device=dev)
+        launch(iisph.cfl_kernel, dim=self._span(state), inputs=[state.v, state.h, cfg.cfl, cfg.velocity_floor, state.count], outputs=[self.dt_slots], device=dev)
 
     def compute_dt(self, state: ParticleArrays, dt_limit: float = float("inf")) -> float:
         """CFL time step (SPEC 5) on the device, then fitted to dt_limit (the frame boundary); returns it
@@ -366,7 +405,7 @@ class Solver:
         t = self.nl.last_total
         return t is not None and self.nl.pair_capacity >= LIST_HEADROOM * t
 
-    def neighbours(self, state: ParticleArrays, check: bool = True, headroom: bool = False) -> None:
+    def neighbours(self, state: ParticleArrays, check: bool = True, headroom: bool = False, part: str = "all") -> None:
         """The CSR neighbour lists of the current positions, from one hash grid (cell h_max) or,
         where sizes vary by more than LEVELS_FROM (2), the size-level grids (neighbors.LevelGrids; the one
         grid is then not built: nothing else reads it).
@@ -375,22 +414,64 @@ class Solver:
         the captured device loop passes False and relies on the overflow counter.
         ``headroom``: a checked build leaves room for LIST_HEADROOM x its pairs (growing to
         LIST_GROWTH x), so that the next adaptivity stage's first build can go unchecked.
+        ``part``: "count", the grids and the lists' count pass and allocation only (no host read:
+        the captured adaptive step's rebuild), finish_neighbours then reads and fills.
         """
         if state.capacity > self.nl.capacity:
             self.nl.reserve(state.capacity, state.capacity * self.nl.pairs_per_particle)
-        h_min, h_max = self.model.h_min, self.model.params.h_max
+        h_min, h_max = self.size_range()
         lv = None
         grid = self.grid
-        if 0.0 < h_min * LEVELS_FROM < h_max:
-            self.levels.build(state.x, state.h, state.n, h_min, h_max)
+        n = self._span(state)
+        if self._use_levels(h_min, h_max):
+            if self.over_capacity and not self.levels.fits_dense(state.capacity, h_min, h_max):
+                raise RuntimeError("an over-capacity step needs the level cells (the level hash grids take the host's n; Solver.step_graph_ok)")
+            self.levels.build(state.x, state.h, n, h_min, h_max, count=state.count)
             lv = self.levels
         elif self.dense is not None:
-            self.dense.build(state.x, state.n, state.capacity, DENSE_CELL * h_max)
+            self.dense.build(state.x, n, state.capacity, DENSE_CELL * h_max, count=state.count)
             grid = self.dense
         else:
+            if self.over_capacity:
+                raise RuntimeError("an over-capacity step needs the level cells or the dense cells (Solver.step_graph_ok)")
             self.grid.build(state.x[: state.n], GRID_CELL * h_max)
+        if part == "count":
+            self.nl.count_pass(grid, state.x, state.h, n, h_max, levels=lv, count=state.count)
+            return
         sizing = {"headroom": LIST_HEADROOM, "growth": LIST_GROWTH} if headroom else {}
-        self.nl.build(grid, state.x, state.h, state.n, h_max, check, levels=lv, **sizing)
+        self.nl.build(grid, state.x, state.h, n, h_max, check, levels=lv, count=state.count, **sizing)
+
+    def finish_neighbours(self, headroom: bool = False) -> None:
+        """After neighbours(part="count"): the checked build's read of the total and its fill pass."""
+        if headroom:
+            self.nl.check_total(LIST_HEADROOM, LIST_GROWTH)
+        else:
+            self.nl.check_total()
+        self.nl.fill_pass()
+
+    def _use_levels(self, h_min: float, h_max: float) -> bool:
+        """Whether the list build takes the size levels: where sizes vary by more than LEVELS_FROM,
+        and with anchor_levels in any adaptive run (one level's cells where sizes vary less: the
+        hash grid takes the host's n, the captured step cannot hold it)."""
+        if h_min <= 0.0:
+            return False
+        return h_min * LEVELS_FROM < h_max or (self.anchor_levels and self.adaptivity is not None and self.dense is None)
+
+    def size_range(self) -> tuple[float, float]:
+        """(h_min, h_max) of the list build's grids and size levels: the model's, or with
+        anchor_levels the lattice values h_ref f^k around them (f = LEVEL_FACTOR, h_ref the
+        finest support of the scene), floor below and ceiling above.  Anchored, the level cells
+        change only where the finest or coarsest support crosses a power of f, not with every
+        stage, so that a captured adaptive step holds them (step_graph).  Correct for any range
+        that contains every particle's h: each level is queried with its largest support."""
+        h_min, h_max = self.model.h_min, float(self.model.params.h_max)
+        if not self.anchor_levels or self.adaptivity is None or h_min <= 0.0 or h_max <= 0.0:
+            return h_min, h_max
+        f = LEVEL_FACTOR
+        h_ref = self.adaptivity.h_fine
+        lo = math.floor(math.log(h_min / h_ref) / math.log(f) + 1e-6)
+        hi = math.ceil(math.log(h_max / h_ref) / math.log(f) - 1e-6)
+        return h_ref * f**lo, h_ref * f ** max(hi, lo)
 
     @property
     def one_grid(self):
@@ -401,17 +482,17 @@ class Solver:
         """lambda_i, grad lambda_i and d lambda_i / dh of every wall (SPEC 6): the boxes, then the
         mesh obstacles where the scene has any."""
         m = self.model
-        n = state.n
+        n = self._span(state)
         launch(
             iisph.density_walls_kernel,
             dim=n,
-            inputs=[state.x, state.h, state.cls, m.params, m.obstacles_lo, m.obstacles_hi, m.tables],
+            inputs=[state.x, state.h, state.cls, self._params(), m.obstacles_lo, m.obstacles_hi, m.tables, state.count],
             outputs=[state.lam, state.grad_lam, state.wall_dh, state.want_dh],
             device=m.device,
         )
         if m.mesh_obstacles.active:
             launch(
-                density_mesh_walls_kernel, dim=n, inputs=[state.x, state.h, state.want_dh, m.dim, m.mesh_obstacles.params], outputs=[state.lam, state.grad_lam, state.wall_dh], device=m.device
+                density_mesh_walls_kernel, dim=n, inputs=[state.x, state.h, state.want_dh, m.dim, m.mesh_obstacles.params, state.count], outputs=[state.lam, state.grad_lam, state.wall_dh], device=m.device
             )
 
     def density(self, state: ParticleArrays) -> None:
@@ -419,16 +500,16 @@ class Solver:
         particle (iisph: three kernels, the walls, the pair sums, the walls' size-gradient term)."""
         m = self.model
         nl = self.nl
-        n = state.n
-        walls = [m.params, m.obstacles_lo, m.obstacles_hi, m.tables, m.mesh_obstacles.params]
+        n = self._span(state)
+        walls = [self._params(), m.obstacles_lo, m.obstacles_hi, m.tables, m.mesh_obstacles.params, state.count]
         self.walls(state)
         # the operations' offset is clamped at +-BIAS_MAX rho_0 (controller.Adaptivity.bias_max)
         max_bias = self.adaptivity.bias_max * m.rest_density if self.bias_pending else 0.0
         launch(
             iisph.density_pairs_kernel,
             dim=n,
-            inputs=[nl.start, nl.end, nl.index, nl.xh, state.m, state.cls, state.beta, state.rho_o, state.rho_bias, state.phi, state.lam, state.wall_dh, state.p, m.params,
-                    1 if self.bias_pending else 0, max_bias],
+            inputs=[nl.start, nl.end, nl.index, nl.xh, state.m, state.cls, state.beta, state.rho_o, state.rho_bias, state.phi, state.lam, state.wall_dh, state.p, self._params(),
+                    1 if self.bias_pending else 0, max_bias, state.count],
             outputs=[state.rho, state.omega, state.size_grad, state.pw],
             device=m.device,
         )  # fmt: skip
@@ -449,8 +530,10 @@ class Solver:
         m = self.model
         nl = self.nl
         dt = self.dt if dt is None else dt
-        launch(pack_vec3_float_kernel, dim=state.n, inputs=[state.v, state.m], outputs=[state.vm], device=m.device)
-        launch(iisph.advect_kernel, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm, state.rho, state.pw, state.lam, m.params, dt], outputs=[state.v_adv, state.vm_adv], device=m.device)
+        n = self._span(state)
+        launch(pack_vec3_float_kernel, dim=n, inputs=[state.v, state.m, state.count], outputs=[state.vm], device=m.device)
+        launch(iisph.advect_kernel, dim=n, inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm, state.rho, state.pw, state.lam, self._params(), dt, state.count], outputs=[state.v_adv, state.vm_adv],
+               device=m.device)  # fmt: skip
 
     def _predict(self, state: ParticleArrays) -> None:
         """Density, advection (gravity, walls' share, XSPH) and the pressure system's source
@@ -463,8 +546,9 @@ class Solver:
         self.advect(state)
         launch(
             iisph.iisph_setup,
-            dim=state.n,
-            inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm_adv, state.rho, state.omega, state.gw, fp, self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation, self.relaxation_band, self.pair_mode],
+            dim=self._span(state),
+            inputs=[nl.start, nl.end, nl.index, nl.xh, state.vm_adv, state.rho, state.omega, state.gw, self._params(), self.dt, self.warm, cfg.density_relaxation, cfg.wall_density_relaxation,
+                    self.relaxation_band, self.pair_mode, state.count],
             outputs=[state.rho_adv, state.a_ii, state.p, state.pw, nl.coef, state.xp],
             device=m.device,
         )
@@ -481,6 +565,12 @@ class Solver:
         they come with the stage's summary, and the stage reads the pair count of its second list
         build (controller.Adaptivity.distribute).  Session 16: 5.4 reads per adaptive step before
         (the step length, two list sizes, the children asked for, the summary, the statistics)."""
+        if self.step_graph_ok(state):
+            c = self._graph_step(state, dt_limit)
+            s = self.adaptivity.last_step_stats
+            stats = StepStats(float(s[3]), int(s[0]), float(s[1]), float(s[2]), c.splits, c.merges, c.redistributions)
+            self._count_stalls((stats,))
+            return stats
         self._fit_dt_on_device(state, dt_limit)
         if not self.grid_valid:
             # with adaptivity: room for the stage's unchecked first build (Adaptivity.apply)
@@ -508,6 +598,119 @@ class Solver:
         return stats
 
     # ------------------------------------------------------------------
+    # the adaptive step as CUDA graphs around its summary read (STEP_GRAPH)
+    def step_graph_ok(self, state: ParticleArrays) -> bool:
+        """Whether this adaptive step can run over the capacity (step_graph, or on the CPU the test
+        of its launches, step_over_capacity): the last stage left lists of the current particles
+        with room for an unchecked build, there are free slots for the splits (else the stage
+        reads and grows first), and the build takes the level cells or the dense cells (the hash
+        grids take the host's n)."""
+        ad = self.adaptivity
+        if ad is None or not (self.step_over_capacity or (self.step_graph and wp.get_device(self.model.device).is_cuda)):
+            return False
+        if not (self.grid_valid and self.lists_sized and self.packed_gathers and ad.ops_over_capacity) or state.n == 0:
+            return False
+        from .adaptivity.controller import _short_of_slots
+
+        if _short_of_slots(state):
+            return False
+        h_min, h_max = self.size_range()
+        if self._use_levels(h_min, h_max):
+            return self.levels.fits_dense(state.capacity, h_min, h_max)
+        return self.dense is not None
+
+    def graph_key(self, state: ParticleArrays, *extra) -> tuple:
+        """What a captured part of the step holds: the address of every array of the objects it
+        launches on (the particles, the lists, the grids, the surface distance's scratch, the
+        stage's and the solver's own arrays; a growth or reallocation changes it), the values of
+        every scalar and struct it was given (FluidParams and AdaptParams but for h_max, which no
+        kernel reads; the solver's configuration; the anchored size range), and ``extra``."""
+        ad = self.adaptivity
+        objs = [state, state._scratch, self.nl, self.levels, self.levels.box, self.dense, ad, ad.surface, self]
+        ptrs = []
+        for o in objs:
+            if o is None:
+                continue
+            items = o.items() if isinstance(o, dict) else vars(o).items()
+            ptrs.extend((k, a.ptr) for k, a in items if isinstance(a, wp.array))
+        cfg = self.model.scene.solver
+        cfg_values = tuple(getattr(cfg, k) for k in cfg.__dataclass_fields__)
+        ap = ad.params
+        ap_values = tuple(tuple(v) if hasattr(v, "__len__") else v for v in (getattr(ap, k) for k in ap._cls.vars if k != "h_max"))
+        scalars = (state.capacity, self.nl.pair_capacity, self.nl.stride, self.size_range(), self._sweep_params_key(), ap_values, cfg_values, self.dt_max,
+                   self.accel_tolerance, self.relaxation_band, self.bias_pending, ad.bias_decay, ad.bias_max, ad.phi_max, ad.seed, self.reorder)
+        return (tuple(ptrs), scalars, extra)
+
+    def run_graph(self, name: str, key: tuple, fn) -> None:
+        """fn's launches as a CUDA graph: captured on the first call and again when ``key`` changes,
+        replayed otherwise; elsewhere (the CPU) fn runs as it is."""
+        dev = self.model.device
+        if not wp.get_device(dev).is_cuda:
+            fn()
+            return
+        entry = self._step_graphs.get(name)
+        if entry is None or entry[0] != key:
+            with wp.ScopedCapture(device=dev, force_module_load=True) as cap:
+                fn()
+            entry = self._step_graphs[name] = (key, cap.graph)
+            self.step_graph_captures += 1
+        wp.capture_launch(entry[1])
+
+    def _graph_step(self, state: ParticleArrays, dt_limit: float):
+        """One adaptive step (SPEC 7 order, then the adaptivity stage) with every per-particle
+        launch over the capacity and bounded by the device-side count, so that no launch depends
+        on the host's n: on CUDA the step up to the stage's summary is one captured graph (the
+        CFL step fitted to dt_limit, density, advection, the pressure solve as a conditional node,
+        integration, the reordering where due, the stage's unchecked list build, the surface
+        distance, the operations), then the one summary read, and where particles changed a
+        second graph (the compaction and the new lists' count pass) and the lists' total read
+        before their fill pass (Adaptivity.after_read).  The same launches as Solver.step in the
+        same order, the same trajectory (tests/test_step_graph.py)."""
+        ad = self.adaptivity
+        self.over_capacity = True
+        try:
+            self._step_fp = self._sweep_params()
+            # the arrays a capture must not allocate: the reordering's sort keys, the gather's
+            # scratch, the surface distance's buffers
+            self._reserve_sort_keys(state)
+            state.reserve_scratch()
+            ad.surface.grow(state.capacity)
+            h_min, h_max = self.size_range()
+            if self._use_levels(h_min, h_max):
+                self.levels.prepare(state.capacity, h_min, h_max)
+            self._dt_limit.fill_(float(dt_limit))
+            due = bool(self.reorder and state.n > 1 and ad.stages % reorder_interval(state.n) == 0)
+            ad.stages += 1
+            self.grid_valid = False
+            self.run_graph(f"step{int(due)}", self.graph_key(state, "step", due), lambda: self._step_to_summary(state, due))
+            c = ad.after_read(self, state, state.n, True)
+            self.grid_valid = True
+            return c
+        finally:
+            self.over_capacity = False
+
+    def _step_to_summary(self, state: ParticleArrays, reorder: bool) -> None:
+        """_graph_step's launches up to the summary read (the captured graph)."""
+        ad = self.adaptivity
+        dev = self.model.device
+        cfg = self.model.scene.solver
+        self._cfl_minima(state)
+        launch(iisph.clamp_dt_kernel, dim=1, inputs=[self.dt_slots, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=dev)
+        launch(iisph.fit_dt_limit_array_kernel, dim=1, inputs=[self._dt_limit, wp.float64(1.0001), self.dt], outputs=[self.step_stats], device=dev)
+        self._predict(state)
+        self.pressure_solve(state)
+        self._finish_step(state)
+        launch(iisph.step_stats_kernel, dim=1, inputs=[self.it, self.err_avg, self.err_last_max], outputs=[self.step_stats], device=dev)
+        if reorder:
+            self.reorder_particles(state)
+        self.nl.overflow.zero_()
+        self.neighbours(state, check=False)
+        ad.surface_distance(self, state)
+        if ad.bias_decay is not None:
+            ad._bias(self, state)
+        ad._operations(self, state, dim=state.capacity)
+
+    # ------------------------------------------------------------------
     def _pressure_accel(self, state: ParticleArrays, sweep: bool = False, dim: int | None = None) -> None:
         """a_p of SPEC (8) from the kept pressure terms (each sweep, and the final one after the solve).
         ``sweep``: a sweep's, which does nothing once the loop flag says the solve has ended, and
@@ -523,7 +726,7 @@ class Solver:
                        outputs=[state.ap4], device=dev)
             else:
                 # the final a_p after the solve (xp's P is the final one)
-                launch(iisph.pressure_accel_final_packed, dim=state.n, inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw], outputs=[state.a_p], device=dev)
+                launch(iisph.pressure_accel_final_packed, dim=self._span(state), inputs=[nl.start, nl.end, nl.index, nl.coef, state.xp, state.gw, state.count], outputs=[state.a_p], device=dev)
             return
         launch(
             iisph.pressure_accel,
@@ -580,7 +783,7 @@ class Solver:
         if self.solve_graph and not wp.get_device(dev).is_capturing:
             self._replay_solve_graph(state)
             return
-        self._pressure_solve_body(state, over_capacity=self.solve_over_capacity)
+        self._pressure_solve_body(state, over_capacity=self.solve_over_capacity or self.over_capacity)
 
     def _pressure_solve_body(self, state: ParticleArrays, over_capacity: bool = False) -> None:
         """pressure_solve's launches (``over_capacity``: every per-particle kernel over the
@@ -661,15 +864,15 @@ class Solver:
         """Final pressure acceleration, integration, walls."""
         m = self.model
         dev = m.device
-        n = state.n
+        n = self._span(state)
         fp = m.params
         self._pressure_accel(state)
         launch(iisph.dt_control_kernel, dim=1, inputs=[self.it, m.scene.solver.max_iterations, m.scene.solver.dt_growth, m.scene.solver.warm_start, self.dt], outputs=[self.dt_cap, self.warm], device=dev)
-        launch(iisph.integrate_kernel, dim=n, inputs=[state.v_adv, state.a_p, self.dt, state.v_o], outputs=[state.beta, state.x, state.v, state.x_old], device=dev)
+        launch(iisph.integrate_kernel, dim=n, inputs=[state.v_adv, state.a_p, self.dt, state.v_o, state.count], outputs=[state.beta, state.x, state.v, state.x_old], device=dev)
         launch(
             enforce_walls,
             dim=n,
-            inputs=[state.x_old, state.m, fp.rest_density, WALL_MARGIN, m.dim, fp.domain_lo, fp.domain_hi, m.obstacles_lo, m.obstacles_hi],
+            inputs=[state.x_old, state.m, fp.rest_density, WALL_MARGIN, m.dim, fp.domain_lo, fp.domain_hi, m.obstacles_lo, m.obstacles_hi, state.count],
             outputs=[state.x, state.v],
             device=dev,
         )
@@ -677,7 +880,7 @@ class Solver:
             launch(
                 enforce_mesh_walls,
                 dim=n,
-                inputs=[state.x_old, state.m, state.h, fp.rest_density, WALL_MARGIN, m.dim, fp.domain_lo, fp.domain_hi, m.mesh_obstacles.params],
+                inputs=[state.x_old, state.m, state.h, fp.rest_density, WALL_MARGIN, m.dim, fp.domain_lo, fp.domain_hi, m.mesh_obstacles.params, state.count],
                 outputs=[state.x, state.v],
                 device=dev,
             )
@@ -797,17 +1000,21 @@ class Solver:
                 break  # end_step_kernel stopped the loop (STALL_STEPS): runner.check_state reports it
         return time, out
 
+    def _reserve_sort_keys(self, state: ParticleArrays) -> None:
+        """The reordering's sort keys and values for the capacity (twice it: the sort's scratch)."""
+        if self._sort_keys is None or self._sort_keys.shape[0] < 2 * state.capacity:
+            self._sort_keys = wp.empty(2 * state.capacity, dtype=wp.int32, device=self.model.device)
+            self._sort_values = wp.empty(2 * state.capacity, dtype=wp.int32, device=self.model.device)
+
     def reorder_particles(self, state: ParticleArrays) -> None:
         """Spatial reordering of every particle array: sort by cell (size h_max) of the domain box."""
         dev = self.model.device
-        n = state.n
-        if self._sort_keys is None or self._sort_keys.shape[0] < 2 * state.capacity:
-            self._sort_keys = wp.empty(2 * state.capacity, dtype=wp.int32, device=dev)
-            self._sort_values = wp.empty(2 * state.capacity, dtype=wp.int32, device=dev)
+        n = self._span(state)
+        self._reserve_sort_keys(state)
         fp = self.model.params
         lo = np.array(fp.domain_lo, dtype=np.float64)
         hi = np.array(fp.domain_hi, dtype=np.float64)
-        cell = max(float(fp.h_max), 1e-9)
+        cell = max(float(self.size_range()[1]), 1e-9)
         dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
         if self.model.dim == 2:
             dims[2] = 1
@@ -819,9 +1026,13 @@ class Solver:
         launch(
             dense_key_kernel,
             dim=n,
-            inputs=[state.x, fp.domain_lo, 1.0 / cell, int(dims[0]), int(dims[1]), int(dims[2])],
+            inputs=[state.x, fp.domain_lo, 1.0 / cell, int(dims[0]), int(dims[1]), int(dims[2]), state.count],
             outputs=[self._sort_keys, self._sort_values],
             device=dev,
         )
+        # over the capacity the slots past the count sort last (dense_key_kernel), where they are
         sort_by_cell(self._sort_keys, self._sort_values, n, int(np.prod(dims)))
-        state.permute(self._sort_values)
+        if self.over_capacity:
+            state.permute_over_capacity(self._sort_values, state.count)
+        else:
+            state.permute(self._sort_values)

@@ -101,6 +101,9 @@ class Adaptivity:
         dim = scene.dimension
         m_fine, m_base, phi_max = base_masses(scene, lattice_factor)
         self.m_fine, self.m_base, self.phi_max = m_fine, m_base, phi_max
+        #: the finest particle's support radius [m]: the lattice of the anchored size levels
+        #: (Solver.size_range)
+        self.h_fine = float(support_radius(m_fine, scene.fluid.rest_density, dim))
         ap = ops.AdaptParams()
         ap.dim = dim
         ap.rest_density = scene.fluid.rest_density
@@ -204,9 +207,9 @@ class Adaptivity:
     def surface_distance(self, solver, state: ParticleArrays, initial: bool = False) -> None:
         m = self.model
         self.surface.update(
-            solver.nl, state.n, state.x, state.m, state.h, m.rest_density, m.dim,
+            solver.nl, solver._span(state), state.x, state.m, state.h, m.rest_density, m.dim,
             m.params.domain_lo, m.params.domain_hi, m.obstacles_lo, m.obstacles_hi, m.tables,
-            self.phi_max, state.phi, sweeps=4, initial=initial,
+            self.phi_max, state.phi, sweeps=4, initial=initial, count=state.count,
         )  # fmt: skip
 
     def relax_initial_masses(self, solver, state: ParticleArrays, sweeps: int = 8) -> None:
@@ -297,7 +300,14 @@ class Adaptivity:
             self._replay_operations(solver, state)
         else:
             self._operations(solver, state, dim=state.capacity)
-        n_listed = n  # the particles the stage's neighbour lists hold (a split appends after them)
+        return self.after_read(solver, state, n, lists_unchecked)
+
+    def after_read(self, solver, state: ParticleArrays, n_listed: int, lists_unchecked: bool) -> AdaptivityCounters:
+        """The stage after its operations: the one summary read, the compaction, the capacity
+        kept ahead of the splits and the lists of the new particles.  ``n_listed``: the particles
+        the stage's lists hold (a split appends after them).  In an over-capacity step
+        (Solver.step_graph) the compaction and the new lists' records, count pass and allocation
+        are one captured graph (Solver.run_graph), the fill pass after the lists' total is read."""
         nl = solver.nl
         # the counters, the survivors' count (compaction index), their mass range, the children
         # asked for, the first list build's cut entries and the solve's statistics, read at once
@@ -308,7 +318,10 @@ class Adaptivity:
         n_after = int(summary[4])
         asked = int(summary[8])
         cut = int(summary[9]) if lists_unchecked else 0
-        if c[1] > 0:
+        over = solver.over_capacity
+        if over:
+            state.n = n_after  # the compaction (if any) comes with the lists' graph below
+        elif c[1] > 0:
             state.permute(state.perm, n_after)
         else:
             state.n = n_after  # the children appended by the splits (no gaps to close)
@@ -329,7 +342,18 @@ class Adaptivity:
             warnings.warn(f"neighbour lists overflowed by {cut} pairs in an adaptivity stage; rebuilt with a checked size", RuntimeWarning)
         if c[0] or c[1] or c[2] or cut:
             self._set_h_max(summary)
-            solver.neighbours(state, check=True, headroom=True)
+            if over:
+                merged = bool(c[1] > 0)
+
+                def rebuild():
+                    if merged:
+                        state.permute_over_capacity(state.perm, state.count)
+                    solver.neighbours(state, part="count")
+
+                solver.run_graph(f"rebuild{int(merged)}", solver.graph_key(state, "rebuild", merged), rebuild)
+                solver.finish_neighbours(headroom=True)
+            else:
+                solver.neighbours(state, check=True, headroom=True)
             if self.bias_decay is not None and (c[0] or c[1] or c[2]):
                 # after the operations the offset is kernel sum - rho (rho holds every particle's
                 # density before them): the next step's density pass sets it (density_pairs_kernel,
@@ -437,9 +461,8 @@ class Adaptivity:
         unchanged by the operations; the offset then fades by the decay per step.  Density
         only: mass and momentum are untouched.
         """
-        m = self.model
-        n = state.n
+        n = solver._span(state)
         nl = solver.nl
         solver.walls(state)
         head = [nl.start, nl.end, nl.index, state.x, state.m, state.h, state.lam]
-        launch(iisph.adaptivity_bias_pre_kernel, dim=n, inputs=head + [m.params, self.bias_decay], outputs=[state.rho_bias, state.rho], device=self.device)
+        launch(iisph.adaptivity_bias_pre_kernel, dim=n, inputs=head + [solver._params(), self.bias_decay, state.count], outputs=[state.rho_bias, state.rho], device=self.device)

@@ -73,7 +73,7 @@ from ..launch import launch
 from ..boundary import inside_box
 from ..gather import gather16, xyz
 from ..kernels import kernel_w, pair_support
-from ..neighbors import LIST_SLICE
+from ..neighbors import LIST_SLICE, unbounded
 
 #: half-angle of the cone of the surface test (30 degrees) and its cosine
 CONE_ANGLE = 0.5235987755982988
@@ -173,11 +173,14 @@ def surface_detect_kernel(
     domain_hi: wp.vec3,
     obstacles_lo: wp.array(dtype=wp.vec3),
     obstacles_hi: wp.array(dtype=wp.vec3),
+    count: wp.array(dtype=wp.int32),
     surf: wp.array(dtype=wp.int32),
 ):
     """Cone test with the walls as virtual neighbours: surf_i = 1 (surface) or 0 (interior).
     ``xh``: the lists' (x, h) records (neighbors.NeighbourLists.xh, gather.py)."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     ri4 = xh[i]
     xi = xyz(ri4)
     hi = ri4[3]
@@ -192,7 +195,7 @@ def surface_detect_kernel(
 
     # pass 1: n_i and the neighbour count
     s = wp.vec3(0.0)
-    count = int(0)
+    found = int(0)
     for k in range(nbr_start[i], nbr_end[i], LIST_SLICE):
         j = nbr[k]
         if j != i:
@@ -201,7 +204,7 @@ def surface_detect_kernel(
             r = wp.length(xij)
             if r < pair_support(hi, rj[3]) and r > 1.0e-9 * hi:
                 s += xij / r
-                count += 1
+                found += 1
     if wall == 1:
         for a in range(-K, K + 1):
             for b in range(-K, K + 1):
@@ -211,10 +214,10 @@ def surface_detect_kernel(
                     if rr > 0.0 and rr < hi:
                         if in_solid(xi + off, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi) == 1:
                             s -= off / rr
-                            count += 1
+                            found += 1
 
     nominal = unit_ball(dim) * wp.pow(hi / ri, float(dim))
-    if float(count) < FEW_NEIGHBOURS * nominal:
+    if float(found) < FEW_NEIGHBOURS * nominal:
         surf[i] = 1
         return
     ls = wp.length(s)
@@ -273,10 +276,13 @@ def distance_warm_kernel(
     phi: wp.array(dtype=float),
     inflation: float,
     phi_max: float,
+    count: wp.array(dtype=wp.int32),
     d: wp.array(dtype=float),
 ):
     """Warm start of the relaxation: half a spacing on the surface, the previous phi + inflation * r_i elsewhere."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     if surf[i] == 1:
         d[i] = 0.5 * spacing(m[i], rest_density, dim)
     else:
@@ -292,11 +298,14 @@ def distance_sweep_kernel(
     surf: wp.array(dtype=wp.int32),
     phi_max: float,
     d_in: wp.array(dtype=float),
+    count: wp.array(dtype=wp.int32),
     d_out: wp.array(dtype=float),
     changed: wp.array(dtype=wp.int32),
 ):
     """One Jacobi sweep: d_i fixed on the surface, else min(phi_max, min_{j != i} d_j + r_ij)."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     best = d_in[i]
     if surf[i] == 0:
         ri4 = xh[i]
@@ -329,11 +338,14 @@ def distance_smooth_kernel(
     phi_max: float,
     smooth_surface: int,
     clamp_change: int,
+    count: wp.array(dtype=wp.int32),
     phi: wp.array(dtype=float),
 ):
     """phi_i = Shepard average of d (weights V_j W_ij; surface particles keep 0 unless smooth_surface),
     change vs phi_i on entry clamped to +- r_i (clamp_change), then to [0, phi_max]."""
     i = wp.tid()
+    if i >= count[0]:
+        return  # past the device-side count (a launch over the capacity)
     val = d[i]
     if surf[i] == 0 or smooth_surface == 1:
         ri4 = xh[i]
@@ -407,6 +419,7 @@ class SurfaceDistance:
         full=None,
         smooth_surface=False,
         warm_inflation=WARM_INFLATION,
+        count=None,
     ) -> None:
         """Update phi[:n] in place (warm start from its contents unless ``initial``).
 
@@ -425,6 +438,8 @@ class SurfaceDistance:
         warm_inflation: the warm start is phi + warm_inflation * r_i (module docstring).
         smooth_surface: smooth the surface particles too (default False: they keep r_i / 2,
         the geometric depth of their centres).
+        count: the particles' device-side count where n is the capacity (a captured adaptive
+        step: the kernels stop at it; the warm start only).
         """
         n = int(n)
         if n <= 0:
@@ -438,10 +453,11 @@ class SurfaceDistance:
         rho0 = float(rest_density)
         phi_max = float(phi_max)
         surf = surface_flag if surface_flag is not None else self.surf
+        count = unbounded(dev) if count is None else count
         launch(
             surface_detect_kernel,
             dim=n,
-            inputs=[lists.start, lists.end, lists.index, lists.xh, m, rho0, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi],
+            inputs=[lists.start, lists.end, lists.index, lists.xh, m, rho0, dim, domain_lo, domain_hi, obstacles_lo, obstacles_hi, count],
             outputs=[surf],
             device=dev,
         )
@@ -451,7 +467,7 @@ class SurfaceDistance:
             launch(
                 distance_warm_kernel,
                 dim=n,
-                inputs=[m, rho0, dim, surf, phi, float(warm_inflation), phi_max],
+                inputs=[m, rho0, dim, surf, phi, float(warm_inflation), phi_max, count],
                 outputs=[self.d_a],
                 device=dev,
             )
@@ -463,7 +479,7 @@ class SurfaceDistance:
             launch(
                 distance_sweep_kernel,
                 dim=n,
-                inputs=[lists.start, lists.end, lists.index, lists.xh, surf, phi_max, src],
+                inputs=[lists.start, lists.end, lists.index, lists.xh, surf, phi_max, src, count],
                 outputs=[dst, self.changed],
                 device=dev,
             )
@@ -486,7 +502,7 @@ class SurfaceDistance:
         launch(
             distance_smooth_kernel,
             dim=n,
-            inputs=[lists.start, lists.end, lists.index, lists.xh, m, rho0, dim, src, surf, phi_max, 1 if smooth_surface else 0, 0 if initial else 1],
+            inputs=[lists.start, lists.end, lists.index, lists.xh, m, rho0, dim, src, surf, phi_max, 1 if smooth_surface else 0, 0 if initial else 1, count],
             outputs=[phi],
             device=dev,
         )
