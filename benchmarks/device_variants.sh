@@ -2,7 +2,8 @@
 # One device call of environment variants of this tree, interleaved (ABCABC...; carry .gpu/payload and
 # .gpu/wcache.tar.xz): the CUDA tests of TESTS, benchmarks/reproducible.py (REPRO_S=0 skips), then
 # REPS rounds of every variant of VARIANTS ("tag:ENV=VAL[,ENV=VAL]", "tag:" for none) on the gpu_suite
-# runs of RUNS, each in its own process; joined into $OUT/var_TAG.json (at most 8 files come back).
+# runs of RUNS, each in its own process (SUITE_ARGS: more gpu_suite.py arguments, e.g. --t-end 1.5);
+# joined into $OUT/var_TAG.json (at most 8 files come back).
 set -o pipefail
 . benchmarks/device_env.sh
 nvidia-smi --query-gpu=name,clocks.max.sm,memory.total --format=csv,noheader
@@ -26,7 +27,7 @@ PY
 for rep in $(seq ${REPS:-2}); do for v in $VARIANTS; do IFS=: read -r tag envs <<< "$v"; for name in ${RUNS:-3d_adaptive_1to10}; do
   echo "== $tag $name $rep $(date +%T)"
   env $(echo $envs | tr ',' ' ') timeout ${RUN_S:-60} python3 benchmarks/gpu_suite.py --device cuda:0 --only $name --warmup 3 --steps ${STEPS:-10} \
-    --out /tmp/var/${tag}_${name}_$rep.json --budget-s ${BUDGET_S:-20} --run-timeout $(( ${RUN_S:-60} - 10 )) 2>&1 | grep -v "^Module\|^Warp\|^   " | tail -1
+    --out /tmp/var/${tag}_${name}_$rep.json --budget-s ${BUDGET_S:-20} --run-timeout $(( ${RUN_S:-60} - 10 )) $SUITE_ARGS 2>&1 | grep -v "^Module\|^Warp\|^   " | tail -1
   join "$tag"
 done; done; done
 echo "== end $(date +%T)"

@@ -315,6 +315,8 @@ def run_3d(cfg: dict, device, warmup: int, steps: int, start_time: float = 0.0, 
     rec["graph_captures"] = int(getattr(sim.solver, "graph_captures", -1))
     # the host step's replayed solve graph (WARP_ASPH_HOST_SOLVE_GRAPH=1): captures over the whole run
     rec["solve_graph_captures"] = int(getattr(sim.solver, "solve_graph_captures", -1))
+    # the adaptive step's graphs (WARP_ASPH_STEP_GRAPH=1): captures over the whole run
+    rec["step_graph_captures"] = int(getattr(sim.solver, "step_graph_captures", -1))
     rec["memory"] = memory_record(sim, device, pool0)
     rec.update(kernel_profile(sim, profile_steps))
     return rec
@@ -364,6 +366,7 @@ def run_2d(cfg: dict, device, t_end_T: float) -> dict:
         "redistributions": int(sum(s.redistributions for s in h)),
         "mass_drift": (sim.total_mass() - m0) / m0,
         "solve_graph_captures": int(getattr(sim.solver, "solve_graph_captures", -1)),
+        "step_graph_captures": int(getattr(sim.solver, "step_graph_captures", -1)),
     }
     rec.update(mass_summary(sim))
     rec.update(neighbour_statistics(sim.solver, sim.state, rec["iterations_mean"]))

@@ -75,14 +75,18 @@ def test_step_over_the_capacity_gives_the_same_trajectory(dim):
     redistributions in the run, the count changing under free slots, and (CPU) the same particles
     to the bit, every step after the first (which builds its lists on the host) over the capacity."""
     cuda = wp.get_device(DEVICE).is_cuda
-    steps = 12 if dim == 3 else 30
+    # on the GPU the error sums are float atomics in no fixed order and the splits' children take
+    # slots in atomic order: a few steps, compared as sets within a tolerance (test_host_reads.py)
+    steps = 8 if cuda else (12 if dim == 3 else 30)
     (sim_a, used_a, counts_a, its_a, ops_a), (sim_b, used_b, counts_b, its_b, ops_b) = (_run(_geyser(dim), over, steps) for over in (False, True))
     assert used_a == 0 and used_b >= steps - 2, (used_a, used_b)
     assert len({n for n, _ in counts_b}) > 1 and all(c > n for n, c in counts_b), counts_b
     assert ops_b[0] > 0 and ops_b[1] + ops_b[2] > 0, ops_b
     if cuda:
         captures = sim_b.solver.step_graph_captures
-        assert 1 <= captures <= steps // 2, captures
+        # captured once per variant and change of what it holds (step_graph_captures), replayed
+        # in the other steps
+        assert 1 <= captures <= used_b, (captures, used_b)
         assert counts_a[-1][0] == counts_b[-1][0]
         assert max(abs(x - y) for x, y in zip(its_a, its_b)) <= 1, (its_a, its_b)
         a, b = sim_a.particles()["position"].astype(np.float64), sim_b.particles()["position"].astype(np.float64)

@@ -682,7 +682,12 @@ class Solver:
             due = bool(self.reorder and state.n > 1 and ad.stages % reorder_interval(state.n) == 0)
             ad.stages += 1
             self.grid_valid = False
-            self.run_graph(f"step{int(due)}", self.graph_key(state, "step", due), lambda: self._step_to_summary(state, due))
+            # one graph per variant (the reordering due or not, the operations' offset to set or
+            # not: the density pass's arguments), each captured again only when its key changes
+            name = f"step{int(due)}{int(self.bias_pending)}"
+            self.run_graph(name, self.graph_key(state, name), lambda: self._step_to_summary(state, due))
+            # what density() sets on the host as it launches (a replay runs no host code)
+            self.bias_pending = False
             c = ad.after_read(self, state, state.n, True)
             self.grid_valid = True
             return c
