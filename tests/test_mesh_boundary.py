@@ -21,6 +21,7 @@ from warp_asph.mesh_boundary import (
     walls_density_dh,
     winding_numbers,
 )
+from warp_asph.neighbors import unbounded
 from warp_asph.scene import MeshObstacle
 from warp_asph.solver import WALL_MARGIN, Model
 
@@ -301,7 +302,7 @@ def test_no_tunnelling_random_segments(tmp_path, tilt):
     h = wp.array(np.full(n, 0.044, np.float32), dtype=float, device=DEVICE)
     wp.launch(
         enforce_mesh_walls, dim=n,
-        inputs=[xa, wp.array(m, dtype=float, device=DEVICE), h, 1000.0, WALL_MARGIN, 3, model.params.domain_lo, model.params.domain_hi, model.mesh_obstacles.params],
+        inputs=[xa, wp.array(m, dtype=float, device=DEVICE), h, 1000.0, WALL_MARGIN, 3, model.params.domain_lo, model.params.domain_hi, model.mesh_obstacles.params, unbounded(DEVICE)],
         outputs=[xb, va], device=DEVICE,
     )  # fmt: skip
     xe, ve = xb.numpy().astype(np.float64), va.numpy().astype(np.float64)

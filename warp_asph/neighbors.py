@@ -632,6 +632,8 @@ class LevelGrids:
         #: coarser than its largest support: a large box around little fluid, where a level's
         #: grid would hold too many cells, builds the hash grids instead)
         self.use_dense = False
+        self._fits_key = None
+        self._fits = False
 
     def build(self, x, h, n: int, h_min: float, h_max: float, count=None) -> None:
         """The levels of the first n particles; ``count``: their device-side count where n is the
@@ -686,8 +688,13 @@ class LevelGrids:
         return sizes, shape, base
 
     def fits_dense(self, cap: int, h_min: float, h_max: float) -> bool:
-        """Whether a build of this size range for ``cap`` slots takes the level cells (host only)."""
-        return self.dense and self._dense_layout(cap, self.level_tops(h_min, h_max)) is not None
+        """Whether a build of this size range for ``cap`` slots takes the level cells (host only;
+        the last answer kept: the layout's search costs tens of us, the captured step asks per step)."""
+        key = (cap, h_min, h_max)
+        if self._fits_key != key:
+            self._fits = bool(self.dense and self._dense_layout(cap, self.level_tops(h_min, h_max)) is not None)
+            self._fits_key = key
+        return self._fits
 
     def prepare(self, cap: int, h_min: float, h_max: float) -> bool:
         """The levels of a size range and their tiny arrays (the tops, and for the level cells the

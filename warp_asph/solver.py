@@ -102,6 +102,14 @@ STEP_GRAPH = os.environ.get("WARP_ASPH_STEP_GRAPH", "0") == "1"
 ANCHOR_LEVELS = STEP_GRAPH or os.environ.get("WARP_ASPH_ANCHOR_LEVELS", "0") == "1"
 
 
+def struct_key(s, skip: str) -> bytes:
+    """A Warp struct's field values as its bytes, but for the float32 field ``skip``: what a captured
+    graph holds of a struct passed by value (a key's comparison, not a hash)."""
+    b = bytes(s._ctype)
+    off = getattr(type(s._ctype), skip).offset
+    return b[:off] + b[off + 4:]
+
+
 def vec3(v, dim: int) -> wp.vec3:
     v = list(v) + [0.0] * (3 - dim)
     return wp.vec3(*[float(c) for c in v[:3]])
@@ -146,6 +154,8 @@ class Model:
         self.params = fp
         #: smallest support radius of any particle (0: unknown, one grid level)
         self.h_min = 0.0
+        #: |g| [m/s^2]
+        self.gravity_norm = float(np.linalg.norm(np.array(sim.gravity, dtype=np.float64)))
 
     def set_h_max(self, h_max: float, h_min: float | None = None) -> None:
         """Largest support radius (hash-grid cell) and the smallest (size levels of the list build)."""
@@ -295,6 +305,7 @@ class Solver:
         self.step_graph = STEP_GRAPH
         #: the adaptive step's captured graphs (run_graph: name -> (key, graph)) and their captures
         self._step_graphs: dict = {}
+        self._array_names: dict = {}
         self.step_graph_captures = 0
         #: the time left to the frame end [s], written before each captured step (fit_dt_limit_array_kernel)
         self._dt_limit = wp.zeros(1, dtype=wp.float64, device=dev)
@@ -328,7 +339,7 @@ class Solver:
     def _gravity_and_h_min(self) -> tuple[float, float]:
         """|g| [m/s^2] and the finest support radius [m] (h_max while the finest is unknown):
         the scales of gravity_cfl and gravity_tolerance."""
-        g = float(np.linalg.norm(np.array(self.model.scene.simulation.gravity, dtype=np.float64)))
+        g = self.model.gravity_norm
         h = self.model.h_min if self.model.h_min > 0.0 else float(self.model.params.h_max)
         return g, h
 
@@ -626,17 +637,18 @@ class Solver:
         every scalar and struct it was given (FluidParams and AdaptParams but for h_max, which no
         kernel reads; the solver's configuration; the anchored size range), and ``extra``."""
         ad = self.adaptivity
-        objs = [state, state._scratch, self.nl, self.levels, self.levels.box, self.dense, ad, ad.surface, self]
+        objs = [state._scratch] + [vars(o) for o in (state, self.nl, self.levels, self.levels.box, self.dense, ad, ad.surface, self) if o is not None]
         ptrs = []
-        for o in objs:
-            if o is None:
-                continue
-            items = o.items() if isinstance(o, dict) else vars(o).items()
-            ptrs.extend((k, a.ptr) for k, a in items if isinstance(a, wp.array))
+        for d in objs:
+            # the names of the attributes that hold an array or None (a lazily made array), kept per
+            # dict while its length holds: walking every attribute took 45 of graph_key's 100 us
+            names = self._array_names.get(id(d))
+            if names is None or names[0] != len(d):
+                names = self._array_names[id(d)] = (len(d), [k for k, v in d.items() if v is None or type(v) is wp.array])
+            ptrs.extend(None if v is None else v.ptr for v in map(d.get, names[1]))
         cfg = self.model.scene.solver
         cfg_values = tuple(getattr(cfg, k) for k in cfg.__dataclass_fields__)
-        ap = ad.params
-        ap_values = tuple(tuple(v) if hasattr(v, "__len__") else v for v in (getattr(ap, k) for k in ap._cls.vars if k != "h_max"))
+        ap_values = struct_key(ad.params, "h_max")
         scalars = (state.capacity, self.nl.pair_capacity, self.nl.stride, self.size_range(), self._sweep_params_key(), ap_values, cfg_values, self.dt_max,
                    self.accel_tolerance, self.relaxation_band, self.bias_pending, ad.bias_decay, ad.bias_max, ad.phi_max, ad.seed, self.reorder)
         return (tuple(ptrs), scalars, extra)
@@ -834,10 +846,10 @@ class Solver:
         return (state.capacity, tuple(a.ptr for a in arrays), self._sweep_params_key(), self.accel_tolerance, self.relaxation_band,
                 cfg.relaxation, cfg.density_relaxation, cfg.wall_density_relaxation, cfg.min_iterations, cfg.max_iterations, cfg.tolerance, cfg.chebyshev, cfg.chebyshev_start)
 
-    def _sweep_params_key(self) -> tuple:
-        """The FluidParams values the sweeps get (_sweep_params): every field but h_max."""
-        fp = self.model.params
-        return tuple(tuple(v) if hasattr(v, "__len__") else v for v in (getattr(fp, k) for k in fp._cls.vars if k != "h_max"))
+    def _sweep_params_key(self) -> bytes:
+        """The FluidParams values the sweeps get (_sweep_params): every field but h_max (the
+        struct's bytes, h_max's left out: 0.4 us, where reading the fields took 15 us)."""
+        return struct_key(self.model.params, "h_max")
 
     def _sweep_params(self):
         """FluidParams for the sweeps: the model's, with h_max = 0.  h_max is the list build's
