@@ -39,7 +39,7 @@ def main() -> int:
     ap.add_argument("--launches", type=int, default=2000)
     args = ap.parse_args()
     dev = args.device
-    from warp_asph import particles as P  # the generic grouped gather (_gather4)
+    from warp_asph import particles as P  # the grouped gather (_gather4_vec3)
     from warp_asph.launch import launch
 
     n = 1024
@@ -51,8 +51,7 @@ def main() -> int:
     cases = {
         "1 argument": lambda: wp.launch(_one, dim=n, inputs=[a[0]], device=dev),
         "10 arguments": lambda: wp.launch(_ten, dim=n, inputs=[a[0], a[1], a[2], a[3], v[0], v[1], g, 1.0, 2], outputs=[a[4]], device=dev),
-        "generic _gather4 (11 arguments)": lambda: wp.launch(P._gather4, dim=n, inputs=[perm, 4, count] + v[:4], outputs=v[4:], device=dev),
-        "its vec3 overload (11 arguments)": lambda: wp.launch(P._GATHER4[wp.vec3], dim=n, inputs=[perm, 4, count] + v[:4], outputs=v[4:], device=dev),
+        "the grouped gather (11 arguments)": lambda: wp.launch(P._GATHER4[wp.vec3], dim=n, inputs=[perm, 4, count] + v[:4], outputs=v[4:], device=dev),
         "10 arguments through warp_asph.launch (replayed)": lambda: launch(_ten, dim=n, inputs=[a[0], a[1], a[2], a[3], v[0], v[1], g, 1.0, 2], outputs=[a[4]], device=dev),
     }
     out = {"device": str(wp.get_device(dev))}

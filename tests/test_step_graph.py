@@ -3,9 +3,10 @@ per-particle launch of the step over the capacity and bounded by the device-side
 CUDA the step up to the stage's summary read is one captured graph and the rebuild after it a
 second (Solver._graph_step, Adaptivity.after_read).
 
-Such launches must not change a result: on the CPU the launches run without the capture and the
-trajectory must be the same to the bit as the step launched over n; on CUDA the graphs themselves,
-captured once per change of what they hold, within the GPU's summation-order tolerance.  The list
+Such launches must not change a result: on the CPU the graphs are captured and replayed as Warp's
+CPU graphs, and the trajectory must be the same to the bit as the step launched over n; on CUDA the
+graphs themselves, within the GPU's summation-order tolerance.  Either way each graph is captured
+once per change of what it holds (Solver.graph_key) and replayed in the other steps.  The list
 build's pieces are checked on their own: slots past the count hold stale particles that no list may
 find, and the anchored size levels (Solver.size_range) find the same neighbours as the levels of
 the actual size range.
@@ -57,7 +58,9 @@ def _run(scene: dict, over: bool, steps: int):
     if wp.get_device(DEVICE).is_cuda:
         sv.step_graph = over
     else:
-        sv.step_over_capacity = over
+        # the graphs captured and replayed as Warp's CPU graphs: a graph key that missed what
+        # changed, or host state that only its capture set, would show as another trajectory
+        sv.step_over_capacity = sv.capture_on_cpu = over
     used = 0
     counts, its, ops = [], [], [0, 0, 0]
     for _ in range(steps):
@@ -93,7 +96,8 @@ def test_step_over_the_capacity_gives_the_same_trajectory(dim):
         d = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))
         assert d.min(axis=1).max() < 1e-4 and d.min(axis=0).max() < 1e-4
         return
-    assert sim_b.solver.step_graph_captures == 0
+    captures = sim_b.solver.step_graph_captures
+    assert 1 <= captures <= used_b // 2, (captures, used_b)
     assert (counts_a, its_a, ops_a) == (counts_b, its_b, ops_b)
     assert _fingerprint(sim_a) == _fingerprint(sim_b)
 

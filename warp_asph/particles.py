@@ -227,24 +227,9 @@ def _move4(i: int, j: int, used: int, s0: wp.array(dtype=Any), s1: wp.array(dtyp
         d3[i] = s3[j]
 
 
-@wp.kernel
-def _gather4(perm: wp.array(dtype=wp.int32), used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any),
-             s3: wp.array(dtype=Any), d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):  # fmt: skip
-    """d_q[i] = s_q[perm[i]] for i < count[0] (a generic kernel: one overload per dtype, declared below)."""
-    i = wp.tid()
-    if i >= count[0]:
-        return
-    _move4(i, perm[i], used, s0, s1, s2, s3, d0, d1, d2, d3)
-
-
-@wp.kernel
-def _copy4(used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=Any), s1: wp.array(dtype=Any), s2: wp.array(dtype=Any), s3: wp.array(dtype=Any),
-           d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):  # fmt: skip
-    """d_q[i] = s_q[i] for i < count[0] (the new count), zero beyond (a compaction's vacated slots)."""
-    i = wp.tid()
-    if i < count[0]:
-        _move4(i, i, used, s0, s1, s2, s3, d0, d1, d2, d3)
-        return
+@wp.func
+def _clear4(i: int, used: int, d0: wp.array(dtype=Any), d1: wp.array(dtype=Any), d2: wp.array(dtype=Any), d3: wp.array(dtype=Any)):
+    """d_q[i] = 0 for the first ``used`` of GATHER_WIDTH arrays (a compaction's vacated slots)."""
     d0[i] = type(d0[i])(0)
     if used > 1:
         d1[i] = type(d1[i])(0)
@@ -254,17 +239,69 @@ def _copy4(used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=Any), 
         d3[i] = type(d3[i])(0)
 
 
-# the overloads of the persistent dtypes, declared with the module (not added at the first
-# launch, which would change the module's hash and compile it again per dtype), and launched as
-# the concrete kernels wp.overload returns: a launch of the generic kernel resolves the overload
-# from the arguments' types each time, 137 us against 47 us for a concrete kernel of the same
-# arguments on the H200 machine (benchmarks/launch_cost.py; docs/performance.md, session 17)
-_GATHER4: dict = {}
-_COPY4: dict = {}
-for _T in (wp.vec3, float, wp.int32):
-    _GATHER4[_T] = wp.overload(_gather4, [wp.array(dtype=wp.int32), int, wp.array(dtype=wp.int32)] + [wp.array(dtype=_T)] * 8)
-    _COPY4[_T] = wp.overload(_copy4, [int, wp.array(dtype=wp.int32)] + [wp.array(dtype=_T)] * 8)
-del _T
+# The gather and the copy back, one concrete kernel per persistent dtype (vec3, float, int32) over
+# the generic funcs above.  Not overloads of one generic kernel: a launch of the generic kernel
+# resolves its overload each time (137 us against 47 us for a concrete kernel, H200 machine,
+# docs/performance.md session 17), and Warp's CPU graphs replayed a gather and copy of two generic
+# kernels' overloads wrongly (session 28), where they are the CPU's test of the captured step.
+# _gather4_*: d_q[i] = s_q[perm[i]] for i < count[0]; _copy4_*: d_q[i] = s_q[i] for i < count[0]
+# (the new count), zero beyond.
+@wp.kernel
+def _gather4_vec3(perm: wp.array(dtype=wp.int32), used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=wp.vec3), s1: wp.array(dtype=wp.vec3), s2: wp.array(dtype=wp.vec3),
+                  s3: wp.array(dtype=wp.vec3), d0: wp.array(dtype=wp.vec3), d1: wp.array(dtype=wp.vec3), d2: wp.array(dtype=wp.vec3), d3: wp.array(dtype=wp.vec3)):  # fmt: skip
+    i = wp.tid()
+    if i < count[0]:
+        _move4(i, perm[i], used, s0, s1, s2, s3, d0, d1, d2, d3)
+
+
+@wp.kernel
+def _gather4_float(perm: wp.array(dtype=wp.int32), used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=float), s1: wp.array(dtype=float), s2: wp.array(dtype=float),
+                   s3: wp.array(dtype=float), d0: wp.array(dtype=float), d1: wp.array(dtype=float), d2: wp.array(dtype=float), d3: wp.array(dtype=float)):  # fmt: skip
+    i = wp.tid()
+    if i < count[0]:
+        _move4(i, perm[i], used, s0, s1, s2, s3, d0, d1, d2, d3)
+
+
+@wp.kernel
+def _gather4_int(perm: wp.array(dtype=wp.int32), used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=wp.int32), s1: wp.array(dtype=wp.int32), s2: wp.array(dtype=wp.int32),
+                 s3: wp.array(dtype=wp.int32), d0: wp.array(dtype=wp.int32), d1: wp.array(dtype=wp.int32), d2: wp.array(dtype=wp.int32), d3: wp.array(dtype=wp.int32)):  # fmt: skip
+    i = wp.tid()
+    if i < count[0]:
+        _move4(i, perm[i], used, s0, s1, s2, s3, d0, d1, d2, d3)
+
+
+@wp.kernel
+def _copy4_vec3(used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=wp.vec3), s1: wp.array(dtype=wp.vec3), s2: wp.array(dtype=wp.vec3), s3: wp.array(dtype=wp.vec3),
+                d0: wp.array(dtype=wp.vec3), d1: wp.array(dtype=wp.vec3), d2: wp.array(dtype=wp.vec3), d3: wp.array(dtype=wp.vec3)):  # fmt: skip
+    i = wp.tid()
+    if i < count[0]:
+        _move4(i, i, used, s0, s1, s2, s3, d0, d1, d2, d3)
+    else:
+        _clear4(i, used, d0, d1, d2, d3)
+
+
+@wp.kernel
+def _copy4_float(used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=float), s1: wp.array(dtype=float), s2: wp.array(dtype=float), s3: wp.array(dtype=float),
+                 d0: wp.array(dtype=float), d1: wp.array(dtype=float), d2: wp.array(dtype=float), d3: wp.array(dtype=float)):  # fmt: skip
+    i = wp.tid()
+    if i < count[0]:
+        _move4(i, i, used, s0, s1, s2, s3, d0, d1, d2, d3)
+    else:
+        _clear4(i, used, d0, d1, d2, d3)
+
+
+@wp.kernel
+def _copy4_int(used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=wp.int32), s1: wp.array(dtype=wp.int32), s2: wp.array(dtype=wp.int32), s3: wp.array(dtype=wp.int32),
+               d0: wp.array(dtype=wp.int32), d1: wp.array(dtype=wp.int32), d2: wp.array(dtype=wp.int32), d3: wp.array(dtype=wp.int32)):  # fmt: skip
+    i = wp.tid()
+    if i < count[0]:
+        _move4(i, i, used, s0, s1, s2, s3, d0, d1, d2, d3)
+    else:
+        _clear4(i, used, d0, d1, d2, d3)
+
+
+_GATHER4 = {wp.vec3: _gather4_vec3, float: _gather4_float, wp.int32: _gather4_int}
+_COPY4 = {wp.vec3: _copy4_vec3, float: _copy4_float, wp.int32: _copy4_int}
 
 
 

@@ -303,6 +303,9 @@ class Solver:
         self.step_over_capacity = False
         #: the adaptive step as CUDA graphs around its summary read (STEP_GRAPH; CUDA only)
         self.step_graph = STEP_GRAPH
+        #: on the CPU, capture and replay the step's graphs as Warp's CPU graphs (with
+        #: step_over_capacity; tests/test_step_graph.py)
+        self.capture_on_cpu = False
         #: the adaptive step's captured graphs (run_graph: name -> (key, graph)) and their captures
         self._step_graphs: dict = {}
         self._array_names: dict = {}
@@ -655,14 +658,16 @@ class Solver:
 
     def run_graph(self, name: str, key: tuple, fn) -> None:
         """fn's launches as a CUDA graph: captured on the first call and again when ``key`` changes,
-        replayed otherwise; elsewhere (the CPU) fn runs as it is."""
+        replayed otherwise; on the CPU fn runs as it is, or with capture_on_cpu as one of Warp's CPU
+        graphs, captured and replayed by the same rule (the CPU's test of the graphs' keys)."""
         dev = self.model.device
-        if not wp.get_device(dev).is_cuda:
+        cuda = wp.get_device(dev).is_cuda
+        if not cuda and not self.capture_on_cpu:
             fn()
             return
         entry = self._step_graphs.get(name)
         if entry is None or entry[0] != key:
-            with wp.ScopedCapture(device=dev, force_module_load=True) as cap:
+            with wp.ScopedCapture(device=dev, force_module_load=cuda) as cap:
                 fn()
             entry = self._step_graphs[name] = (key, cap.graph)
             self.step_graph_captures += 1
@@ -687,9 +692,7 @@ class Solver:
             self._reserve_sort_keys(state)
             state.reserve_scratch()
             ad.surface.grow(state.capacity)
-            h_min, h_max = self.size_range()
-            if self._use_levels(h_min, h_max):
-                self.levels.prepare(state.capacity, h_min, h_max)
+            self.prepare_levels(state)
             self._dt_limit.fill_(float(dt_limit))
             due = bool(self.reorder and state.n > 1 and ad.stages % reorder_interval(state.n) == 0)
             ad.stages += 1
@@ -705,6 +708,17 @@ class Solver:
             return c
         finally:
             self.over_capacity = False
+
+    def prepare_levels(self, state: ParticleArrays) -> None:
+        """The level cells' tiny arrays and sort arrays for the current size range and capacity,
+        before a capture (a capture may not allocate or copy from the host: made inside the
+        rebuild's capture after a change of the size range, they gave other lists on replay, CPU
+        graphs, session 28)."""
+        h_min, h_max = self.size_range()
+        if self._use_levels(h_min, h_max):
+            self.levels.prepare(state.capacity, h_min, h_max)
+        elif self.dense is not None:
+            self.dense.reserve(state.capacity, DENSE_CELL * h_max)
 
     def _step_to_summary(self, state: ParticleArrays, reorder: bool) -> None:
         """_graph_step's launches up to the summary read (the captured graph)."""

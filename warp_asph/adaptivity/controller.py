@@ -350,6 +350,7 @@ class Adaptivity:
                         state.permute_over_capacity(state.perm, state.count)
                     solver.neighbours(state, part="count")
 
+                solver.prepare_levels(state)  # the new size range's arrays, outside the capture
                 solver.run_graph(f"rebuild{int(merged)}", solver.graph_key(state, "rebuild", merged), rebuild)
                 solver.finish_neighbours(headroom=True)
             else:
