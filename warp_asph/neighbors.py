@@ -918,19 +918,26 @@ class NeighbourLists:
         #: what fill_pass launches (the pass kernel, its grid arguments, the launch size, the count)
         self._pending = (kernel, head, n, count)
 
-    def check_total(self, headroom: float = 1.0, growth: float = 1.25) -> None:
+    def check_total(self, headroom: float = 1.0, growth: float = 1.25, n: int | None = None, count=None) -> None:
         """build's host read between the passes: the total allocated; the pair capacity grown
-        to ``growth`` x it (and the slices allocated again) where ``headroom`` x it does not fit."""
-        kernel, head, n, count = self._pending
+        to ``growth`` x it (and the slices allocated again) where ``headroom`` x it does not fit.
+        ``n``, ``count``: the launch size and the device-side count, where a replayed graph made
+        the count pass (its host part, which keeps them, ran at the capture)."""
+        kernel, head, n0, count0 = self._pending
+        n = n0 if n is None else n
+        count = count0 if count is None else count
         total = int(self.total.numpy()[0])
         self.last_total = total
         if headroom * total > self.pair_capacity:
             self.reserve(self.capacity, self.capped_pairs(int(growth * total) + 1, n))
             self._allocate(n, count)  # again, clamped to the grown capacity
 
-    def fill_pass(self) -> None:
-        """build's last part: the fill pass into the slices count_pass allocated."""
-        kernel, head, n, count = self._pending
+    def fill_pass(self, n: int | None = None, count=None) -> None:
+        """build's last part: the fill pass into the slices count_pass allocated (``n``, ``count``:
+        as check_total's)."""
+        kernel, head, n0, count0 = self._pending
+        n = n0 if n is None else n
+        count = count0 if count is None else count
         tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch, self.slice, count]
         launch(kernel, dim=n, inputs=head + [1, self.start, self.pair_capacity] + tail, device=self.device)
 

@@ -455,13 +455,18 @@ class Solver:
         sizing = {"headroom": LIST_HEADROOM, "growth": LIST_GROWTH} if headroom else {}
         self.nl.build(grid, state.x, state.h, n, h_max, check, levels=lv, count=state.count, **sizing)
 
-    def finish_neighbours(self, headroom: bool = False) -> None:
-        """After neighbours(part="count"): the checked build's read of the total and its fill pass."""
+    def finish_neighbours(self, state: ParticleArrays, headroom: bool = False) -> None:
+        """After neighbours(part="count") over the capacity (a captured rebuild, Adaptivity.after_read):
+        the checked build's read of the total and its fill pass, over the capacity and bounded by
+        the count.  The pass kernel and its grid arguments are those count_pass kept on the host:
+        the same while the graph's key holds (an eager build in between kept the same ones), but not
+        its launch size, which an eager build in between set to its n."""
+        n = state.capacity
         if headroom:
-            self.nl.check_total(LIST_HEADROOM, LIST_GROWTH)
+            self.nl.check_total(LIST_HEADROOM, LIST_GROWTH, n=n, count=state.count)
         else:
-            self.nl.check_total()
-        self.nl.fill_pass()
+            self.nl.check_total(n=n, count=state.count)
+        self.nl.fill_pass(n=n, count=state.count)
 
     def _use_levels(self, h_min: float, h_max: float) -> bool:
         """Whether the list build takes the size levels: where sizes vary by more than LEVELS_FROM,

@@ -352,7 +352,7 @@ class Adaptivity:
 
                 solver.prepare_levels(state)  # the new size range's arrays, outside the capture
                 solver.run_graph(f"rebuild{int(merged)}", solver.graph_key(state, "rebuild", merged), rebuild)
-                solver.finish_neighbours(headroom=True)
+                solver.finish_neighbours(state, headroom=True)
             else:
                 solver.neighbours(state, check=True, headroom=True)
             if self.bias_decay is not None and (c[0] or c[1] or c[2]):
