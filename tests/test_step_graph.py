@@ -102,6 +102,30 @@ def test_step_over_the_capacity_gives_the_same_trajectory(dim):
     assert _fingerprint(sim_a) == _fingerprint(sim_b)
 
 
+def test_step_graphs_after_eager_steps_give_the_same_trajectory():
+    """Eager steps between the graphs' steps (a step whose stage must grow the capacity first, or
+    whose lists came from a cut build, runs eagerly): the graphs replayed after them must not take
+    what the eager steps left on the host (the list build's launch size) for their own.  CPU: the
+    geyser with steps 12-13 and 20 eager, against every step eager, to the bit."""
+    if wp.get_device(DEVICE).is_cuda:
+        pytest.skip("the CPU graphs' bitwise check (CUDA: test_step_over_the_capacity_gives_the_same_trajectory)")
+    runs = []
+    for mixed in (False, True):
+        sim = Simulation(parse_scene(_geyser(2)), device=DEVICE)
+        sv = sim.solver
+        sv.anchor_levels = True
+        counts = []
+        for k in range(30):
+            sv.step_over_capacity = sv.capture_on_cpu = mixed and k not in (12, 13, 20)
+            sim.step()
+            counts.append(sim.state.n)
+        runs.append((counts, _fingerprint(sim), sv.step_graph_captures))
+    (counts_a, fp_a, _), (counts_b, fp_b, captures) = runs
+    assert len(set(counts_b[12:22])) > 1, counts_b  # the count changed around the eager steps
+    assert captures >= 1
+    assert (counts_a, fp_a) == (counts_b, fp_b)
+
+
 def _random_particles(n: int, cap: int, dim: int, rng):
     """n particles of sizes over a factor 8 in h in the unit box, and cap - n stale slots past them
     (positions among the particles, sizes of the coarsest): a list that found one would be wrong."""
