@@ -667,13 +667,26 @@ class Solver:
         graphs, captured and replayed by the same rule (the CPU's test of the graphs' keys)."""
         dev = self.model.device
         cuda = wp.get_device(dev).is_cuda
-        if not cuda and not self.capture_on_cpu:
-            fn()
+        if not (self.step_graph if cuda else self.capture_on_cpu):
+            fn()  # the CPU's launches as they are, or CUDA after a capture failed (below)
             return
         entry = self._step_graphs.get(name)
         if entry is None or entry[0] != key:
-            with wp.ScopedCapture(device=dev, force_module_load=cuda) as cap:
+            try:
+                with wp.ScopedCapture(device=dev, force_module_load=cuda) as cap:
+                    fn()
+            except Exception as exc:  # noqa: BLE001 - any failure of the capture: the run goes on eagerly
+                if not cuda:
+                    raise
+                # a capture executes nothing: the same launches, eagerly, do this step's work, and
+                # the steps after it run as the ordinary step does
+                import warnings
+
+                warnings.warn(f"the adaptive step's CUDA graph '{name}' could not be captured ({exc}); the adaptive steps run without graphs from here on", RuntimeWarning)
+                self.step_graph = False
+                self._step_graphs.clear()
                 fn()
+                return
             entry = self._step_graphs[name] = (key, cap.graph)
             self.step_graph_captures += 1
         wp.capture_launch(entry[1])
