@@ -26,6 +26,19 @@ def root():
 DEVICE = os.environ.get("WARP_ASPH_TEST_DEVICE", "cpu")
 
 
+def fingerprint(sim) -> str:
+    """A hash of every particle array of a simulation (the bitwise comparisons of two runs)."""
+    import hashlib
+
+    import numpy as np
+
+    p = sim.particles()
+    h = hashlib.sha1()
+    for k in sorted(p):
+        h.update(np.ascontiguousarray(p[k]).tobytes())
+    return h.hexdigest()
+
+
 def run_dam_break_front(scene, t_end_T=2.6, shift=0.2):
     """Run a 2-D dam break scene on DEVICE and return (front_errors(...), sim, mean particle count)."""
     from warp_asph.validation import run_dam_break_front as run

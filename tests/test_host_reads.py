@@ -9,25 +9,17 @@ the eager pressure loop reads its flag once per SOLVE_BATCH sweeps instead of be
 None of it may change a result: the trajectories must be the same to the bit.
 """
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
 import warp as wp
 
 from conftest import DEVICE
+from conftest import fingerprint as _fingerprint
 from warp_asph import Simulation, load_scene
 from warp_asph.scene import parse_scene
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-
-
-def _fingerprint(sim) -> str:
-    p = sim.particles()
-    h = hashlib.sha1()
-    for k in sorted(p):
-        h.update(np.ascontiguousarray(p[k]).tobytes())
-    return h.hexdigest()
 
 
 def _geyser(ratio: float = 100.0) -> dict:

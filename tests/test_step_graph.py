@@ -12,24 +12,16 @@ find, and the anchored size levels (Solver.size_range) find the same neighbours 
 the actual size range.
 """
 
-import hashlib
 
 import numpy as np
 import pytest
 import warp as wp
 
 from conftest import DEVICE
+from conftest import fingerprint as _fingerprint
 from warp_asph import Simulation
 from warp_asph.neighbors import LEVEL_FACTOR, LevelGrids, NeighbourLists
 from warp_asph.scene import parse_scene
-
-
-def _fingerprint(sim) -> str:
-    p = sim.particles()
-    h = hashlib.sha1()
-    for k in sorted(p):
-        h.update(np.ascontiguousarray(p[k]).tobytes())
-    return h.hexdigest()
 
 
 def _geyser(dim: int = 2, ratio: float = 100.0) -> dict:
