@@ -47,9 +47,8 @@ def _run(scene: dict, over: bool, steps: int):
     sim = Simulation(parse_scene(scene), device=DEVICE)
     sv = sim.solver
     sv.anchor_levels = True  # both runs: the graphs' levels (the order of the lists' candidates)
-    if wp.get_device(DEVICE).is_cuda:
-        sv.step_graph = over
-    else:
+    sv.step_graph = over and wp.get_device(DEVICE).is_cuda  # (not WARP_ASPH_STEP_GRAPH's, for both runs)
+    if not wp.get_device(DEVICE).is_cuda:
         # the graphs captured and replayed as Warp's CPU graphs: a graph key that missed what
         # changed, or host state that only its capture set, would show as another trajectory
         sv.step_over_capacity = sv.capture_on_cpu = over
@@ -107,6 +106,7 @@ def test_step_graphs_after_eager_steps_give_the_same_trajectory():
         sv = sim.solver
         sv.anchor_levels = True
         counts = []
+        sv.step_graph = False  # (not WARP_ASPH_STEP_GRAPH's)
         for k in range(30):
             sv.step_over_capacity = sv.capture_on_cpu = mixed and k not in (12, 13, 20)
             sim.step()

@@ -93,13 +93,23 @@ DENSE_CELL = float(os.environ.get("WARP_ASPH_DENSE_CELL", "0.5"))
 if not 0.2 <= DENSE_CELL <= 1.0:
     raise ValueError(f"WARP_ASPH_DENSE_CELL must be in [0.2, 1], got {DENSE_CELL}")
 
-#: the adaptive step as CUDA graphs around its one summary read (Solver.step_graph; an A/B knob,
-#: off until measured on a GPU): WARP_ASPH_STEP_GRAPH=1.  Its launches run over the capacity with
-#: the device-side count, and its level cells are anchored (Solver.size_range)
-STEP_GRAPH = os.environ.get("WARP_ASPH_STEP_GRAPH", "0") == "1"
+#: the adaptive step as graphs around its one summary read (Solver.step_graph): its launches run over
+#: the capacity with the device-side count, its level cells are anchored (Solver.size_range), and it
+#: is captured as CUDA graphs or on the CPU as Warp's CPU graphs.  WARP_ASPH_STEP_GRAPH: "1" (the
+#: default) on every device, "cpu" on the CPU only, "0" off.  Measured (docs/performance.md, session
+#: 28): H200, 2-D adaptive dam breaks of 6.8-17.9 k particles -16 to -25 % per step, 3-D 1:10 (353 k)
+#: 6.31 -> 5.29 ms; this CPU, the 2-D adaptive example -18 %
+STEP_GRAPH = os.environ.get("WARP_ASPH_STEP_GRAPH", "1")
+if STEP_GRAPH not in ("0", "1", "cpu"):
+    raise ValueError(f"WARP_ASPH_STEP_GRAPH must be 0, 1 or cpu, got {STEP_GRAPH!r}")
 #: the list build's size levels on the lattice h_fine f^k in any adaptive run (Solver.size_range;
-#: always so with STEP_GRAPH)
-ANCHOR_LEVELS = STEP_GRAPH or os.environ.get("WARP_ASPH_ANCHOR_LEVELS", "0") == "1"
+#: always so with the step graphs)
+ANCHOR_LEVELS = os.environ.get("WARP_ASPH_ANCHOR_LEVELS", "0") == "1"
+
+
+def step_graph_default(device) -> bool:
+    """Whether adaptive steps on ``device`` run as graphs (STEP_GRAPH)."""
+    return STEP_GRAPH == "1" or (STEP_GRAPH == "cpu" and wp.get_device(device).is_cpu)
 
 
 def struct_key(s, skip: str) -> bytes:
@@ -301,8 +311,9 @@ class Solver:
         #: run the adaptive step's launches as its graphs do (over the capacity) without capturing
         #: them: the CPU test of the graphs' launches (tests/test_step_graph.py)
         self.step_over_capacity = False
-        #: the adaptive step as CUDA graphs around its summary read (STEP_GRAPH; CUDA only)
-        self.step_graph = STEP_GRAPH
+        #: the adaptive step as graphs around its summary read (STEP_GRAPH): CUDA graphs, or on the
+        #: CPU Warp's CPU graphs
+        self.step_graph = step_graph_default(dev)
         #: on the CPU, capture and replay the step's graphs as Warp's CPU graphs (with
         #: step_over_capacity; tests/test_step_graph.py)
         self.capture_on_cpu = False
@@ -314,7 +325,7 @@ class Solver:
         self._dt_limit = wp.zeros(1, dtype=wp.float64, device=dev)
         #: the list build's size range on the lattice h_ref f^k (size_range; the captured adaptive
         #: step's; WARP_ASPH_ANCHOR_LEVELS=1 for any adaptive run, the A/B of its cells)
-        self.anchor_levels = ANCHOR_LEVELS
+        self.anchor_levels = ANCHOR_LEVELS or self.step_graph
 
     # ------------------------------------------------------------------
     def _span(self, state: ParticleArrays) -> int:
@@ -625,7 +636,7 @@ class Solver:
         reads and grows first), and the build takes the level cells or the dense cells (the hash
         grids take the host's n)."""
         ad = self.adaptivity
-        if ad is None or not (self.step_over_capacity or (self.step_graph and wp.get_device(self.model.device).is_cuda)):
+        if ad is None or not (self.step_over_capacity or self.step_graph):
             return False
         if not (self.grid_valid and self.lists_sized and self.packed_gathers and ad.ops_over_capacity) or state.n == 0:
             return False
@@ -653,7 +664,7 @@ class Solver:
             names = self._array_names.get(id(d))
             if names is None or names[0] != len(d):
                 names = self._array_names[id(d)] = (len(d), [k for k, v in d.items() if v is None or type(v) is wp.array])
-            ptrs.extend(None if v is None else v.ptr for v in map(d.get, names[1]))
+            ptrs.extend(v.ptr if type(v) is wp.array else (None if v is None else id(v)) for v in map(d.get, names[1]))
         cfg = self.model.scene.solver
         cfg_values = tuple(getattr(cfg, k) for k in cfg.__dataclass_fields__)
         ap_values = struct_key(ad.params, "h_max")
@@ -667,8 +678,8 @@ class Solver:
         graphs, captured and replayed by the same rule (the CPU's test of the graphs' keys)."""
         dev = self.model.device
         cuda = wp.get_device(dev).is_cuda
-        if not (self.step_graph if cuda else self.capture_on_cpu):
-            fn()  # the CPU's launches as they are, or CUDA after a capture failed (below)
+        if not (self.step_graph or (not cuda and self.capture_on_cpu)):
+            fn()  # the launches as they are (the CPU test of them; CUDA after a capture failed, below)
             return
         entry = self._step_graphs.get(name)
         if entry is None or entry[0] != key:
@@ -676,13 +687,13 @@ class Solver:
                 with wp.ScopedCapture(device=dev, force_module_load=cuda) as cap:
                     fn()
             except Exception as exc:  # noqa: BLE001 - any failure of the capture: the run goes on eagerly
-                if not cuda:
-                    raise
+                if self.capture_on_cpu:
+                    raise  # the CPU test of the graphs
                 # a capture executes nothing: the same launches, eagerly, do this step's work, and
                 # the steps after it run as the ordinary step does
                 import warnings
 
-                warnings.warn(f"the adaptive step's CUDA graph '{name}' could not be captured ({exc}); the adaptive steps run without graphs from here on", RuntimeWarning)
+                warnings.warn(f"the adaptive step's graph '{name}' could not be captured ({exc}); the adaptive steps run without graphs from here on", RuntimeWarning)
                 self.step_graph = False
                 self._step_graphs.clear()
                 fn()
