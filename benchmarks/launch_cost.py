@@ -39,7 +39,7 @@ def main() -> int:
     ap.add_argument("--launches", type=int, default=2000)
     args = ap.parse_args()
     dev = args.device
-    from warp_asph import particles as P  # the grouped gather (_gather4_vec3)
+    from warp_asph import particles as P  # the grouped gather (_GATHER4[wp.vec3])
     from warp_asph.launch import launch
 
     n = 1024

@@ -47,11 +47,9 @@ def _run(scene: dict, over: bool, steps: int):
     sim = Simulation(parse_scene(scene), device=DEVICE)
     sv = sim.solver
     sv.anchor_levels = True  # both runs: the graphs' levels (the order of the lists' candidates)
-    sv.step_graph = over and wp.get_device(DEVICE).is_cuda  # (not WARP_ASPH_STEP_GRAPH's, for both runs)
-    if not wp.get_device(DEVICE).is_cuda:
-        # the graphs captured and replayed as Warp's CPU graphs: a graph key that missed what
-        # changed, or host state that only its capture set, would show as another trajectory
-        sv.step_over_capacity = sv.capture_on_cpu = over
+    # on the CPU the graphs are Warp's CPU graphs: a graph key that missed what changed, or host
+    # state that only its capture set, would show as another trajectory
+    sv.step_graph = over
     used = 0
     counts, its, ops = [], [], [0, 0, 0]
     for _ in range(steps):
@@ -74,6 +72,7 @@ def test_step_over_the_capacity_gives_the_same_trajectory(dim):
     steps = 8 if cuda else (12 if dim == 3 else 30)
     (sim_a, used_a, counts_a, its_a, ops_a), (sim_b, used_b, counts_b, its_b, ops_b) = (_run(_geyser(dim), over, steps) for over in (False, True))
     assert used_a == 0 and used_b >= steps - 2, (used_a, used_b)
+    assert sim_b.solver.step_graph  # no capture failed (Solver.run_graph turns the graphs off then)
     assert len({n for n, _ in counts_b}) > 1 and all(c > n for n, c in counts_b), counts_b
     assert ops_b[0] > 0 and ops_b[1] + ops_b[2] > 0, ops_b
     if cuda:
@@ -106,11 +105,11 @@ def test_step_graphs_after_eager_steps_give_the_same_trajectory():
         sv = sim.solver
         sv.anchor_levels = True
         counts = []
-        sv.step_graph = False  # (not WARP_ASPH_STEP_GRAPH's)
         for k in range(30):
-            sv.step_over_capacity = sv.capture_on_cpu = mixed and k not in (12, 13, 20)
+            sv.step_graph = mixed and k not in (12, 13, 20)
             sim.step()
             counts.append(sim.state.n)
+        assert sv.step_graph == mixed  # no capture failed (k = 29 is a graph step)
         runs.append((counts, _fingerprint(sim), sv.step_graph_captures))
     (counts_a, fp_a, _), (counts_b, fp_b, captures) = runs
     assert len(set(counts_b[12:22])) > 1, counts_b  # the count changed around the eager steps

@@ -1345,9 +1345,15 @@ def fit_dt_kernel(
     last[0] = lst
 
 
-@wp.func
-def fit_dt_limit(dt_limit: wp.float64, close: wp.float64, dt: wp.array(dtype=float), out: wp.array(dtype=wp.float64)):
-    """fit_dt_limit_kernel's rule."""
+@wp.kernel
+def fit_dt_limit_kernel(limit: wp.array(dtype=wp.float64), close: wp.float64, dt: wp.array(dtype=float), out: wp.array(dtype=wp.float64)):
+    """The host step's CFL step dt[0] (clamp_dt_kernel) fitted to the time left to the frame end,
+    limit[0], on the device: the rule of Solver.compute_dt (a remainder under two steps is split in
+    two halves, not clipped), in float64 as the host computed it.  out[3] = the step in float64 (the
+    host advances its clock by it: exactly the limit on a frame's last step), read with the step's
+    statistics (step_stats_kernel) instead of a read of its own before the step.  The limit is an
+    array that the host fills before each step, so that a captured step reads the current one."""
+    dt_limit = limit[0]
     d = wp.float64(dt[0])
     if dt_limit <= d * close:
         d = dt_limit
@@ -1356,23 +1362,6 @@ def fit_dt_limit(dt_limit: wp.float64, close: wp.float64, dt: wp.array(dtype=flo
         d = wp.float64(0.5) * dt_limit
         dt[0] = float(d)
     out[3] = d
-
-
-@wp.kernel
-def fit_dt_limit_kernel(dt_limit: wp.float64, close: wp.float64, dt: wp.array(dtype=float), out: wp.array(dtype=wp.float64)):
-    """The host step's CFL step dt[0] (clamp_dt_kernel) fitted to the time left to the frame end,
-    dt_limit, on the device: the rule of Solver.compute_dt (a remainder under two steps is split in
-    two halves, not clipped), in float64 as the host computed it.  out[3] = the step in float64 (the
-    host advances its clock by it: exactly dt_limit on a frame's last step), read with the step's
-    statistics (step_stats_kernel) instead of a read of its own before the step."""
-    fit_dt_limit(dt_limit, close, dt, out)
-
-
-@wp.kernel
-def fit_dt_limit_array_kernel(dt_limit: wp.array(dtype=wp.float64), close: wp.float64, dt: wp.array(dtype=float), out: wp.array(dtype=wp.float64)):
-    """fit_dt_limit_kernel with the time left to the frame end in a device array (dt_limit[0]):
-    the captured adaptive step (Solver.step_graph), whose host writes the array before each replay."""
-    fit_dt_limit(dt_limit[0], close, dt, out)
 
 
 @wp.kernel

@@ -880,10 +880,11 @@ class NeighbourLists:
         In three parts, so that a captured step can read the total between them: count_pass
         (records, count pass, allocation), check_total (the read), fill_pass.
         """
+        count = unbounded(self.device) if count is None else count
         self.count_pass(grid, x, h, n, h_max, levels, count)
         if check:
-            self.check_total(headroom, growth)
-        self.fill_pass()
+            self.check_total(n, count, headroom, growth)
+        self.fill_pass(n, count)
 
     def count_pass(self, grid, x, h, n: int, h_max: float, levels: LevelGrids | None = None, count=None) -> None:
         """build's first part: the (x, h) records, the count pass and the slices' allocation
@@ -915,29 +916,24 @@ class NeighbourLists:
         # graph-safe (an illegal access on replay at 1 M particles, H100); the blocks'
         # order then varies on the GPU, each particle's own list does not
         self._allocate(n, count)
-        #: what fill_pass launches (the pass kernel, its grid arguments, the launch size, the count)
-        self._pending = (kernel, head, n, count)
+        #: the pass kernel and its grid arguments, for fill_pass (the same while a replayed graph
+        #: that made the count pass holds: its key covers the grids' arrays and layout)
+        self._pass = (kernel, head)
 
-    def check_total(self, headroom: float = 1.0, growth: float = 1.25, n: int | None = None, count=None) -> None:
+    def check_total(self, n: int, count, headroom: float = 1.0, growth: float = 1.25) -> None:
         """build's host read between the passes: the total allocated; the pair capacity grown
-        to ``growth`` x it (and the slices allocated again) where ``headroom`` x it does not fit.
-        ``n``, ``count``: the launch size and the device-side count, where a replayed graph made
-        the count pass (its host part, which keeps them, ran at the capture)."""
-        kernel, head, n0, count0 = self._pending
-        n = n0 if n is None else n
-        count = count0 if count is None else count
+        to ``growth`` x it (and the slices allocated again over ``n`` slots, bounded by
+        ``count``) where ``headroom`` x it does not fit."""
         total = int(self.total.numpy()[0])
         self.last_total = total
         if headroom * total > self.pair_capacity:
             self.reserve(self.capacity, self.capped_pairs(int(growth * total) + 1, n))
             self._allocate(n, count)  # again, clamped to the grown capacity
 
-    def fill_pass(self, n: int | None = None, count=None) -> None:
-        """build's last part: the fill pass into the slices count_pass allocated (``n``, ``count``:
-        as check_total's)."""
-        kernel, head, n0, count0 = self._pending
-        n = n0 if n is None else n
-        count = count0 if count is None else count
+    def fill_pass(self, n: int, count) -> None:
+        """build's last part: the fill pass into the slices count_pass allocated, over ``n`` slots
+        bounded by ``count`` (those of the count pass)."""
+        kernel, head = self._pass
         tail = [self.counts, self.candidates, self.index, self.overflow, self.stride, self.scratch, self.slice, count]
         launch(kernel, dim=n, inputs=head + [1, self.start, self.pair_capacity] + tail, device=self.device)
 

@@ -160,13 +160,11 @@ class ParticleArrays:
         self._permute(perm, n, max(n_old, n))
         self.n = n
 
-    def permute_over_capacity(self, perm: wp.array, count: wp.array) -> None:
+    def permute_over_capacity(self, perm: wp.array) -> None:
         """permute for a count on the device only (a captured adaptive step): x_new[k] = x_old[perm[k]]
-        for k < count[0], every slot from there to the capacity zeroed; ``count`` is the new count
-        (state.count itself after ops.compaction_index).  The host's n is not changed: it is set
-        where the count is read (Adaptivity.distribute)."""
-        if count is not self.count:
-            wp.copy(self.count, count, count=1)
+        for k < count[0], every slot from there to the capacity zeroed.  The new count is already
+        in self.count (ops.compaction_index wrote it; a reordering keeps it); the host's n is set
+        where the count is read (Adaptivity.after_read)."""
         self._permute(perm, self.capacity, self.capacity)
 
     def _permute(self, perm: wp.array, n_gather: int, n_copy: int) -> None:
@@ -239,69 +237,43 @@ def _clear4(i: int, used: int, d0: wp.array(dtype=Any), d1: wp.array(dtype=Any),
         d3[i] = type(d3[i])(0)
 
 
-# The gather and the copy back, one concrete kernel per persistent dtype (vec3, float, int32) over
-# the generic funcs above.  Not overloads of one generic kernel: a launch of the generic kernel
-# resolves its overload each time (137 us against 47 us for a concrete kernel, H200 machine,
-# docs/performance.md session 17), and Warp's CPU graphs replayed a gather and copy of two generic
-# kernels' overloads wrongly (session 28), where they are the CPU's test of the captured step.
-# _gather4_*: d_q[i] = s_q[perm[i]] for i < count[0]; _copy4_*: d_q[i] = s_q[i] for i < count[0]
-# (the new count), zero beyond.
-@wp.kernel
-def _gather4_vec3(perm: wp.array(dtype=wp.int32), used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=wp.vec3), s1: wp.array(dtype=wp.vec3), s2: wp.array(dtype=wp.vec3),
-                  s3: wp.array(dtype=wp.vec3), d0: wp.array(dtype=wp.vec3), d1: wp.array(dtype=wp.vec3), d2: wp.array(dtype=wp.vec3), d3: wp.array(dtype=wp.vec3)):  # fmt: skip
-    i = wp.tid()
-    if i < count[0]:
-        _move4(i, perm[i], used, s0, s1, s2, s3, d0, d1, d2, d3)
+def _permute_kernels(T, name: str):
+    """The gather and the copy back of one persistent dtype T, as two concrete kernels over the
+    generic funcs above: _gather4_<name>, d_q[i] = s_q[perm[i]] for i < count[0]; _copy4_<name>,
+    d_q[i] = s_q[i] for i < count[0] (the new count), zero beyond.
+
+    Concrete kernels, not overloads of one generic kernel: a launch of the generic kernel resolves
+    its overload each time (137 us against 47 us for a concrete kernel, H200 machine,
+    docs/performance.md session 17), and Warp's CPU graphs replayed a gather and copy through two
+    generic kernels' overloads wrongly (session 28), where they are the CPU's test of the captured
+    step.  The annotations are set as objects: this module's are strings (``from __future__ import
+    annotations``), which Warp would evaluate without T."""
+    arr, cnt = wp.array(dtype=T), wp.array(dtype=wp.int32)
+
+    def gather(perm, used, count, s0, s1, s2, s3, d0, d1, d2, d3):
+        i = wp.tid()
+        if i < count[0]:
+            _move4(i, perm[i], used, s0, s1, s2, s3, d0, d1, d2, d3)
+
+    def copy(used, count, s0, s1, s2, s3, d0, d1, d2, d3):
+        i = wp.tid()
+        if i < count[0]:
+            _move4(i, i, used, s0, s1, s2, s3, d0, d1, d2, d3)
+        else:
+            _clear4(i, used, d0, d1, d2, d3)
+
+    q = ("s0", "s1", "s2", "s3", "d0", "d1", "d2", "d3")
+    gather.__annotations__ = {"perm": cnt, "used": int, "count": cnt, **{k: arr for k in q}}
+    copy.__annotations__ = {"used": int, "count": cnt, **{k: arr for k in q}}
+    module = wp.get_module(__name__)
+    return wp.Kernel(gather, key=f"_gather4_{name}", module=module), wp.Kernel(copy, key=f"_copy4_{name}", module=module)
 
 
-@wp.kernel
-def _gather4_float(perm: wp.array(dtype=wp.int32), used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=float), s1: wp.array(dtype=float), s2: wp.array(dtype=float),
-                   s3: wp.array(dtype=float), d0: wp.array(dtype=float), d1: wp.array(dtype=float), d2: wp.array(dtype=float), d3: wp.array(dtype=float)):  # fmt: skip
-    i = wp.tid()
-    if i < count[0]:
-        _move4(i, perm[i], used, s0, s1, s2, s3, d0, d1, d2, d3)
-
-
-@wp.kernel
-def _gather4_int(perm: wp.array(dtype=wp.int32), used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=wp.int32), s1: wp.array(dtype=wp.int32), s2: wp.array(dtype=wp.int32),
-                 s3: wp.array(dtype=wp.int32), d0: wp.array(dtype=wp.int32), d1: wp.array(dtype=wp.int32), d2: wp.array(dtype=wp.int32), d3: wp.array(dtype=wp.int32)):  # fmt: skip
-    i = wp.tid()
-    if i < count[0]:
-        _move4(i, perm[i], used, s0, s1, s2, s3, d0, d1, d2, d3)
-
-
-@wp.kernel
-def _copy4_vec3(used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=wp.vec3), s1: wp.array(dtype=wp.vec3), s2: wp.array(dtype=wp.vec3), s3: wp.array(dtype=wp.vec3),
-                d0: wp.array(dtype=wp.vec3), d1: wp.array(dtype=wp.vec3), d2: wp.array(dtype=wp.vec3), d3: wp.array(dtype=wp.vec3)):  # fmt: skip
-    i = wp.tid()
-    if i < count[0]:
-        _move4(i, i, used, s0, s1, s2, s3, d0, d1, d2, d3)
-    else:
-        _clear4(i, used, d0, d1, d2, d3)
-
-
-@wp.kernel
-def _copy4_float(used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=float), s1: wp.array(dtype=float), s2: wp.array(dtype=float), s3: wp.array(dtype=float),
-                 d0: wp.array(dtype=float), d1: wp.array(dtype=float), d2: wp.array(dtype=float), d3: wp.array(dtype=float)):  # fmt: skip
-    i = wp.tid()
-    if i < count[0]:
-        _move4(i, i, used, s0, s1, s2, s3, d0, d1, d2, d3)
-    else:
-        _clear4(i, used, d0, d1, d2, d3)
-
-
-@wp.kernel
-def _copy4_int(used: int, count: wp.array(dtype=wp.int32), s0: wp.array(dtype=wp.int32), s1: wp.array(dtype=wp.int32), s2: wp.array(dtype=wp.int32), s3: wp.array(dtype=wp.int32),
-               d0: wp.array(dtype=wp.int32), d1: wp.array(dtype=wp.int32), d2: wp.array(dtype=wp.int32), d3: wp.array(dtype=wp.int32)):  # fmt: skip
-    i = wp.tid()
-    if i < count[0]:
-        _move4(i, i, used, s0, s1, s2, s3, d0, d1, d2, d3)
-    else:
-        _clear4(i, used, d0, d1, d2, d3)
-
-
-_GATHER4 = {wp.vec3: _gather4_vec3, float: _gather4_float, wp.int32: _gather4_int}
-_COPY4 = {wp.vec3: _copy4_vec3, float: _copy4_float, wp.int32: _copy4_int}
+_GATHER4: dict = {}
+_COPY4: dict = {}
+for _T, _name in ((wp.vec3, "vec3"), (float, "float"), (wp.int32, "int")):
+    _GATHER4[_T], _COPY4[_T] = _permute_kernels(_T, _name)
+del _T, _name
 
 
 

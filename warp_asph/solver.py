@@ -305,23 +305,14 @@ class Solver:
         #: device-side count (the captured adaptive step, step_graph; on the CPU its test);
         #: set for the span of one step's launches only
         self.over_capacity = False
-        #: the FluidParams of an over-capacity step (_sweep_params: h_max zeroed, no kernel reads
-        #: it, so that a captured step does not hold a value that changes with every stage)
-        self._step_fp = None
-        #: run the adaptive step's launches as its graphs do (over the capacity) without capturing
-        #: them: the CPU test of the graphs' launches (tests/test_step_graph.py)
-        self.step_over_capacity = False
         #: the adaptive step as graphs around its summary read (STEP_GRAPH): CUDA graphs, or on the
-        #: CPU Warp's CPU graphs
+        #: CPU Warp's CPU graphs (there the test of the graphs, tests/test_step_graph.py)
         self.step_graph = step_graph_default(dev)
-        #: on the CPU, capture and replay the step's graphs as Warp's CPU graphs (with
-        #: step_over_capacity; tests/test_step_graph.py)
-        self.capture_on_cpu = False
         #: the adaptive step's captured graphs (run_graph: name -> (key, graph)) and their captures
         self._step_graphs: dict = {}
         self._array_names: dict = {}
         self.step_graph_captures = 0
-        #: the time left to the frame end [s], written before each captured step (fit_dt_limit_array_kernel)
+        #: the time left to the frame end [s], written before each host step (fit_dt_limit_kernel)
         self._dt_limit = wp.zeros(1, dtype=wp.float64, device=dev)
         #: the list build's size range on the lattice h_ref f^k (size_range; the captured adaptive
         #: step's; WARP_ASPH_ANCHOR_LEVELS=1 for any adaptive run, the A/B of its cells)
@@ -335,8 +326,9 @@ class Solver:
 
     def _params(self):
         """The FluidParams the step's kernels get: the model's, or in an over-capacity step the
-        copy without h_max (_sweep_params)."""
-        return self._step_fp if self.over_capacity else self.model.params
+        copy without h_max (_sweep_params: no kernel reads it, and a captured step must not hold a
+        value that changes with every stage)."""
+        return self._sweep_params() if self.over_capacity else self.model.params
 
     @property
     def packed_gathers(self) -> bool:
@@ -417,11 +409,16 @@ class Solver:
     def _fit_dt_on_device(self, state: ParticleArrays, dt_limit: float) -> None:
         """The CFL step fitted to dt_limit on the device (iisph.fit_dt_limit_kernel); the step in
         float64 goes to step_stats[3], read with the step's statistics at its end."""
+        self._dt_limit.fill_(float(dt_limit))
+        self._fit_dt(state)
+
+    def _fit_dt(self, state: ParticleArrays) -> None:
+        """_fit_dt_on_device's launches, the time left in _dt_limit (a captured step's too)."""
         cfg = self.model.scene.solver
         dev = self.model.device
         self._cfl_minima(state)
         launch(iisph.clamp_dt_kernel, dim=1, inputs=[self.dt_slots, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=dev)
-        launch(iisph.fit_dt_limit_kernel, dim=1, inputs=[wp.float64(dt_limit), wp.float64(1.0001), self.dt], outputs=[self.step_stats], device=dev)
+        launch(iisph.fit_dt_limit_kernel, dim=1, inputs=[self._dt_limit, wp.float64(1.0001), self.dt], outputs=[self.step_stats], device=dev)
 
     @property
     def lists_sized(self) -> bool:
@@ -474,10 +471,10 @@ class Solver:
         its launch size, which an eager build in between set to its n."""
         n = state.capacity
         if headroom:
-            self.nl.check_total(LIST_HEADROOM, LIST_GROWTH, n=n, count=state.count)
+            self.nl.check_total(n, state.count, LIST_HEADROOM, LIST_GROWTH)
         else:
-            self.nl.check_total(n=n, count=state.count)
-        self.nl.fill_pass(n=n, count=state.count)
+            self.nl.check_total(n, state.count)
+        self.nl.fill_pass(n, state.count)
 
     def _use_levels(self, h_min: float, h_max: float) -> bool:
         """Whether the list build takes the size levels: where sizes vary by more than LEVELS_FROM,
@@ -630,13 +627,12 @@ class Solver:
     # ------------------------------------------------------------------
     # the adaptive step as CUDA graphs around its summary read (STEP_GRAPH)
     def step_graph_ok(self, state: ParticleArrays) -> bool:
-        """Whether this adaptive step can run over the capacity (step_graph, or on the CPU the test
-        of its launches, step_over_capacity): the last stage left lists of the current particles
+        """Whether this adaptive step can run as the graphs (step_graph): the last stage left lists of the current particles
         with room for an unchecked build, there are free slots for the splits (else the stage
         reads and grows first), and the build takes the level cells or the dense cells (the hash
         grids take the host's n)."""
         ad = self.adaptivity
-        if ad is None or not (self.step_over_capacity or self.step_graph):
+        if ad is None or not self.step_graph:
             return False
         if not (self.grid_valid and self.lists_sized and self.packed_gathers and ad.ops_over_capacity) or state.n == 0:
             return False
@@ -673,13 +669,13 @@ class Solver:
         return (tuple(ptrs), scalars, extra)
 
     def run_graph(self, name: str, key: tuple, fn) -> None:
-        """fn's launches as a CUDA graph: captured on the first call and again when ``key`` changes,
-        replayed otherwise; on the CPU fn runs as it is, or with capture_on_cpu as one of Warp's CPU
-        graphs, captured and replayed by the same rule (the CPU's test of the graphs' keys)."""
+        """fn's launches as a graph (a CUDA graph, on the CPU one of Warp's CPU graphs): captured on
+        the first call and again when ``key`` changes, replayed otherwise; after a failed capture
+        (step_graph off) fn runs as it is."""
         dev = self.model.device
         cuda = wp.get_device(dev).is_cuda
-        if not (self.step_graph or (not cuda and self.capture_on_cpu)):
-            fn()  # the launches as they are (the CPU test of them; CUDA after a capture failed, below)
+        if not self.step_graph:
+            fn()
             return
         entry = self._step_graphs.get(name)
         if entry is None or entry[0] != key:
@@ -687,9 +683,7 @@ class Solver:
                 with wp.ScopedCapture(device=dev, force_module_load=cuda) as cap:
                     fn()
             except Exception as exc:  # noqa: BLE001 - any failure of the capture: the run goes on eagerly
-                if self.capture_on_cpu:
-                    raise  # the CPU test of the graphs
-                # a capture executes nothing: the same launches, eagerly, do this step's work, and
+                # (tests/test_step_graph.py checks that step_graph stays on); a capture executes nothing: the same launches, eagerly, do this step's work, and
                 # the steps after it run as the ordinary step does
                 import warnings
 
@@ -715,7 +709,6 @@ class Solver:
         ad = self.adaptivity
         self.over_capacity = True
         try:
-            self._step_fp = self._sweep_params()
             # the arrays a capture must not allocate: the reordering's sort keys, the gather's
             # scratch, the surface distance's buffers
             self._reserve_sort_keys(state)
@@ -753,10 +746,7 @@ class Solver:
         """_graph_step's launches up to the summary read (the captured graph)."""
         ad = self.adaptivity
         dev = self.model.device
-        cfg = self.model.scene.solver
-        self._cfl_minima(state)
-        launch(iisph.clamp_dt_kernel, dim=1, inputs=[self.dt_slots, cfg.dt_min, self.dt_max], outputs=[self.dt, self.dt_cap], device=dev)
-        launch(iisph.fit_dt_limit_array_kernel, dim=1, inputs=[self._dt_limit, wp.float64(1.0001), self.dt], outputs=[self.step_stats], device=dev)
+        self._fit_dt(state)
         self._predict(state)
         self.pressure_solve(state)
         self._finish_step(state)
@@ -1093,6 +1083,6 @@ class Solver:
         # over the capacity the slots past the count sort last (dense_key_kernel), where they are
         sort_by_cell(self._sort_keys, self._sort_values, n, int(np.prod(dims)))
         if self.over_capacity:
-            state.permute_over_capacity(self._sort_values, state.count)
+            state.permute_over_capacity(self._sort_values)
         else:
             state.permute(self._sort_values)

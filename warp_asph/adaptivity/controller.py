@@ -347,7 +347,7 @@ class Adaptivity:
 
                 def rebuild():
                     if merged:
-                        state.permute_over_capacity(state.perm, state.count)
+                        state.permute_over_capacity(state.perm)
                     solver.neighbours(state, part="count")
 
                 solver.prepare_levels(state)  # the new size range's arrays, outside the capture
